@@ -4,7 +4,19 @@
 //! baseline.
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000]
-//! [--no-lockstep]`
+//! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST]`
+//!
+//! `--rt-priority P` runs every process (router, hardware, combiner, tasks) under
+//! SCHED_FIFO at P (`--rt-priority` of each role); `--rt-compare P` runs every set twice in
+//! the same invocation, ordinary scheduling then SCHED_FIFO, so the two can be compared
+//! on the same machine at the same time. With either, the bench process (observer and
+//! baseline) itself runs at P in both arms, so that the measuring end is the same.
+//! `--cpus LIST` pins the realtime arm's processes (and the bench process) to LIST.
+//! `--topology router|mesh|both` (default both): `mesh` links hardware, tasks, combiner
+//! and the observer directly as zenoh peers (the hardware and the combiner `--listen`,
+//! the others `--connect` to them and to the router), as `strata run` does by default, so
+//! the cycle's samples skip the router; `router` makes every process a client of the
+//! router; `both` runs every set both ways in the same invocation.
 //!
 //! Cycle latency is measured **at an observer**: this process subscribes to State and
 //! Command through the same router and takes, per seq, arrival(Command k) − arrival(State k).
@@ -34,10 +46,16 @@ struct Opts {
     tasks: Vec<usize>,
     rates: Vec<f64>,
     lockstep: bool,
+    /// Scheduling arms: `None` ordinary, `Some(p)` SCHED_FIFO at p.
+    arms: Vec<Option<u8>>,
+    /// `--cpus` for the realtime arm's processes.
+    cpus: Option<String>,
+    /// Topologies to run: `false` every process a client of the router, `true` the mesh.
+    topologies: Vec<bool>,
 }
 
 fn parse_opts() -> Opts {
-    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true };
+    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true] };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     let mut seconds_given = false;
@@ -60,6 +78,26 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--no-lockstep" => o.lockstep = false,
+            "--topology" => {
+                o.topologies = match next(i).as_str() {
+                    "router" => vec![false],
+                    "mesh" => vec![true],
+                    "both" => vec![false, true],
+                    other => panic!("--topology router|mesh|both, not {other}"),
+                };
+                i += 1;
+            }
+            "--cpus" => {
+                let list = next(i);
+                strata_bus::realtime::parse_cpu_list(&list).unwrap_or_else(|e| panic!("--cpus: {e}"));
+                o.cpus = Some(list);
+                i += 1;
+            }
+            "--rt-priority" | "--rt-compare" => {
+                let p: u8 = next(i).parse().expect("--rt-priority P (1-99)");
+                o.arms = if args[i] == "--rt-priority" { vec![Some(p)] } else { vec![None, Some(p)] };
+                i += 1;
+            }
             "--bench" => {} // added by cargo bench
             other => eprintln!("cycle bench: ignoring argument {other}"),
         }
@@ -91,6 +129,12 @@ fn task_toml(i: usize) -> (String, String) {
         format!("id = \"{id}\"\npriority = {priority}\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = {}\n", list(&target))
     };
     (id, text)
+}
+
+/// A loopback endpoint on a port that was free a moment ago.
+fn free_endpoint() -> String {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    format!("tcp/127.0.0.1:{port}")
 }
 
 fn pct(sorted: &[f64], p: f64) -> f64 {
@@ -188,12 +232,17 @@ struct RunResult {
 
 /// One mode of one set: starts lwr-sim and the combiner, waits for commands, settles,
 /// measures for `seconds`, then kills both (guards).
-fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool, opts: &Opts, ids: &[String], alive: &mpsc::Receiver<(String, bool)>) -> RunResult {
-    let tag = format!("{}-{}{}", n_tasks, rate as u64, if lockstep { "-ls" } else { "" });
+#[allow(clippy::too_many_arguments)]
+fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool, opts: &Opts, ids: &[String], alive: &mpsc::Receiver<(String, bool)>, rt: &[&str], mesh: Option<&(String, String)>) -> RunResult {
+    let tag = format!("{}-{}{}{}", n_tasks, rate as u64, if lockstep { "-ls" } else { "" }, if rt.is_empty() { "" } else { "-rt" });
     let sim_file = set.file(&format!("lwr-sim-{tag}.toml"), &format!("q0 = {}\n[controller]\nrate_hz = {rate:?}\n", list(&Q0)));
     let mut sim_args = vec!["lwr-sim", "--connect", &set.endpoint, "--config", &sim_file];
     if lockstep {
         sim_args.push("--lockstep");
+    }
+    sim_args.extend_from_slice(rt);
+    if let Some((hw, _)) = mesh {
+        sim_args.extend(["--listen", hw.as_str()]);
     }
     let _sim = Proc::spawn(&set.dir, &format!("lwr-sim-{tag}"), &sim_args);
     // Tasks wait for the Model; all tokens must be there before the combiner starts.
@@ -223,6 +272,10 @@ fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool
     let mut comb_args = vec!["combiner", "--connect", &set.endpoint, "--status-hz", STATUS_HZ];
     if lockstep {
         comb_args.push("--lockstep");
+    }
+    comb_args.extend_from_slice(rt);
+    if let Some((hw, comb)) = mesh {
+        comb_args.extend(["--listen", comb.as_str(), "--connect", hw.as_str()]);
     }
     let _combiner = Proc::spawn(&set.dir, &format!("combiner-{tag}"), &comb_args);
 
@@ -327,8 +380,8 @@ thread_local! {
 
 /// Raw zenoh round trip through a router: session A publishes a State-sized payload on a
 /// ping key, session B answers it on a pong key, one at a time at 500 Hz.
-fn baseline(seconds: f64, payload: State) -> (Pcts, usize) {
-    let set = Set::start("bench-baseline");
+fn baseline(seconds: f64, payload: State, router_args: &[&str]) -> (Pcts, usize) {
+    let set = Set::start_with("bench-baseline", router_args);
     let a = set.client();
     let b = set.client();
     let ping_key = "strata/lwr/bench/ping";
@@ -418,6 +471,14 @@ fn f(x: f64) -> String {
 
 fn main() {
     let opts = parse_opts();
+    // The measuring end runs at the arms' priority in every arm (before any zenoh thread).
+    if let Some(p) = opts.arms.iter().flatten().next() {
+        if let Some(cpus) = &opts.cpus {
+            let list = strata_bus::realtime::parse_cpu_list(cpus).expect("checked");
+            strata_bus::realtime::set_cpu_affinity(&list).unwrap_or_else(|e| panic!("--cpus {cpus}: {e}"));
+        }
+        strata_bus::realtime::set_fifo_priority(*p).unwrap_or_else(|e| panic!("--rt-priority {p}: {e}"));
+    }
     let t0 = Instant::now();
     println!(
         "cycle bench: tasks {:?}, rates {:?} Hz realtime{}, {} s measured per run after {} s settling",
@@ -429,20 +490,58 @@ fn main() {
     );
     let state = sample_state();
     let bytes = strata_schemas::encode(&state).len();
-    let (base, lost) = baseline(opts.seconds.min(10.0), state);
-    println!(
-        "baseline: zenoh round trip A→router→B→router→A, {bytes}-byte State payload, {} samples, {lost} lost: p50 {} µs, p99 {} µs, p99.9 {} µs, max {} µs",
-        base.n,
-        f(base.p50),
-        f(base.p99),
-        f(base.p999),
-        f(base.max)
-    );
+    let mut baselines = Vec::new();
+    for arm in &opts.arms {
+        let p = arm.map(|p| p.to_string());
+        let mut router_args: Vec<&str> = p.as_deref().map_or(Vec::new(), |p| vec!["--rt-priority", p]);
+        if let (Some(_), Some(cpus)) = (arm, &opts.cpus) {
+            router_args.extend(["--cpus", cpus.as_str()]);
+        }
+        let (base, lost) = baseline(opts.seconds.min(10.0), state.clone(), &router_args);
+        let arm_label = if arm.is_some() { " (router FIFO)" } else { "" };
+        println!(
+            "baseline{arm_label}: zenoh round trip A→router→B→router→A, {bytes}-byte State payload, {} samples, {lost} lost: p50 {} µs, p99 {} µs, p99.9 {} µs, max {} µs",
+            base.n,
+            f(base.p50),
+            f(base.p99),
+            f(base.p999),
+            f(base.max)
+        );
+        baselines.push((arm_label, base));
+    }
 
     let mut rows: Vec<(usize, String, RunResult)> = Vec::new();
+    let mut combos: Vec<(usize, Option<u8>, bool)> = Vec::new();
     for &n in &opts.tasks {
-        let set = Set::start(&format!("bench-{n}"));
-        let bus = Bus::open(&BusOptions::client("lwr", &set.endpoint)).unwrap();
+        for &a in &opts.arms {
+            for &m in &opts.topologies {
+                combos.push((n, a, m));
+            }
+        }
+    }
+    for (n, arm, meshed) in combos {
+        let rt_value = arm.map(|p| p.to_string());
+        let mut rt: Vec<&str> = match &rt_value {
+            Some(p) => vec!["--rt-priority", p.as_str()],
+            None => Vec::new(),
+        };
+        if let (Some(_), Some(cpus)) = (arm, &opts.cpus) {
+            rt.extend(["--cpus", cpus.as_str()]);
+        }
+        let tag = format!("{}{}", if arm.is_some() { "-rt" } else { "" }, if meshed { "-mesh" } else { "" });
+        let set = Set::start_with(&format!("bench-{n}{tag}"), &rt);
+        let mesh = meshed.then(|| (free_endpoint(), free_endpoint()));
+        // With --mesh the observer links to the hardware and the combiner as well, so that
+        // State and Command reach it by the same kind of path (direct).
+        let bus = match &mesh {
+            None => Bus::open(&BusOptions::client("lwr", &set.endpoint)).unwrap(),
+            Some((hw, comb)) => Bus::open(&BusOptions {
+                mode: strata_bus::SessionMode::Peer,
+                connect: vec![set.endpoint.clone(), hw.clone(), comb.clone()],
+                ..BusOptions::client("lwr", &set.endpoint)
+            })
+            .unwrap(),
+        };
         let obs = Observer::new(&bus);
         let (atx, arx) = mpsc::channel();
         let _alive = bus
@@ -457,7 +556,12 @@ fn main() {
         for i in 0..n {
             let (id, text) = task_toml(i);
             let file = set.file(&format!("{id}.toml"), &text);
-            set.spawn(&format!("task-{id}"), "task", &["--config", &file, "--model-timeout", "180"]);
+            let mut task_args = vec!["--config", file.as_str(), "--model-timeout", "180"];
+            task_args.extend_from_slice(&rt);
+            if let Some((hw, comb)) = &mesh {
+                task_args.extend(["--connect", hw.as_str(), "--connect", comb.as_str()]);
+            }
+            set.spawn(&format!("task-{id}"), "task", &task_args);
             ids.push(id);
         }
         let mut modes: Vec<(f64, bool)> = opts.rates.iter().map(|&r| (r, false)).collect();
@@ -465,8 +569,13 @@ fn main() {
             modes.push((500.0, true));
         }
         for (rate, lockstep) in modes {
-            let r = run_mode(&set, &obs, n, rate, lockstep, &opts, &ids, &arx);
-            let label = if lockstep { "lockstep".to_string() } else { format!("{} Hz", rate as u64) };
+            let r = run_mode(&set, &obs, n, rate, lockstep, &opts, &ids, &arx, &rt, mesh.as_ref());
+            let label = format!(
+                "{}{}{}",
+                if lockstep { "lockstep".to_string() } else { format!("{} Hz", rate as u64) },
+                if meshed { " mesh" } else { " router" },
+                if arm.is_some() { " FIFO" } else { "" }
+            );
             eprintln!(
                 "  {n:>2} tasks {label:>8}: obs p50 {} p99 {} p99.9 {} µs; combiner lat p50 {} compute p50 {} µs; misses {}/{} (status) {} (obs); {:.0} cmd/s {}  [{:.0} s]",
                 f(r.obs.p50),
@@ -490,7 +599,7 @@ fn main() {
         }
         eprintln!("  ({n}-task set up in {:.1} s of startup+runs)", started.elapsed().as_secs_f64());
         // Keep the logs of every process (the set removes its directory when dropped).
-        let keep = std::env::temp_dir().join("strata-bench-logs").join(format!("{n}-tasks"));
+        let keep = std::env::temp_dir().join("strata-bench-logs").join(format!("{n}-tasks{tag}"));
         let _ = std::fs::remove_dir_all(&keep);
         let _ = std::fs::create_dir_all(&keep);
         if let Ok(entries) = std::fs::read_dir(&set.dir) {
@@ -517,7 +626,7 @@ fn main() {
     for (n, label, r) in &rows {
         let one = rows.iter().find(|(m, l, _)| *m == 1 && l == label).map(|(_, _, r)| r.clone());
         let ratio = |a: f64, b: Option<f64>| b.filter(|b| *b > 0.0).map_or("—".to_string(), |b| format!("{:.2}", a / b));
-        let (ratio_obs, ratio_comp) = if label == "lockstep" {
+        let (ratio_obs, ratio_comp) = if label.starts_with("lockstep") {
             (ratio(one.as_ref().map_or(f64::NAN, |o| o.rate), Some(r.rate)), ratio(r.comp.p50, one.as_ref().map(|o| o.comp.p50)))
         } else {
             (ratio(r.obs.p50, one.as_ref().map(|o| o.obs.p50)), ratio(r.comp.p50, one.as_ref().map(|o| o.comp.p50)))
@@ -549,13 +658,15 @@ fn main() {
         );
     }
     println!("(lockstep rows: ×1 is 1-task cycles/s ÷ this row's cycles/s, i.e. how much longer a cycle takes.)");
-    println!(
-        "baseline zenoh round trip ({bytes} B, two sessions on one router): p50 {} µs, p99 {} µs, p99.9 {} µs, max {} µs ({} samples)",
-        f(base.p50),
-        f(base.p99),
-        f(base.p999),
-        f(base.max),
-        base.n
-    );
+    for (arm_label, base) in &baselines {
+        println!(
+            "baseline zenoh round trip{arm_label} ({bytes} B, two sessions on one router): p50 {} µs, p99 {} µs, p99.9 {} µs, max {} µs ({} samples)",
+            f(base.p50),
+            f(base.p99),
+            f(base.p999),
+            f(base.max),
+            base.n
+        );
+    }
     println!("total {:.0} s", t0.elapsed().as_secs_f64());
 }

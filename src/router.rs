@@ -14,12 +14,21 @@ pub struct Args {
     /// zenoh JSON5 config file (e.g. deploy/zenoh/router.json5); `--listen` still wins.
     #[arg(long, value_name = "CONFIG")]
     zenoh: Option<PathBuf>,
+    /// Run the router's threads under SCHED_FIFO at PRIO (1–99); needs root or
+    /// CAP_SYS_NICE. Default: ordinary scheduling.
+    #[arg(long, value_name = "PRIO", value_parser = clap::value_parser!(u8).range(1..=99))]
+    rt_priority: Option<u8>,
+    /// Pin the router's threads to these CPUs (e.g. `1` or `0,2-3`); see `--cpus` of the
+    /// other roles. Default: any CPU.
+    #[arg(long, value_name = "LIST")]
+    cpus: Option<strata_bus::realtime::CpuList>,
 }
 
 pub fn run(args: Args) -> Result<(), Exit> {
     let listen = if args.listen.is_empty() && args.zenoh.is_none() { vec![DEFAULT_ENDPOINT.to_owned()] } else { args.listen };
     let options = BusOptions { robot: "lwr".into(), config: args.zenoh, mode: SessionMode::Router, connect: Vec::new(), listen: listen.clone() };
     let stop = stop_flag()?;
+    strata_bus::apply_scheduling(args.rt_priority, args.cpus.as_ref().map(|c| c.0.as_slice()))?;
     let bus = Bus::open(&options)?;
     let where_ = if listen.is_empty() { "the endpoints of the config file".to_owned() } else { listen.join(", ") };
     eprintln!("strata router: listening on {where_} (zenoh id {})", bus.session().zid());

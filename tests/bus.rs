@@ -108,3 +108,77 @@ fn the_model_queryable_answers_a_query() {
     };
     assert_eq!(answer.unwrap(), model);
 }
+
+/// The mesh topology of `strata run` (and the cycle benchmark's `--mesh`): a peer that
+/// listens, a peer linked to it and to the router, and a plain client of the router.
+#[test]
+fn peers_linked_directly_get_every_sample_once_in_order_and_keep_going_without_the_router() {
+    use strata_bus::{Bus, BusOptions, SessionMode};
+    let mut set = Set::start("bus-mesh");
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let direct = format!("tcp/127.0.0.1:{port}");
+    let peer = |connect: Vec<String>, listen: Vec<String>| {
+        Bus::open(&BusOptions { robot: "lwr".into(), config: None, mode: SessionMode::Peer, connect, listen }).expect("peer session")
+    };
+    let hardware = peer(vec![set.endpoint.clone()], vec![direct.clone()]);
+    let task = peer(vec![set.endpoint.clone(), direct.clone()], Vec::new());
+    let observer = set.client();
+    let (ttx, trx) = mpsc::channel();
+    let (otx, orx) = mpsc::channel();
+    let key = hardware.keys().command();
+    let _t = task.subscribe::<CommandMsg, _>(&key, move |r| ttx.send(r.message.unwrap().seq).unwrap()).unwrap();
+    let _o = observer.subscribe::<CommandMsg, _>(&key, move |r| otx.send(r.message.unwrap().seq).unwrap()).unwrap();
+    let publisher = hardware.publisher::<CommandMsg>(&key).unwrap();
+    let command = |seq| CommandMsg { seq, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7] };
+    // Both subscriptions reached the publisher once a sample gets to each.
+    put_until_received(|| publisher.put(&command(0)).unwrap(), &trx, "a first sample at the linked peer");
+    put_until_received(|| publisher.put(&command(0)).unwrap(), &orx, "a first sample at the router's client");
+    std::thread::sleep(Duration::from_millis(200));
+    while trx.try_recv().is_ok() || orx.try_recv().is_ok() {}
+    for seq in 1..=200 {
+        publisher.put(&command(seq)).unwrap();
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    let collect = |rx: &mpsc::Receiver<u64>| {
+        let mut got = Vec::new();
+        while let Ok(seq) = rx.recv_timeout(Duration::from_millis(500)) {
+            got.push(seq);
+        }
+        got
+    };
+    let expected: Vec<u64> = (1..=200).collect();
+    assert_eq!(collect(&trx), expected, "the linked peer: every sample once, in order (no second copy through the router)");
+    assert_eq!(collect(&orx), expected, "the router's client: every sample once, in order");
+    // Without the router the direct link still carries the samples.
+    set.router.signal("KILL");
+    set.router.wait_exit(Duration::from_secs(5));
+    std::thread::sleep(Duration::from_millis(300));
+    while trx.try_recv().is_ok() {}
+    for seq in 1000..1050 {
+        publisher.put(&command(seq)).unwrap();
+        std::thread::sleep(Duration::from_micros(500));
+    }
+    assert_eq!(collect(&trx), (1000..1050).collect::<Vec<_>>(), "the direct link works on its own");
+}
+
+#[test]
+fn a_component_whose_listen_port_is_taken_goes_on_through_the_router() {
+    let set = Set::start("bus-taken");
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let busy = format!("tcp/127.0.0.1:{}", taken.local_addr().unwrap().port());
+    let args = strata_bus::BusArgs {
+        robot: "lwr".into(),
+        zenoh: None,
+        connect: vec![set.endpoint.clone()],
+        listen: vec![busy],
+        rt_priority: None,
+        cpus: None,
+    };
+    let component = args.open().expect("opens without the direct link");
+    let other = set.client();
+    let (tx, rx) = mpsc::channel();
+    let _sub = other.subscribe::<CommandMsg, _>(&other.keys().command(), move |r| tx.send(r.message.unwrap().seq).unwrap()).unwrap();
+    let publisher = component.publisher::<CommandMsg>(&component.keys().command()).unwrap();
+    let got = put_until_received(|| publisher.put(&CommandMsg { seq: 5, q_v: vec![0.0], qdot_v: vec![0.0] }).unwrap(), &rx, "a sample through the router");
+    assert_eq!(got, 5);
+}

@@ -697,3 +697,69 @@ fn solve_adds_the_non_finite_hint_only_where_parsing_stopped_at_one() {
     let stderr = refused_input(text, &["trailing comma"]);
     assert!(!stderr.contains("NaN"), "{stderr}");
 }
+
+#[test]
+fn scheduling_options_refuse_bad_values_before_touching_the_network() {
+    for (role, option, value, needle) in [
+        ("combiner", "--rt-priority", "0", "0"),
+        ("task", "--rt-priority", "100", "100"),
+        ("router", "--rt-priority", "0", "0"),
+        ("lwr-sim", "--cpus", "2-1", "backwards"),
+        ("router", "--cpus", "x", "\"x\" is not a CPU index"),
+        ("run", "--cpus", "1,a", "\"a\" is not a CPU index"),
+    ] {
+        let mut args = vec![role, option, value];
+        if role == "run" {
+            args.push("deploy/surface_tracking.toml");
+        }
+        let run = strata(&args, None);
+        assert_eq!(run.code, Some(2), "strata {args:?}: {}", run.stderr);
+        assert!(run.stderr.contains(option) && run.stderr.contains(needle), "strata {args:?}: {}", run.stderr);
+    }
+}
+
+#[test]
+fn rt_priority_and_cpus_reach_every_thread_of_the_process_or_fail_with_the_reason() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["router", "--listen", &endpoint, "--rt-priority", "7", "--cpus", "0"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        if let Some(status) = child.try_wait().unwrap() {
+            // An unprivileged machine: exit 1, and the reason.
+            let mut err = String::new();
+            std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+            assert_eq!(status.code(), Some(1), "{err}");
+            assert!(err.contains("--rt-priority 7") && err.contains("CAP_SYS_NICE"), "{err}");
+            return;
+        }
+        assert!(std::time::Instant::now() < deadline, "the router did not come up");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let pid = child.id();
+    let threads: Vec<_> = std::fs::read_dir(format!("/proc/{pid}/task")).unwrap().flatten().collect();
+    assert!(threads.len() > 2, "zenoh runs its own threads");
+    for t in &threads {
+        let stat = std::fs::read_to_string(t.path().join("stat")).unwrap();
+        let comm_end = stat.rfind(')').unwrap();
+        let fields: Vec<&str> = stat[comm_end + 2..].split(' ').collect();
+        // After "pid (comm) ": field 3 is fields[0]; rt_priority is field 40, policy 41.
+        let (rt_priority, policy) = (fields[40 - 3], fields[41 - 3]);
+        let name = std::fs::read_to_string(t.path().join("comm")).unwrap();
+        let status = std::fs::read_to_string(t.path().join("status")).unwrap();
+        let cpus = status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap().trim().to_owned();
+        if name.trim() == "ctrl-c" {
+            continue; // the signal thread is created before the switch, on purpose
+        }
+        assert_eq!((policy, rt_priority), ("1", "7"), "thread {} runs SCHED_FIFO at 7", name.trim());
+        assert_eq!(cpus, "0", "thread {} is pinned to CPU 0", name.trim());
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

@@ -98,11 +98,18 @@ pub struct Set {
 
 impl Set {
     pub fn start(test: &str) -> Set {
+        Set::start_with(test, &[])
+    }
+
+    /// As [`Set::start`], with extra arguments for `strata router`.
+    pub fn start_with(test: &str, router_args: &[&str]) -> Set {
         let dir = std::env::temp_dir().join(format!("strata-e2e-{}-{test}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let port = TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
         let endpoint = format!("tcp/127.0.0.1:{port}");
-        let router = Proc::spawn(&dir, "router", &["router", "--listen", &endpoint]);
+        let mut args = vec!["router", "--listen", &endpoint];
+        args.extend_from_slice(router_args);
+        let router = Proc::spawn(&dir, "router", &args);
         let deadline = Instant::now() + Duration::from_secs(10);
         while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
             assert!(Instant::now() < deadline, "router did not come up on {endpoint}");
