@@ -10,10 +10,19 @@
 //! ## Which tasks are live at cycle k
 //!
 //! A task is known from its liveliness token or its first valid contribution. It is live
-//! at cycle k (State seq k) if its newest valid contribution answers a State no more than
-//! `max_age` cycles old (k − state_seq ≤ max_age). It is removed at once when its token
-//! is withdrawn (contributions still in flight for States up to that moment are ignored;
-//! a later one brings it back, as a first contribution would).
+//! at cycle k (State seq k) if its newest valid contribution is
+//! - no more than `max_age` cycles behind the newest contribution of any task
+//!   (s_max − state_seq ≤ max_age), and
+//! - no more than `max_stall` cycles behind the State itself (k − state_seq ≤ max_stall).
+//!
+//! The first rule drops a hung task as soon as the others have moved on; the second
+//! bounds how long a stall of the whole pipeline (every task late in the same cycles:
+//! the machine was busy, the States did not get through) is bridged with the last
+//! contributions. Counting age against the State alone would drop every task at once in
+//! such a stall and blend twice (out, and back in) for what was one late burst.
+//! A task is removed at once when its token is withdrawn (contributions still in flight
+//! for States up to that moment are ignored; a later one brings it back, as a first
+//! contribution would).
 //!
 //! ## Duplicate ids
 //!
@@ -50,8 +59,12 @@ use strata_schemas::{Command, Contribution, Invalid, Rejection, State, Status, T
 pub struct Config {
     /// Eq. 26 (default) or eq. 27.
     pub method: Method,
-    /// A task whose newest contribution is older than this many cycles is left out.
+    /// A task whose newest contribution is this many cycles behind the newest one of any
+    /// task is left out (a hung task).
     pub max_age: u64,
+    /// A task whose newest contribution is this many cycles behind the State is left out
+    /// even when every task is that late (a stalled pipeline); ≥ `max_age`.
+    pub max_stall: u64,
     /// Blend time on every change of the task set (s); 0 switches at once.
     pub blend_s: f64,
     /// Damping of every pseudo-inverse (0: none).
@@ -62,7 +75,7 @@ pub struct Config {
 
 impl Default for Config {
     fn default() -> Self {
-        Config { method: Method::Eq26, max_age: 2, blend_s: 0.3, damping: 0.0, limit_margin: 1e-3 }
+        Config { method: Method::Eq26, max_age: 2, max_stall: 25, blend_s: 0.3, damping: 0.0, limit_margin: 1e-3 }
     }
 }
 
@@ -276,11 +289,16 @@ impl Combiner {
     }
 
     fn live_set(&self, seq: u64) -> SetKey {
+        let answered = |e: &Entry| if e.gone { None } else { e.latest.as_ref().map(|c| c.state_seq) };
+        let newest = self.tasks.values().filter_map(answered).max().unwrap_or(seq).min(seq);
+        let max_stall = self.config.max_stall.max(self.config.max_age);
         self.tasks
             .iter()
             .filter_map(|(id, e)| {
                 let c = e.latest.as_ref()?;
-                (!e.gone && seq.saturating_sub(c.state_seq) <= self.config.max_age).then(|| (id.clone(), c.priority))
+                let behind_others = newest.saturating_sub(c.state_seq);
+                let behind_state = seq.saturating_sub(c.state_seq);
+                (!e.gone && behind_others <= self.config.max_age && behind_state <= max_stall).then(|| (id.clone(), c.priority))
             })
             .collect()
     }

@@ -10,7 +10,7 @@
 //! ends: `--deadline-ms` after the State arrived in realtime mode (default ¾ of a tick),
 //! `--lockstep-timeout-ms` in lockstep mode (a task that misses it is not waited for
 //! again until it answers; a hung task thus costs one timeout, then ages out after
-//! `max_age`). In realtime mode a newer State replaces one not yet combined (counted as a
+//! `max_age`, or after `max_stall` when no task answers at all). In realtime mode a newer State replaces one not yet combined (counted as a
 //! deadline miss). A State already answered (the lockstep hardware republishes State(k)
 //! while it waits) is answered again with the same Command.
 //!
@@ -33,9 +33,15 @@ pub struct Args {
     /// Eq. 26 (joint-space optimal, the paper's) or eq. 27 (task-space optimal).
     #[arg(long, default_value = "eq26", value_parser = ["eq26", "eq27"])]
     pub method: String,
-    /// A task whose newest contribution is older than this many cycles is left out.
+    /// A task whose newest contribution is this many cycles behind the newest one of any
+    /// task is left out (a hung task).
     #[arg(long, default_value_t = 2)]
     pub max_age: u64,
+    /// A task whose newest contribution is this many cycles behind the State is left out
+    /// even when every task is that late (a stall of the whole pipeline is bridged with
+    /// the last contributions until then).
+    #[arg(long, default_value_t = 25)]
+    pub max_stall: u64,
     /// Blend time on every add/remove (s); 0 switches at once.
     #[arg(long, default_value_t = 0.3, value_name = "S")]
     pub blend_s: f64,
@@ -128,7 +134,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         return Err(Exit::Failure(format!("the hardware's rate {} Hz is unusable", model_msg.rate_hz)));
     }
     let dt = 1.0 / model_msg.rate_hz;
-    let config = Config { method, max_age: args.max_age, blend_s: args.blend_s, damping: args.damping, ..Config::default() };
+    let config = Config { method, max_age: args.max_age, max_stall: args.max_stall, blend_s: args.blend_s, damping: args.damping, ..Config::default() };
     let mut machine = Combiner::new(model.limits(), dt, config);
     let wait = if args.lockstep {
         Duration::from_secs_f64(args.lockstep_timeout_ms.max(0.0) / 1e3)
@@ -158,16 +164,17 @@ pub fn run(args: Args) -> Result<(), Exit> {
         Err(e) => eprintln!("strata combiner: a State payload does not decode: {e}"),
     })?;
     drop(tx);
-    let commands = bus.publisher::<Command>(&bus.keys().command())?;
-    let statuses = bus.publisher::<Status>(&bus.keys().status())?;
+    let commands = bus.publisher_for::<Command>(&bus.keys().command(), args.lockstep)?;
+    let statuses = bus.publisher_for::<Status>(&bus.keys().status(), args.lockstep)?;
     let _token = bus.alive_token(Role::Combiner, &args.id)?;
     eprintln!(
-        "strata combiner {}: {} joints at {} Hz, {:?}, max_age {}, blend {} s, {}",
+        "strata combiner {}: {} joints at {} Hz, {:?}, max_age {}, max_stall {}, blend {} s, {}",
         args.id,
         model.dof(),
         model_msg.rate_hz,
         method,
         args.max_age,
+        args.max_stall,
         args.blend_s,
         if args.lockstep { "lockstep" } else { "realtime" }
     );

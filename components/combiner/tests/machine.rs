@@ -155,27 +155,76 @@ fn malformed_inconsistent_and_duplicate_inputs_are_refused_and_counted() {
 }
 
 #[test]
-fn a_stale_task_is_dropped_after_max_age_and_taken_back() {
+fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back() {
     let mut c = Combiner::new(limits(), DT, Config { max_age: 2, ..Config::default() });
     let q = start_q();
     for k in 0..10 {
         c.contribution("t", Ok(joint_task("t", 1, k, &q, &ALL, &[0.0; 7], 1.0))).unwrap();
+        c.contribution("u", Ok(joint_task("u", 2, k, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
         c.cycle(&state(k, &q)).unwrap();
     }
-    // Hung after State 9.
+    // t hangs after State 9; u goes on answering.
+    let answer_u = |c: &mut Combiner, k: u64| c.contribution("u", Ok(joint_task("u", 2, k, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
+    answer_u(&mut c, 10);
     assert_eq!(c.waiting_for(10), vec!["t".to_string()]);
     let out = c.cycle(&state(10, &q)).unwrap();
-    assert!(out.missed && out.live == ["t"]);
-    assert!(c.waiting_for(11).is_empty(), "a late task is not waited for");
-    assert_eq!(c.cycle(&state(11, &q)).unwrap().live, ["t"]);
+    assert!(out.missed && out.live == ["t", "u"]);
+    assert_eq!(c.waiting_for(11), ["u"], "a late task is not waited for");
+    answer_u(&mut c, 11);
+    assert_eq!(c.cycle(&state(11, &q)).unwrap().live, ["t", "u"]);
+    answer_u(&mut c, 12);
     let out = c.cycle(&state(12, &q)).unwrap();
-    assert!(out.live.is_empty() && out.left == ["t"], "{out:?}");
-    assert_eq!(c.status(0).tasks.len(), 0);
+    assert!(out.live == ["u"] && out.left == ["t"], "3 cycles behind u: dropped; {out:?}");
+    assert_eq!(c.status(0).tasks.len(), 1);
     // Back.
     c.contribution("t", Ok(joint_task("t", 1, 13, &q, &ALL, &[0.0; 7], 1.0))).unwrap();
+    answer_u(&mut c, 13);
     let out = c.cycle(&state(13, &q)).unwrap();
     assert_eq!(out.joined, ["t"]);
-    assert_eq!(c.waiting_for(14), ["t"]);
+    assert_eq!(c.waiting_for(14), ["t", "u"]);
+}
+
+#[test]
+fn a_stall_of_every_task_is_bridged_up_to_max_stall_without_a_blend() {
+    let config = Config { max_age: 2, max_stall: 8, blend_s: 0.1, ..Config::default() };
+    let mut c = Combiner::new(limits(), DT, config);
+    let q = start_q();
+    let answer = |c: &mut Combiner, k: u64| {
+        c.contribution("t", Ok(joint_task("t", 1, k, &q, &[0, 1, 2], &[0.0; 3], 1.0))).unwrap();
+        c.contribution("u", Ok(joint_task("u", 2, k, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
+    };
+    for k in 0..100 {
+        answer(&mut c, k);
+        c.cycle(&state(k, &q)).unwrap();
+    }
+    // Nobody answers States 100..=107: the whole pipeline is late, up to 8 cycles.
+    for k in 100..=107 {
+        let out = c.cycle(&state(k, &q)).unwrap();
+        assert_eq!(out.missed, k == 100, "State {k}: late tasks are not waited for again");
+        assert_eq!(out.live, ["t", "u"], "State {k}: {} cycles behind, within max_stall", k - 99);
+        assert!(out.left.is_empty() && out.phases == 1, "State {k}: no task left, no blend started: {out:?}");
+    }
+    // Answers resume: nothing joins, nothing blends.
+    answer(&mut c, 108);
+    let out = c.cycle(&state(108, &q)).unwrap();
+    assert!(out.joined.is_empty() && out.left.is_empty() && out.phases == 1, "{out:?}");
+}
+
+#[test]
+fn a_stall_longer_than_max_stall_drops_every_task_and_holds() {
+    let config = Config { max_age: 2, max_stall: 8, ..Config::default() };
+    let mut c = Combiner::new(limits(), DT, config);
+    let q = start_q();
+    for k in 0..20 {
+        c.contribution("t", Ok(joint_task("t", 1, k, &q, &ALL, &[0.5; 7], 1.0))).unwrap();
+        c.cycle(&state(k, &q)).unwrap();
+    }
+    // The only task hangs after State 19 (as if the pipeline stalled).
+    for k in 20..=27 {
+        assert_eq!(c.cycle(&state(k, &q)).unwrap().live, ["t"], "State {k}: bridged");
+    }
+    let out = c.cycle(&state(28, &q)).unwrap();
+    assert!(out.live.is_empty() && out.left == ["t"], "9 cycles behind the State: dropped; {out:?}");
 }
 
 #[test]
