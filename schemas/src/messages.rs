@@ -212,7 +212,9 @@ pub enum ConstraintKind {
 /// `strata/{robot}/constraint/{estimator_id}`.
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct Constraint {
-    /// Estimate counter, increasing by one per estimate.
+    /// Estimate counter, increasing with every estimate: `strata estimator` publishes one
+    /// estimate per State and uses that State's seq, so that a task can tell which cycle
+    /// an estimate answers.
     pub seq: u64,
     /// The estimator's id; also the last chunk of its key expression.
     pub estimator_id: String,

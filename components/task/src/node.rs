@@ -9,6 +9,16 @@
 //! in the State (measured wrench and torques for `feedback = "measured"`), at
 //! t = State.time − time of the first State seen; published as a Contribution stamped with
 //! the State's seq. When several States queued up, only the newest is answered; a repeated State gets the same answer again.
+//!
+//! `from_constraint` (Table VI): σ_d = magnitude·d with d from the newest Constraint whose
+//! seq (the State it answers) is at most the State's seq, turned from the world into the
+//! robot base frame with the Model's base pose. With `--lockstep` the task answers State k
+//! only with the Constraint answering State k, waiting for it (deterministic runs). The
+//! fallback is σ_d = 0 (no force): while no Constraint has arrived, when the newest is more
+//! than `--constraint-max-age` cycles old, when the estimator's liveliness token is gone
+//! (it died), or, in lockstep, when the Constraint of a State does not come within
+//! `--constraint-wait` seconds (it hangs). It returns to the estimate as soon as one
+//! arrives again.
 
 use crate::config::{self, TaskConfig};
 use std::path::PathBuf;
@@ -33,6 +43,79 @@ pub struct Args {
     /// How long to wait for the hardware's Model (s).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub model_timeout: f64,
+    /// With from_constraint: answer State k only with the Constraint of State k, waiting
+    /// for it (deterministic lockstep runs; `strata run --lockstep` sets it).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// With from_constraint: a Constraint more than N cycles older than the State counts
+    /// as stale, and the task falls back to σ_d = 0.
+    #[arg(long, default_value_t = 25, value_name = "N")]
+    pub constraint_max_age: u64,
+    /// With from_constraint and --lockstep: how long to wait for the Constraint of a State
+    /// before falling back to σ_d = 0 (s; at startup, before the estimator was ever
+    /// seen, 30 times as long).
+    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    pub constraint_wait: f64,
+}
+
+/// Where σ_d of a from_constraint task stands.
+#[derive(Debug, Clone, PartialEq)]
+enum Source {
+    /// From the Constraint answering this State seq.
+    Estimate(u64),
+    /// σ_d = 0, and why.
+    Fallback(&'static str),
+}
+
+/// The Constraints a from_constraint task has received, and the estimator's liveliness.
+struct Constraints {
+    from: config::FromConstraint,
+    /// Newest last, by seq; a few cycles of history.
+    received: std::collections::VecDeque<Constraint>,
+    /// None: never seen; then whether its token is present.
+    alive: Option<bool>,
+    /// In lockstep, the Constraint of a State did not come in time: no more waiting
+    /// until one arrives.
+    hung: bool,
+    max_age: u64,
+    /// World to robot base.
+    to_base: nalgebra::UnitQuaternion<f64>,
+}
+
+impl Constraints {
+    fn insert(&mut self, c: Constraint) {
+        self.hung = false;
+        let at = self.received.iter().rposition(|r| r.seq <= c.seq).map_or(0, |i| i + 1);
+        if at > 0 && self.received[at - 1].seq == c.seq {
+            self.received[at - 1] = c;
+        } else {
+            self.received.insert(at, c);
+        }
+        while self.received.len() > 64 {
+            self.received.pop_front();
+        }
+    }
+
+    /// Has the Constraint answering State `seq` (or a later one) arrived?
+    fn has(&self, seq: u64) -> bool {
+        self.received.back().is_some_and(|c| c.seq >= seq)
+    }
+
+    /// σ_d (full space) for State `seq`, and where it came from.
+    fn desired(&self, seq: u64) -> (nalgebra::DVector<f64>, Source) {
+        let zero = nalgebra::DVector::zeros(6);
+        if self.alive == Some(false) {
+            return (zero, Source::Fallback("the estimator is gone"));
+        }
+        let Some(c) = self.received.iter().rev().find(|c| c.seq <= seq).or(self.received.front()) else {
+            return (zero, Source::Fallback("no Constraint yet"));
+        };
+        if seq > c.seq + self.max_age {
+            return (zero, Source::Fallback("the newest Constraint is stale"));
+        }
+        let d = self.to_base * nalgebra::Vector3::from(c.direction);
+        (self.from.desired([d.x, d.y, d.z]), Source::Estimate(c.seq))
+    }
 }
 
 /// Queries the Model until it answers, the timeout passes or `stop` is set.
@@ -110,6 +193,8 @@ pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, stiffness: &[
 enum Event {
     State(Box<State>),
     Constraint(Constraint),
+    /// The estimator's token appeared (true) or vanished.
+    EstimatorAlive(bool),
 }
 
 /// Runs the node until SIGINT/SIGTERM.
@@ -126,7 +211,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref()).map_err(|e| Exit::Input(e.to_string()))?;
     let stiffness = model_msg.stiffness.clone();
 
-    let publisher = bus.publisher::<Contribution>(&bus.keys().task(&id))?;
+    let publisher = bus.publisher_for::<Contribution>(&bus.keys().task(&id), args.lockstep)?;
     let (tx, rx) = mpsc::channel::<Event>();
     let state_tx = tx.clone();
     let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| match r.message {
@@ -139,12 +224,20 @@ pub fn run(args: Args) -> Result<(), Exit> {
         Some(fc) => {
             let key = bus.keys().constraint(&fc.estimator);
             let ctx = tx.clone();
-            Some(bus.subscribe::<Constraint, _>(&key, move |r| match r.message {
+            let sub = bus.subscribe::<Constraint, _>(&key, move |r| match r.message {
                 Ok(c) => {
                     let _ = ctx.send(Event::Constraint(c));
                 }
                 Err(e) => eprintln!("strata task: a Constraint payload does not decode: {e}"),
-            })?)
+            })?;
+            let atx = tx.clone();
+            let estimator = fc.estimator.clone();
+            let alive = bus.watch_alive(Some(Role::Estimator), move |l| {
+                if l.id == estimator {
+                    let _ = atx.send(Event::EstimatorAlive(l.alive));
+                }
+            })?;
+            Some((sub, alive))
         }
         None => None,
     };
@@ -152,28 +245,42 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let _token = bus.alive_token(Role::Task, &id)?;
     eprintln!("strata task {id}: priority {}, {} rows, publishing on {}", spec.priority, spec.subspace.rows(), bus.keys().task(&id));
 
+    let base = &model_msg.base_pose;
+    let [x, y, z, w] = base.orientation;
+    let to_base = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).inverse();
+    let mut constraints = from_constraint.clone().map(|from| Constraints {
+        from,
+        received: Default::default(),
+        alive: None,
+        hung: false,
+        max_age: args.constraint_max_age,
+        to_base,
+    });
+    let mut source: Option<Source> = None;
     let mut task = Task::new(spec);
     let mut t0: Option<f64> = None;
     let mut last_error: Option<String> = None;
+    let mut pending: Option<Box<State>> = None;
+    let mut waiting_since: Option<Instant> = None;
     while !stop.load(Ordering::SeqCst) {
-        let first = match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(e) => e,
-            Err(mpsc::RecvTimeoutError::Timeout) => continue,
+        let timeout = Duration::from_millis(if pending.is_some() { 5 } else { 100 });
+        let mut events = Vec::new();
+        match rx.recv_timeout(timeout) {
+            Ok(e) => events.push(e),
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
             Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        };
+        }
         // Take everything queued; answer only the newest State.
-        let mut newest: Option<Box<State>> = None;
-        let mut pending = vec![first];
-        pending.extend(rx.try_iter());
-        for event in pending {
+        events.extend(rx.try_iter());
+        for event in events {
             match event {
                 Event::State(s) => {
-                    if newest.as_ref().is_none_or(|n| s.seq >= n.seq) {
-                        newest = Some(s);
+                    if pending.as_ref().is_none_or(|n| s.seq >= n.seq) {
+                        pending = Some(s);
                     }
                 }
                 Event::Constraint(c) => {
-                    let fc = from_constraint.as_ref().expect("subscribed only with from_constraint");
+                    let cs = constraints.as_mut().expect("subscribed only with from_constraint");
                     let d = c.direction;
                     let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
                     if !(norm.is_finite() && norm > 1e-9 && c.confidence.is_finite()) {
@@ -181,11 +288,47 @@ pub fn run(args: Args) -> Result<(), Exit> {
                         continue;
                     }
                     let unit = [d[0] / norm, d[1] / norm, d[2] / norm];
-                    task.spec.desired.base = Base::Constant(fc.desired(unit));
+                    cs.insert(Constraint { direction: unit, ..c });
+                }
+                Event::EstimatorAlive(a) => {
+                    let cs = constraints.as_mut().expect("watched only with from_constraint");
+                    if cs.alive != Some(a) {
+                        eprintln!("strata task {id}: estimator '{}' {}", cs.from.estimator, if a { "is alive" } else { "is gone" });
+                    }
+                    cs.alive = Some(a);
                 }
             }
         }
-        let Some(state) = newest else { continue };
+        let Some(seq) = pending.as_ref().map(|s| s.seq) else { continue };
+        if let (Some(cs), true) = (constraints.as_mut(), args.lockstep) {
+            // Deterministic: State k is answered with the Constraint of State k.
+            if !cs.has(seq) && cs.alive != Some(false) && !cs.hung {
+                let since = *waiting_since.get_or_insert_with(Instant::now);
+                let limit = args.constraint_wait * if cs.alive.is_none() { 30.0 } else { 1.0 };
+                if since.elapsed().as_secs_f64() < limit {
+                    continue;
+                }
+                eprintln!("strata task {id}: no Constraint for State {seq} within {limit} s; σ_d = 0 until one arrives");
+                cs.hung = true;
+            }
+        }
+        waiting_since = None;
+        let state = pending.take().expect("checked above");
+        if let Some(cs) = &constraints {
+            let (desired, now) = cs.desired(state.seq);
+            let changed = match (&source, &now) {
+                (Some(Source::Estimate(_)), Source::Estimate(_)) => false,
+                (old, new) => old.as_ref() != Some(new),
+            };
+            if changed {
+                match &now {
+                    Source::Estimate(c) => eprintln!("strata task {id}: State {}: σ_d from estimator '{}' (Constraint {c})", state.seq, cs.from.estimator),
+                    Source::Fallback(why) => eprintln!("strata task {id}: State {}: σ_d = 0 ({why})", state.seq),
+                }
+            }
+            source = Some(now);
+            task.spec.desired.base = Base::Constant(desired);
+        }
         // A lockstep hardware repeats State(k) while it waits; the answer is repeated too
         // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
         // which lets a combiner that started late find it.
@@ -205,4 +348,72 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     eprintln!("strata task {id}: stopped");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use strata_schemas::ConstraintKind;
+
+    fn constraint(seq: u64, d: [f64; 3]) -> Constraint {
+        Constraint {
+            seq,
+            estimator_id: "door".into(),
+            kind: ConstraintKind::Prismatic,
+            direction: d,
+            confidence: 0.5,
+            axis_point: [0.0; 3],
+            axis_direction: [0.0; 3],
+            radius: 0.0,
+        }
+    }
+
+    fn inputs() -> Constraints {
+        Constraints {
+            from: config::FromConstraint { estimator: "door".into(), magnitude: 10.0 },
+            received: Default::default(),
+            alive: None,
+            hung: false,
+            max_age: 5,
+            to_base: nalgebra::UnitQuaternion::identity(),
+        }
+    }
+
+    #[test]
+    fn sigma_d_comes_from_the_constraint_of_the_state_and_falls_back_to_zero() {
+        let mut c = inputs();
+        let (d, s) = c.desired(0);
+        assert_eq!(s, Source::Fallback("no Constraint yet"));
+        assert_eq!(d, nalgebra::DVector::zeros(6));
+        c.alive = Some(true);
+        c.insert(constraint(10, [-1.0, 0.0, 0.0]));
+        c.insert(constraint(12, [0.0, 1.0, 0.0]));
+        c.insert(constraint(11, [0.0, 0.0, 1.0])); // late: sorted in
+        assert!(c.has(12) && !c.has(13));
+        // State 11 takes the Constraint of State 11, not the newer one.
+        let (d, s) = c.desired(11);
+        assert_eq!(s, Source::Estimate(11));
+        assert_eq!(d.as_slice(), &[0.0, 0.0, 10.0, 0.0, 0.0, 0.0]);
+        assert_eq!(c.desired(15).1, Source::Estimate(12));
+        // More than max_age cycles old: stale.
+        assert_eq!(c.desired(18).1, Source::Fallback("the newest Constraint is stale"));
+        assert_eq!(c.desired(18).0, nalgebra::DVector::zeros(6));
+        // The estimator died: zero at once.
+        c.alive = Some(false);
+        assert_eq!(c.desired(12).1, Source::Fallback("the estimator is gone"));
+        // It came back and answered: the estimate again.
+        c.alive = Some(true);
+        c.insert(constraint(18, [-1.0, 0.0, 0.0]));
+        assert_eq!(c.desired(18), (nalgebra::DVector::from_column_slice(&[-10.0, 0.0, 0.0, 0.0, 0.0, 0.0]), Source::Estimate(18)));
+    }
+
+    #[test]
+    fn the_world_direction_is_turned_into_the_base_frame() {
+        let mut c = inputs();
+        // Base turned by +90° about z: world +y is base +x.
+        c.to_base = nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), std::f64::consts::FRAC_PI_2).inverse();
+        c.insert(constraint(0, [0.0, 1.0, 0.0]));
+        let (d, _) = c.desired(0);
+        assert!((d[0] - 10.0).abs() < 1e-12 && d[1].abs() < 1e-12, "{d}");
+    }
 }
