@@ -128,7 +128,7 @@ impl Subspace {
     }
 
     /// Sᵀ as an m × dim matrix, with T_IE applied for rotation `r_ee` of the tool.
-    fn transpose_at(&self, r_ee: &Rotation3<f64>) -> DMatrix<f64> {
+    pub fn transpose_at(&self, r_ee: &Rotation3<f64>) -> DMatrix<f64> {
         let mut st = self.basis.transpose();
         if self.tool_frame {
             // Sᵀ = S₀ᵀ T_IEᵀ: the rotational columns of S₀ᵀ times R_eeᵀ.
@@ -379,7 +379,7 @@ impl TaskSpec {
 
     /// Desired pose and twist at `t`: base pose (initial or constant [p; rotation vector])
     /// with the terms' offsets, positions added and rotation offsets composed on the left.
-    fn desired_pose(&self, t: f64, initial: &DVector<f64>) -> (Isometry3<f64>, DVector<f64>) {
+    pub fn desired_pose(&self, t: f64, initial: &DVector<f64>) -> (Isometry3<f64>, DVector<f64>) {
         let base = match &self.desired.base {
             Base::Constant(v) => v.clone(),
             Base::Initial => initial.clone(),

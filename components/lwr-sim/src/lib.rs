@@ -129,6 +129,11 @@ pub struct SimConfig {
     pub tool_mass_kg: f64,
     /// Unmodelled joint friction of the plant. None = off.
     pub joint_friction: Option<JointFriction>,
+    /// Relative error of the controller's link masses (a model-mismatch switch): the IFC
+    /// compensates (1 + e)·ĝ(q) instead of ĝ(q) (ĝ is linear in the masses). CAD-derived
+    /// masses of an arm are typically off by a few per cent; 0 = off. The unbalanced
+    /// e·ĝ(q) loads K (q_v − q) like a wrench and enters identity (15) (section VI-B a).
+    pub gravity_model_error: f64,
     /// Velocity iterations of rapier's solver per physics step (rapier's default: 4).
     pub solver_iterations: usize,
     /// The environment (see [`scene`]); default free space.
@@ -148,6 +153,7 @@ impl Default for SimConfig {
             gravity: [0.0, 0.0, -9.81],
             tool_mass_kg: 0.0,
             joint_friction: None,
+            gravity_model_error: 0.0,
             solver_iterations: 4,
             scene: SceneConfig::FreeSpace,
         }
@@ -190,6 +196,12 @@ impl SimConfig {
             if v.iter().any(|x| !x.is_finite() || *x < 0.0) {
                 return err(format!("{name} must be finite and non-negative: {v:?}"));
             }
+        }
+        if !(self.gravity_model_error.is_finite() && self.gravity_model_error > -1.0) {
+            return err(format!(
+                "gravity_model_error must be finite and above -1, got {}",
+                self.gravity_model_error
+            ));
         }
         if !(self.tool_mass_kg.is_finite() && self.tool_mass_kg >= 0.0) {
             return err(format!(
@@ -538,13 +550,14 @@ impl LwrSim {
         &self.world
     }
 
-    /// The controller's gravity torques ĝ(q) (strata-core model, gravity in base frame).
+    /// The controller's gravity torques ĝ(q) (strata-core model, gravity in base frame),
+    /// as the IFC compensates them: times (1 + `gravity_model_error`).
     pub fn gravity_model(&self, q: &[f64]) -> DVector<f64> {
         gravity_torques(
             &self.model,
             &forward_kinematics(&self.model, q),
             &self.gravity_base,
-        )
+        ) * (1.0 + self.config.gravity_model_error)
     }
 
     /// Diagonal of the controller's joint-space inertia M̂(q), kg m² (link inertia only,
@@ -620,7 +633,8 @@ impl LwrSim {
         let qdot = self.qdot.clone();
 
         let placements = forward_kinematics(&self.model, &q);
-        let g_hat = gravity_torques(&self.model, &placements, &self.gravity_base);
+        let g_hat = gravity_torques(&self.model, &placements, &self.gravity_base)
+            * (1.0 + self.config.gravity_model_error);
         let d = self.damping_at(&placements);
         let mut tau = vec![0.0; n];
         let mut saturated = vec![false; n];

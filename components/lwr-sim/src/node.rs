@@ -242,8 +242,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
         rate_hz: sim.config().rate_hz,
     };
     let _model_service = bus.serve(&keys.model(), move || model_message.clone())?;
-    let state_pub = bus.publisher::<State>(&keys.state())?;
-    let truth_pub = bus.publisher::<Truth>(&keys.truth())?;
+    let state_pub = bus.publisher_for::<State>(&keys.state(), args.lockstep)?;
+    let truth_pub = bus.publisher_for::<Truth>(&keys.truth(), args.lockstep)?;
     let base = sim.config().base_pose.isometry();
     let (tx, commands) = mpsc::channel::<Received<Command>>();
     let _command_sub = bus.subscribe::<Command, _>(&keys.command(), move |r| {

@@ -203,6 +203,8 @@ pub struct Obstacle {
     pub friction: f64,
     /// The surface the tracking runs on, if any (e.g. a table).
     pub surface: Option<Plane>,
+    /// Or a flexible surface (surface tracking with an obstacle, section VI-B a).
+    pub flexible_surface: Option<FlexibleSurface>,
 }
 
 impl Default for Obstacle {
@@ -214,6 +216,7 @@ impl Default for Obstacle {
             half_extents: [0.05, 0.03, 0.1],
             friction: default_friction(),
             surface: None,
+            flexible_surface: None,
         }
     }
 }
@@ -232,6 +235,11 @@ pub struct Grasp {
     pub angular_stiffness: f64,
     /// Angular damping, N·m·s/rad.
     pub angular_damping: f64,
+    /// The handle turns freely in the gripper about the tool y axis (a bar held across
+    /// the fingers: the paper's Table VI leaves this rotation free "as the gripper
+    /// geometry allows rotation around y_ee when grasping a handle"): no stiffness about
+    /// it, only `angular_damping`.
+    pub free_about_tool_y: bool,
 }
 
 impl Default for Grasp {
@@ -241,6 +249,7 @@ impl Default for Grasp {
             linear_damping: 100.0,
             angular_stiffness: 200.0,
             angular_damping: 2.0,
+            free_about_tool_y: false,
         }
     }
 }
@@ -286,6 +295,105 @@ pub struct Door {
     pub handle_position: Option<[f64; 3]>,
     /// The grasp.
     pub grasp: Grasp,
+}
+
+impl Door {
+    /// The hinge for a handle at `handle` (world) and a base rotation `rot`: a point on
+    /// the axis, the axis oriented so that opening (the handle towards base −x) is a
+    /// positive rotation, and the unit vector from the hinge towards the handle.
+    pub fn hinge(
+        &self,
+        rot: &UnitQuaternion<f64>,
+        handle: &Vector3<f64>,
+    ) -> Result<(Vector3<f64>, Vector3<f64>, Vector3<f64>), SimError> {
+        let axis = rot * unit(self.hinge_axis, "hinge_axis")?;
+        let y = rot * Vector3::y();
+        let side = match self.hinge_side {
+            HingeSide::Left => y,
+            HingeSide::Right => -y,
+        };
+        let hinge = handle + side * self.radius_m;
+        // The door frame: origin at the hinge, x = the hinge axis, y towards the handle.
+        // Opening (handle towards −x) is then a positive rotation about x when
+        // (axis × (handle − hinge)) points along −x.
+        let towards = -side;
+        let mut ax = axis;
+        if ax.cross(&towards).dot(&(rot * Vector3::x())) > 0.0 {
+            ax = -ax;
+        }
+        Ok((hinge, ax, towards))
+    }
+}
+
+/// The true allowed motion of a grasped door or drawer, world frame: what the
+/// controller does not know and an evaluation compares the estimate with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mechanism {
+    /// A hinge through `hinge` about the unit `axis` (positive = opening); the handle at
+    /// rest at `handle`.
+    Revolute {
+        hinge: Vector3<f64>,
+        axis: Vector3<f64>,
+        handle: Vector3<f64>,
+    },
+    /// A slide along the unit `axis` (positive = opening) from `handle`.
+    Prismatic {
+        axis: Vector3<f64>,
+        handle: Vector3<f64>,
+    },
+}
+
+impl Mechanism {
+    /// The handle at joint position `position` (rad or m; Truth's `ObjectJointTruth`).
+    pub fn handle(&self, position: f64) -> Vector3<f64> {
+        match *self {
+            Mechanism::Revolute { hinge, axis, handle } => {
+                let r = UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(axis), position);
+                hinge + r * (handle - hinge)
+            }
+            Mechanism::Prismatic { axis, handle } => handle + axis * position,
+        }
+    }
+
+    /// Unit direction in which the handle can move (opening) at `position`.
+    pub fn direction(&self, position: f64) -> Vector3<f64> {
+        match *self {
+            Mechanism::Revolute { hinge, axis, .. } => {
+                axis.cross(&(self.handle(position) - hinge)).normalize()
+            }
+            Mechanism::Prismatic { axis, .. } => axis,
+        }
+    }
+
+    /// Path length of the handle from rest to `position`, m.
+    pub fn travel(&self, position: f64) -> f64 {
+        match *self {
+            Mechanism::Revolute { hinge, handle, .. } => (handle - hinge).norm() * position,
+            Mechanism::Prismatic { .. } => position,
+        }
+    }
+}
+
+impl SceneConfig {
+    /// The door's or drawer's [`Mechanism`] for a base pose `mount` and the tool position
+    /// at q0 in the world (where the scene puts the handle); `None` for other scenes.
+    pub fn mechanism(
+        &self,
+        mount: &Isometry3<f64>,
+        tool_at_q0: &Vector3<f64>,
+    ) -> Result<Option<Mechanism>, SimError> {
+        Ok(match self {
+            SceneConfig::Door(d) => {
+                let (hinge, axis, _) = d.hinge(&mount.rotation, tool_at_q0)?;
+                Some(Mechanism::Revolute { hinge, axis, handle: *tool_at_q0 })
+            }
+            SceneConfig::Drawer(d) => Some(Mechanism::Prismatic {
+                axis: mount.rotation * unit(d.axis, "axis")?,
+                handle: *tool_at_q0,
+            }),
+            _ => None,
+        })
+    }
 }
 
 impl Default for Door {
@@ -593,58 +701,7 @@ impl Scene {
         let point = |p: [f64; 3]| mount * nalgebra::Point3::from(v3(p));
         match config {
             SceneConfig::FreeSpace => {}
-            SceneConfig::FlexibleSurface(c) => {
-                positive(c.stiffness_n_per_m, "stiffness_n_per_m")?;
-                non_negative(c.damping_n_s_per_m, "damping_n_s_per_m")?;
-                positive(c.mass_kg, "mass_kg")?;
-                positive(c.radius_m, "radius_m")?;
-                non_negative(c.friction, "friction")?;
-                let x = rot * Vector3::x();
-                let centre = point(c.position).coords + x * c.radius_m;
-                // The body frame: origin at the sphere's centre, axes = base axes.
-                let body_pose = Isometry3::from_parts(Translation3::from(centre), rot);
-                let body = world.bodies.insert(
-                    RigidBodyBuilder::dynamic()
-                        .pose(to_pose(&body_pose))
-                        .can_sleep(false)
-                        .additional_mass_properties(MassProperties::new(
-                            Vector::ZERO,
-                            c.mass_kg as Real,
-                            Vector::splat((c.mass_kg * 0.1) as Real),
-                        )),
-                );
-                // A ball: ball-ball contacts are analytic in parry (a ball-cylinder pair
-                // goes through GJK, whose contact was seen to drop out for single steps).
-                let collider = ColliderBuilder::ball(c.radius_m as Real)
-                    .density(0.0)
-                    .friction(c.friction as Real)
-                    .friction_combine_rule(CoefficientCombineRule::Multiply);
-                let ch = world
-                    .colliders
-                    .insert_with_parent(collider, body, &mut world.bodies);
-                let ground = world
-                    .bodies
-                    .insert(RigidBodyBuilder::fixed().pose(to_pose(&body_pose)));
-                let joint = PrismaticJointBuilder::new(Vector::X)
-                    .motor_model(MotorModel::ForceBased)
-                    .motor_position(
-                        0.0,
-                        c.stiffness_n_per_m as Real,
-                        c.damping_n_s_per_m as Real,
-                    )
-                    .contacts_enabled(false);
-                world.impulse_joints.insert(ground, body, joint, true);
-                scene.objects.push(Object::new(
-                    &c.name,
-                    body,
-                    vec![ch],
-                    Some(ObjJoint {
-                        kind: JointKind::Prismatic,
-                        axis: x,
-                        rest: body_pose,
-                    }),
-                ));
-            }
+            SceneConfig::FlexibleSurface(c) => scene.add_flexible_surface(world, mount, c)?,
             SceneConfig::Table(p) => scene.add_plane(world, mount, p)?,
             SceneConfig::Paper(p) => {
                 positive(p.pen_length, "pen_length")?;
@@ -698,6 +755,14 @@ impl Scene {
                     }
                     scene.add_plane(world, mount, s)?;
                 }
+                if let Some(f) = &o.flexible_surface {
+                    if f.name == o.name || o.surface.as_ref().is_some_and(|s| s.name == f.name) {
+                        return Err(SimError(
+                            "the obstacle and its surfaces need different names".into(),
+                        ));
+                    }
+                    scene.add_flexible_surface(world, mount, f)?;
+                }
             }
             SceneConfig::Door(d) => {
                 let axis = rot * unit(d.hinge_axis, "hinge_axis")?;
@@ -713,19 +778,7 @@ impl Scene {
                 let tool_pose = pose_of(world, tool);
                 check_handle(d.handle_position, mount, &tool_pose)?;
                 let handle = tool_pose.translation.vector;
-                let side = match d.hinge_side {
-                    HingeSide::Left => y,
-                    HingeSide::Right => -y,
-                };
-                let hinge = handle + side * d.radius_m;
-                // The door frame: origin at the hinge, x = the hinge axis, y towards the
-                // handle. Opening (handle towards −x) is then a positive rotation about x
-                // when (axis × (handle − hinge)) points along −x.
-                let towards = -side;
-                let mut ax = axis;
-                if ax.cross(&towards).dot(&(rot * Vector3::x())) > 0.0 {
-                    ax = -ax;
-                }
+                let (hinge, ax, towards) = d.hinge(&rot, &handle)?;
                 let frame =
                     nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
                 let door_pose = Isometry3::from_parts(
@@ -865,6 +918,67 @@ impl Scene {
         Ok(scene)
     }
 
+    fn add_flexible_surface(
+        &mut self,
+        world: &mut PhysicsWorld,
+        mount: &Isometry3<f64>,
+        c: &FlexibleSurface,
+    ) -> Result<(), SimError> {
+        let rot = mount.rotation;
+        let point = |p: [f64; 3]| mount * nalgebra::Point3::from(v3(p));
+        positive(c.stiffness_n_per_m, "stiffness_n_per_m")?;
+        non_negative(c.damping_n_s_per_m, "damping_n_s_per_m")?;
+        positive(c.mass_kg, "mass_kg")?;
+        positive(c.radius_m, "radius_m")?;
+        non_negative(c.friction, "friction")?;
+        let x = rot * Vector3::x();
+        let centre = point(c.position).coords + x * c.radius_m;
+        // The body frame: origin at the sphere's centre, axes = base axes.
+        let body_pose = Isometry3::from_parts(Translation3::from(centre), rot);
+        let body = world.bodies.insert(
+            RigidBodyBuilder::dynamic()
+                .pose(to_pose(&body_pose))
+                .can_sleep(false)
+                .additional_mass_properties(MassProperties::new(
+                    Vector::ZERO,
+                    c.mass_kg as Real,
+                    Vector::splat((c.mass_kg * 0.1) as Real),
+                )),
+        );
+        // A ball: ball-ball contacts are analytic in parry (a ball-cylinder pair
+        // goes through GJK, whose contact was seen to drop out for single steps).
+        let collider = ColliderBuilder::ball(c.radius_m as Real)
+            .density(0.0)
+            .friction(c.friction as Real)
+            .friction_combine_rule(CoefficientCombineRule::Multiply);
+        let ch = world
+            .colliders
+            .insert_with_parent(collider, body, &mut world.bodies);
+        let ground = world
+            .bodies
+            .insert(RigidBodyBuilder::fixed().pose(to_pose(&body_pose)));
+        let joint = PrismaticJointBuilder::new(Vector::X)
+            .motor_model(MotorModel::ForceBased)
+            .motor_position(
+                0.0,
+                c.stiffness_n_per_m as Real,
+                c.damping_n_s_per_m as Real,
+            )
+            .contacts_enabled(false);
+        world.impulse_joints.insert(ground, body, joint, true);
+        self.objects.push(Object::new(
+            &c.name,
+            body,
+            vec![ch],
+            Some(ObjJoint {
+                kind: JointKind::Prismatic,
+                axis: x,
+                rest: body_pose,
+            }),
+        ));
+        Ok(())
+    }
+
     fn add_plane(
         &mut self,
         world: &mut PhysicsWorld,
@@ -928,7 +1042,11 @@ impl Scene {
             (JointAxis::LinY, g.linear_stiffness, g.linear_damping),
             (JointAxis::LinZ, g.linear_stiffness, g.linear_damping),
             (JointAxis::AngX, g.angular_stiffness, g.angular_damping),
-            (JointAxis::AngY, g.angular_stiffness, g.angular_damping),
+            (
+                JointAxis::AngY,
+                if g.free_about_tool_y { 0.0 } else { g.angular_stiffness },
+                g.angular_damping,
+            ),
             (JointAxis::AngZ, g.angular_stiffness, g.angular_damping),
         ] {
             b = b
@@ -1034,7 +1152,12 @@ impl Scene {
                     - from_rapier(rb_o.velocity_at_point(hp));
                 let dw = from_rapier(rb_t.angvel()) - from_rapier(rb_o.angvel());
                 let f = dp * g.cfg.linear_stiffness + dv * g.cfg.linear_damping;
-                let m_tool = dth * g.cfg.angular_stiffness + dw * g.cfg.angular_damping;
+                let mut sprung = dth;
+                if g.cfg.free_about_tool_y {
+                    let y = tool_pose.rotation * Vector3::y();
+                    sprung -= y * dth.dot(&y);
+                }
+                let m_tool = sprung * g.cfg.angular_stiffness + dw * g.cfg.angular_damping;
                 // Wrench at the handle point ≈ tool origin; shift to the tool origin
                 // exactly, and to the object's origin for Truth.
                 let m_at_tool = m_tool + (handle.translation.vector - tool_origin).cross(&f);

@@ -416,3 +416,27 @@ fn config_deserializes_with_defaults() {
     };
     assert!(LwrSim::new(bad, &Q0).is_err());
 }
+
+/// The model-mismatch switch `gravity_model_error` = e: holding q_v = q0, the arm settles
+/// where the spring takes the unbalanced gravity, K (q_v − q) = g(q) − (1 + e) ĝ(q) ≈ −e ĝ.
+#[test]
+fn gravity_model_error_loads_the_spring_with_minus_e_g() {
+    let e = 0.05;
+    let config = SimConfig { gravity_model_error: e, ..SimConfig::default() };
+    let k = config.stiffness.clone();
+    let (_, sim) = hold_drift(config, 3.0);
+    let q = sim.q().to_vec();
+    let spring: Vec<f64> = (0..7).map(|i| k[i] * (Q0[i] - q[i])).collect();
+    // ĝ at q, without the error (the plant's own gravity, which ĝ models exactly here).
+    let g = sim.gravity_model(&q) / (1.0 + e);
+    let expected: Vec<f64> = g.iter().map(|gi| -e * gi).collect();
+    let worst = max_abs_diff(&spring, &expected);
+    let scale = expected.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+    println!("gravity_model_error {e}: K (q_v - q) = {spring:.3?}, -e g = {expected:.3?}");
+    assert!(scale > 0.3, "the pose must load the joints ({scale} Nm)");
+    assert!(worst < 0.05 * scale, "spring {spring:?} vs -e g {expected:?}");
+    for bad in [-1.5, f64::NAN] {
+        let refused = LwrSim::new(SimConfig { gravity_model_error: bad, ..SimConfig::default() }, &Q0);
+        assert!(refused.is_err(), "gravity_model_error {bad} was accepted");
+    }
+}

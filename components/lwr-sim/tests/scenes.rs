@@ -189,6 +189,24 @@ fn static_contact_on_the_flexible_surface_matches_model_truth_and_spring() {
     assert!(rel(k * delta, f) < 0.02, "k δ = {} vs {}", k * delta, f);
 }
 
+/// An obstacle scene may carry the flexible plate of surface tracking: the same spring
+/// and the same contact sensing, and the box (not there yet) reports no force.
+#[test]
+fn obstacle_scene_with_a_flexible_surface_senses_the_plate() {
+    let surface = FlexibleSurface::default();
+    let k = surface.stiffness_n_per_m;
+    let obstacle = Obstacle {
+        appear_at_s: 100.0,
+        flexible_surface: Some(surface),
+        ..Obstacle::default()
+    };
+    let (sim, f) = static_contact(SceneConfig::Obstacle(obstacle), "surface", 0.04);
+    let (delta, _) = joint_truth(&sim, "surface");
+    println!("  obstacle scene: k δ = {:.3} N vs Truth {f:.3} N", k * delta);
+    assert!(rel(k * delta, f) < 0.02, "k δ = {} vs {}", k * delta, f);
+    assert_eq!(truth_force(&sim, "obstacle").norm(), 0.0);
+}
+
 #[test]
 fn static_contact_on_the_table_matches_model_and_truth() {
     static_contact(SceneConfig::Table(Plane::default()), "table", 0.032);
@@ -606,4 +624,30 @@ fn scene_config_deserializes_with_defaults() {
         &Q0_FRONT
     )
     .is_err());
+}
+
+#[test]
+fn the_true_mechanism_of_a_door_and_a_drawer_opens_towards_the_robot() {
+    use strata_lwr_sim::scene::{HingeSide, Mechanism};
+    let mount = nalgebra::Isometry3::identity();
+    let handle = Vector3::new(0.7, 0.0, 0.4);
+    for (side, y) in [(HingeSide::Left, 1.0), (HingeSide::Right, -1.0)] {
+        let door = SceneConfig::Door(Door { radius_m: 0.3, hinge_side: side, ..Door::default() });
+        let m = door.mechanism(&mount, &handle).unwrap().unwrap();
+        let Mechanism::Revolute { hinge, .. } = m else { panic!("{m:?}") };
+        assert!((hinge - Vector3::new(0.7, 0.3 * y, 0.4)).norm() < 1e-12, "{side:?}: hinge {hinge}");
+        // Closed: the handle moves along −x; a quarter turn later it has swung 0.3 m
+        // towards the robot, in line with the hinge, and moves away from the wall.
+        assert!((m.direction(0.0) - Vector3::new(-1.0, 0.0, 0.0)).norm() < 1e-12);
+        let quarter = std::f64::consts::FRAC_PI_2;
+        assert!((m.handle(quarter) - Vector3::new(0.4, 0.3 * y, 0.4)).norm() < 1e-12, "{side:?}: {}", m.handle(quarter));
+        assert!((m.direction(quarter) - Vector3::new(0.0, y, 0.0)).norm() < 1e-12, "{side:?}: {}", m.direction(quarter));
+        assert!((m.travel(quarter) - 0.3 * quarter).abs() < 1e-12);
+    }
+    let drawer = SceneConfig::Drawer(Drawer::default());
+    let m = drawer.mechanism(&mount, &handle).unwrap().unwrap();
+    let a = Drawer::default().axis;
+    assert!((m.direction(0.1) - Vector3::from(a)).norm() < 1e-12);
+    assert!((m.handle(0.1) - (handle + Vector3::from(a) * 0.1)).norm() < 1e-12);
+    assert!(SceneConfig::FreeSpace.mechanism(&mount, &handle).unwrap().is_none());
 }

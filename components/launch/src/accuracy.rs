@@ -1,0 +1,383 @@
+//! Accuracy metrics of a run against ground truth (issue 5, metrics.json): the true tool
+//! pose (Truth) against the σ_d of the set's first pose task, the commanded q̇_v, and the
+//! measured q against the joint limits.
+//!
+//! σ_d(t) is recomputed here with strata-core from the pose task's own config (the same
+//! [`TaskSpec`] the task process resolves), started like the task: σ_init is the pose at
+//! q_v of the first State, t counts from that State's time. The keys:
+//!
+//! * `position_rms_error_m`, `position_max_error_m`: ‖Sᵀ_p (p_d − p)‖ over the rows of S
+//!   that act on position (the task subspace), p the true tool position; RMS and largest.
+//!   `position_rms_error_last_quarter_m`: the RMS over the last quarter of the run.
+//! * `orientation_max_error_deg`: the largest norm of the rotational rows of Sᵀ e, e the
+//!   rotation vector of R_d Rᵀ (T_IE at the true tool orientation), in degrees.
+//! * `qdot_v_max_jump`: max over consecutive Commands k−1, k of | ‖q̇_v(k)‖ − ‖q̇_v(k−1)‖ |,
+//!   rad/s: the discontinuity Fig. 5 shows. `qdot_v_max_norm`: the largest ‖q̇_v‖.
+//! * `max_joint_limit_violation_rad`: the largest amount by which a measured q_i was
+//!   beyond its URDF limit (0 if never); `min_joint_limit_margin_rad`: the closest q_i came
+//!   to a limit (negative = beyond it). Over the whole run.
+//! * `tool_max_displacement_m`: the largest distance of the true tool position from its
+//!   start. Over the whole run.
+//! * `first_contact_s`, `contact_fraction_after_first_contact`: the first Truth with a
+//!   positive contact force along base x (sum over objects, as `force_*`), and the share
+//!   of Truths with a positive force from then on.
+//! * `object_force_max_n`: per scene object, the largest ‖f‖ the robot exerted on it.
+//!
+//! Position, orientation and q̇_v metrics start at the deploy file's `settle_s`.
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use serde_json::json;
+use std::sync::{Arc, Mutex};
+use strata_bus::{Bus, BusError, Subscription};
+use strata_core::tasks::pose_error;
+use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_schemas::{Command, State, Truth};
+
+use crate::deploy::Deploy;
+
+/// The pose task the position and orientation metrics are measured against.
+struct PoseReference {
+    id: String,
+    spec: TaskSpec,
+    /// σ_init and the time of the first State.
+    start: Option<(nalgebra::DVector<f64>, f64)>,
+}
+
+/// What the accuracy metrics accumulate (one per run).
+pub struct Accuracy {
+    model: RobotModel,
+    limits: Vec<JointLimits>,
+    /// World → robot base (Truth is in the world, tasks in the base frame).
+    base_inv: Isometry3<f64>,
+    settle_s: f64,
+    duration_s: f64,
+    reference: Option<PoseReference>,
+    settle_seq: Option<u64>,
+    // Position within the pose task's translational subspace rows.
+    pos_sq: f64,
+    pos_n: u64,
+    pos_max: f64,
+    /// Errors of the last quarter of the run (tracking after a disturbance).
+    tail_sq: f64,
+    tail_n: u64,
+    ori_max: f64,
+    ori_n: u64,
+    // q̇_v of the Commands.
+    last_command: Option<(u64, f64)>,
+    qdot_v_max_jump: f64,
+    qdot_v_max_norm: f64,
+    // Joint limits (from State q).
+    limit_violation: f64,
+    limit_margin: f64,
+    last_state_seq: Option<u64>,
+    // Truth.
+    last_truth_seq: Option<u64>,
+    tool_start: Option<Vector3<f64>>,
+    tool_max_displacement: f64,
+    first_contact_s: Option<f64>,
+    after_contact_n: u64,
+    after_contact_positive: u64,
+    /// Largest force norm on each scene object, N.
+    object_force_max: std::collections::BTreeMap<String, f64>,
+}
+
+fn iso(p: &strata_schemas::Pose) -> Isometry3<f64> {
+    let [x, y, z, w] = p.orientation;
+    Isometry3::from_parts(
+        Translation3::new(p.position[0], p.position[1], p.position[2]),
+        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
+    )
+}
+
+impl Accuracy {
+    /// For `set`: the bundled LWR model (what lwr-sim runs), the base pose of its
+    /// `[hardware]` and the first (highest-priority) pose task, if any.
+    pub fn new(set: &Deploy, duration_s: f64) -> Accuracy {
+        let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).expect("the bundled URDF parses");
+        let base_inv = strata_lwr_sim::node::NodeConfig::parse(&set.hardware_text)
+            .ok()
+            .and_then(|c| c.sim_config().ok())
+            .map(|c| c.base_pose.isometry().inverse())
+            .unwrap_or_else(Isometry3::identity);
+        let mut reference: Option<(u32, PoseReference)> = None;
+        for t in &set.tasks {
+            // The deploy file was checked at load; a task that does not resolve has no σ_d.
+            let Ok(raw) = strata_task::config::RawConfig::parse("deploy", &t.text) else { continue };
+            let Ok(tc) = raw.resolve(&model, Some(KUKA_LWR4_TOOL), Some(&t.id)) else { continue };
+            if matches!(tc.spec.kind, TaskKind::Pose { .. }) && reference.as_ref().is_none_or(|(p, _)| tc.spec.priority < *p) {
+                reference = Some((tc.spec.priority, PoseReference { id: tc.id, spec: tc.spec, start: None }));
+            }
+        }
+        Accuracy {
+            limits: model.limits(),
+            model,
+            base_inv,
+            settle_s: set.settle_s,
+            duration_s,
+            reference: reference.map(|(_, r)| r),
+            settle_seq: None,
+            pos_sq: 0.0,
+            pos_n: 0,
+            pos_max: 0.0,
+            tail_sq: 0.0,
+            tail_n: 0,
+            ori_max: 0.0,
+            ori_n: 0,
+            last_command: None,
+            qdot_v_max_jump: 0.0,
+            qdot_v_max_norm: 0.0,
+            limit_violation: 0.0,
+            limit_margin: f64::INFINITY,
+            last_state_seq: None,
+            last_truth_seq: None,
+            tool_start: None,
+            tool_max_displacement: 0.0,
+            first_contact_s: None,
+            after_contact_n: 0,
+            after_contact_positive: 0,
+            object_force_max: Default::default(),
+        }
+    }
+
+    fn in_run(&self, t: f64) -> bool {
+        t <= self.duration_s + 1e-9
+    }
+
+    /// A State: σ_init (first State), the settling seq, the joint limits.
+    pub fn on_state(&mut self, st: &State) {
+        if self.last_state_seq.is_some_and(|s| st.seq <= s) || st.q.len() != self.limits.len() {
+            return;
+        }
+        self.last_state_seq = Some(st.seq);
+        if let Some(r) = &mut self.reference {
+            if r.start.is_none() && st.q_v.len() == self.limits.len() {
+                let stiffness = vec![0.0; st.q.len()];
+                let robot = RobotState { q: &st.q, qdot: &st.qdot, q_v: &st.q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+                r.start = Some((r.spec.current_value(&self.model, &robot), st.time));
+            }
+        }
+        if self.settle_seq.is_none() && st.time >= self.settle_s - 1e-9 {
+            self.settle_seq = Some(st.seq);
+        }
+        if !self.in_run(st.time) {
+            return;
+        }
+        for (q, l) in st.q.iter().zip(&self.limits) {
+            let margin = (q - l.lower).min(l.upper - q);
+            self.limit_margin = self.limit_margin.min(margin);
+            self.limit_violation = self.limit_violation.max(-margin);
+        }
+    }
+
+    /// A Command: ‖q̇_v‖ and its cycle-to-cycle jump.
+    pub fn on_command(&mut self, c: &Command) {
+        let Some(settle) = self.settle_seq else { return };
+        if c.seq < settle || self.last_command.is_some_and(|(s, _)| c.seq <= s) {
+            return;
+        }
+        let norm = c.qdot_v.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if let Some((s, previous)) = self.last_command {
+            if c.seq == s + 1 {
+                self.qdot_v_max_jump = self.qdot_v_max_jump.max((norm - previous).abs());
+            }
+        }
+        self.qdot_v_max_norm = self.qdot_v_max_norm.max(norm);
+        self.last_command = Some((c.seq, norm));
+    }
+
+    /// A Truth: the true tool pose against σ_d, contact, displacement, object forces.
+    pub fn on_truth(&mut self, t: &Truth) {
+        if self.last_truth_seq.is_some_and(|s| t.seq <= s) || !self.in_run(t.time) {
+            return;
+        }
+        self.last_truth_seq = Some(t.seq);
+        let pose = self.base_inv * iso(&t.tool_pose);
+        let p = pose.translation.vector;
+        let start = *self.tool_start.get_or_insert(p);
+        self.tool_max_displacement = self.tool_max_displacement.max((p - start).norm());
+        let settled = t.time >= self.settle_s - 1e-9;
+        let f: f64 = t.contacts.iter().map(|c| c.force[0]).sum();
+        if self.first_contact_s.is_none() && f > 0.0 {
+            self.first_contact_s = Some(t.time);
+        }
+        if self.first_contact_s.is_some() {
+            self.after_contact_n += 1;
+            if f > 0.0 {
+                self.after_contact_positive += 1;
+            }
+        }
+        for c in &t.contacts {
+            let n = c.force.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let e = self.object_force_max.entry(c.object.clone()).or_insert(0.0);
+            *e = e.max(n);
+        }
+        let Some(r) = &self.reference else { return };
+        let Some((initial, t0)) = &r.start else { return };
+        if !settled {
+            return;
+        }
+        let (pose_d, _) = r.spec.desired_pose(t.time - t0, initial);
+        let e = pose_error(&pose_d, &pose);
+        // The subspace rows: translational ones give the position error, rotational ones
+        // (with T_IE at the true tool orientation) the orientation error.
+        let st = r.spec.subspace.transpose_at(&pose.rotation.to_rotation_matrix());
+        let es = &st * &e;
+        let (mut pos, mut ori) = (0.0, 0.0);
+        let (mut pos_rows, mut ori_rows) = (0, 0);
+        for row in 0..st.nrows() {
+            let translational: f64 = (0..3).map(|c| st[(row, c)].abs()).sum();
+            if translational > 1e-9 {
+                pos += es[row] * es[row];
+                pos_rows += 1;
+            } else {
+                ori += es[row] * es[row];
+                ori_rows += 1;
+            }
+        }
+        if pos_rows > 0 {
+            self.pos_sq += pos;
+            self.pos_n += 1;
+            self.pos_max = self.pos_max.max(pos.sqrt());
+            if t.time >= 0.75 * self.duration_s {
+                self.tail_sq += pos;
+                self.tail_n += 1;
+            }
+        }
+        if ori_rows > 0 {
+            self.ori_max = self.ori_max.max(ori.sqrt().to_degrees());
+            self.ori_n += 1;
+        }
+    }
+
+    /// The metrics (None where a quantity was not measured).
+    pub fn json(&self) -> serde_json::Value {
+        let rms = |sq: f64, n: u64| (n > 0).then(|| (sq / n as f64).sqrt());
+        json!({
+            "pose_reference_task": self.reference.as_ref().map(|r| r.id.clone()),
+            "position_rms_error_m": rms(self.pos_sq, self.pos_n),
+            "position_max_error_m": (self.pos_n > 0).then_some(self.pos_max),
+            "position_rms_error_last_quarter_m": rms(self.tail_sq, self.tail_n),
+            "orientation_max_error_deg": (self.ori_n > 0).then_some(self.ori_max),
+            "qdot_v_max_jump": self.last_command.map(|_| self.qdot_v_max_jump),
+            "qdot_v_max_norm": self.last_command.map(|_| self.qdot_v_max_norm),
+            "max_joint_limit_violation_rad": self.last_state_seq.map(|_| self.limit_violation),
+            "min_joint_limit_margin_rad": self.last_state_seq.map(|_| self.limit_margin),
+            "tool_max_displacement_m": self.tool_start.map(|_| self.tool_max_displacement),
+            "first_contact_s": self.first_contact_s,
+            "contact_fraction_after_first_contact": (self.after_contact_n > 0).then(|| self.after_contact_positive as f64 / self.after_contact_n as f64),
+            "object_force_max_n": self.object_force_max,
+        })
+    }
+}
+
+/// Subscribes `accuracy` to State, Truth and Command of the set's bus.
+pub fn subscribe(bus: &Bus, accuracy: &Arc<Mutex<Accuracy>>) -> Result<Vec<Subscription>, BusError> {
+    let a = accuracy.clone();
+    let states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| {
+        if let Ok(m) = r.message {
+            a.lock().unwrap().on_state(&m);
+        }
+    })?;
+    let a = accuracy.clone();
+    let truths = bus.subscribe::<Truth, _>(&bus.keys().truth(), move |r| {
+        if let Ok(m) = r.message {
+            a.lock().unwrap().on_truth(&m);
+        }
+    })?;
+    let a = accuracy.clone();
+    let commands = bus.subscribe::<Command, _>(&bus.keys().command(), move |r| {
+        if let Ok(m) = r.message {
+            a.lock().unwrap().on_command(&m);
+        }
+    })?;
+    Ok(vec![states, truths, commands])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use strata_core::kinematics::{forward_kinematics, frame_pose};
+    use strata_schemas::{ContactTruth, Matrix, Pose};
+
+    const SET: &str = r#"name = "t"
+duration_s = 4.0
+settle_s = 1.0
+[hardware]
+q0 = [0.0894, -0.6835, -0.0033, 1.4887, 0.1528, 0.6067, 0.0]
+[hardware.scene]
+kind = "free_space"
+[[task]]
+id = "circle"
+priority = 2
+type = "pose"
+gain = 10.0
+[task.subspace]
+axes = [1, 2, 5]
+[task.desired]
+base = "initial"
+terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
+"#;
+    const Q0: [f64; 7] = [0.0894, -0.6835, -0.0033, 1.4887, 0.1528, 0.6067, 0.0];
+
+    fn pose(iso: &Isometry3<f64>) -> Pose {
+        let q = iso.rotation.coords;
+        Pose { position: iso.translation.vector.into(), orientation: [q.x, q.y, q.z, q.w] }
+    }
+
+    fn state(seq: u64, time: f64, q: [f64; 7]) -> State {
+        let m = Matrix { rows: 0, cols: 0, data: vec![] };
+        let p = pose(&Isometry3::identity());
+        State { seq, time, command_seq: 0, q: q.to_vec(), qdot: vec![0.0; 7], q_v: q.to_vec(), tau_measured: vec![0.0; 7], wrench: [0.0; 6], tool_pose: p.clone(), tool_pose_virtual: p, jacobian: m.clone(), jacobian_virtual: m, flags: 0 }
+    }
+
+    /// Known offsets of the true pose from σ_d: only the subspace rows count (y, z and the
+    /// rotation about z; x and the other rotations are outside S).
+    #[test]
+    fn errors_are_measured_in_the_task_subspace_against_the_recomputed_circle() {
+        let set = Deploy::parse("t.toml", SET).unwrap();
+        let mut a = Accuracy::new(&set, 4.0);
+        let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap();
+        let start = frame_pose(&model, &forward_kinematics(&model, &Q0), model.tip);
+        a.on_state(&state(0, 0.002, Q0));
+        let mut seq = 0;
+        for (t, dx, dy, dz, rz, rx) in [(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)] {
+            seq += 1;
+            // σ_d(t) by hand: the circle from the start, t counted from the first State.
+            let w = std::f64::consts::TAU * 0.1 * (t - 0.002);
+            let mut p = start.translation.vector;
+            p.y += 0.05 * w.cos() - 0.05 + dy;
+            p.z += 0.05 * w.sin() + dz;
+            p.x += dx;
+            let r = UnitQuaternion::from_euler_angles(rx, 0.0, rz) * start.rotation;
+            let truth = Truth { seq, time: t, tool_pose: pose(&Isometry3::from_parts(p.into(), r)), contacts: vec![ContactTruth { object: "x".into(), force: [1.0, 0.0, 0.0], torque: [0.0; 3] }], objects: vec![] };
+            a.on_truth(&truth);
+        }
+        let m = a.json();
+        // t = 0.5 is before settle_s (a 0.3 m error ignored); then 5 mm and 5 mm.
+        let rms = m["position_rms_error_m"].as_f64().unwrap();
+        assert!((rms - 0.005).abs() < 1e-6, "{m}");
+        let ori = m["orientation_max_error_deg"].as_f64().unwrap();
+        assert!((ori - 2.0).abs() < 1e-3, "{m}");
+        assert_eq!(m["first_contact_s"], 0.5);
+    }
+
+    /// q̇_v jumps between consecutive Commands after settling; limits from State q.
+    #[test]
+    fn qdot_v_jumps_and_joint_limits() {
+        let set = Deploy::parse("t.toml", SET).unwrap();
+        let mut a = Accuracy::new(&set, 4.0);
+        a.on_state(&state(0, 0.002, Q0));
+        let c = |seq, v: f64| Command { seq, q_v: Q0.to_vec(), qdot_v: vec![v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] };
+        a.on_command(&c(0, 5.0)); // before settling: not counted
+        let mut beyond = Q0;
+        beyond[6] = 2.9670597283903604 + 0.01; // joint 7 past its 170° limit
+        a.on_state(&state(600, 1.2, beyond));
+        for (seq, v) in [(600, 0.1), (601, 0.15), (602, -0.1), (604, 1.0)] {
+            a.on_command(&c(seq, v)); // 603 missing: 602 → 604 is not a cycle-to-cycle jump
+        }
+        let m = a.json();
+        assert!((m["qdot_v_max_jump"].as_f64().unwrap() - 0.05).abs() < 1e-12, "{m}");
+        assert!((m["max_joint_limit_violation_rad"].as_f64().unwrap() - 0.01).abs() < 1e-9, "{m}");
+        assert!((m["min_joint_limit_margin_rad"].as_f64().unwrap() + 0.01).abs() < 1e-9, "{m}");
+    }
+}
