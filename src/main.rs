@@ -29,8 +29,16 @@ enum Command {
     Combiner(strata_combiner::node::Args),
     /// One subtask (a task of Table I) as its own process.
     Task(strata_task::node::Args),
+    /// The constraint estimator: the direction of allowed tool motion (doors, drawers), published every cycle.
+    Estimator(strata_estimator::node::Args),
     /// Run a deploy set (router, hardware, tasks, combiner as child processes) and write metrics.
     Run(strata_launch::Args),
+    /// Add a task (a `strata task --config` file) to a running `strata run` set.
+    AddTask(strata_launch::control::AddArgs),
+    /// Stop one task of a running `strata run` set.
+    RemoveTask(strata_launch::control::RemoveArgs),
+    /// Reproduce a figure of the paper's section VI (fig3: stiffness sweep, fig4: speed sweep, fig5: ‖q̇_v‖ constrained vs relaxed) from lockstep runs.
+    Experiment(strata_launch::experiment::Args),
 }
 
 /// A failure the user can fix: printed as one line, exit code 2.
@@ -67,7 +75,11 @@ fn main() -> ExitCode {
         Command::LwrSim(args) => return component_exit("lwr-sim", strata_lwr_sim::node::run(args)),
         Command::Combiner(args) => return component_exit("combiner", strata_combiner::node::run(args)),
         Command::Task(args) => return component_exit("task", strata_task::node::run(args)),
+        Command::Estimator(args) => return component_exit("estimator", strata_estimator::node::run(args)),
         Command::Run(args) => return strata_launch::run(args),
+        Command::AddTask(args) => return strata_launch::control::add_task(args),
+        Command::RemoveTask(args) => return strata_launch::control::remove_task(args),
+        Command::Experiment(args) => return strata_launch::experiment::run(args),
     };
     match result {
         Ok(output) => {

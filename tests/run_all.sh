@@ -18,6 +18,8 @@ fi
 if grep -qv '^\s*\(#\|$\)' schemas/python/requirements.txt; then
   .venv/bin/pip install --quiet --disable-pip-version-check -r schemas/python/requirements.txt
 fi
+# The test tools (tests/tools.rs reads the MCAP recording with Python's mcap).
+.venv/bin/pip install --quiet --disable-pip-version-check -r tests/tools/requirements.txt
 export PATH="$PWD/.venv/bin:$PATH"
 python3 --version
 

@@ -106,6 +106,17 @@ impl Keys {
         format!("{}/alive/{}/{id}", self.root, role.as_str())
     }
 
+    /// `strata/{robot}/**`: every key of this robot (the launcher's recording).
+    pub fn all(&self) -> String {
+        format!("{}/**", self.root)
+    }
+
+    /// `strata/{robot}/launch/{request}`: the launcher's control queryables
+    /// (`add-task`, `remove-task`), served by `strata run` while a set runs.
+    pub fn launch(&self, request: &str) -> String {
+        format!("{}/launch/{request}", self.root)
+    }
+
     /// `strata/{robot}/alive`.
     pub fn alive_prefix(&self) -> String {
         format!("{}/alive", self.root)

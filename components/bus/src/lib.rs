@@ -10,6 +10,7 @@
 //! the router is where all traffic meets.
 
 pub mod keys;
+pub mod realtime;
 
 use std::fmt;
 use std::marker::PhantomData;
@@ -28,8 +29,12 @@ pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 /// How a component's session is set up.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum SessionMode {
-    /// A client of a router: every component.
+    /// A client of a router: every component, by default.
     Client,
+    /// A peer: talks directly to the peers it is linked with (`connect`/`listen`) and
+    /// through the router to everyone else. Used to take the router off the cycle's
+    /// hot path (hardware ↔ tasks ↔ combiner).
+    Peer,
     /// The router itself.
     Router,
 }
@@ -68,6 +73,7 @@ impl BusOptions {
                 let mut config = zenoh::Config::default();
                 let mode = match self.mode {
                     SessionMode::Client => "\"client\"",
+                    SessionMode::Peer => "\"peer\"",
                     SessionMode::Router => "\"router\"",
                 };
                 config.insert_json5("mode", mode).map_err(|e| setting("mode", e))?;
@@ -154,6 +160,31 @@ impl Bus {
         Ok(Publisher { inner, _message: PhantomData })
     }
 
+    /// A publisher like [`Bus::publisher`] that never drops: when the link is congested,
+    /// `put` waits (zenoh's `CongestionControl::Block`). For lockstep runs, where the
+    /// cycle waits anyway and every sample counts — a dropped Truth or State sample would
+    /// make the launcher's figures differ between two identical runs.
+    pub fn publisher_lossless<M: Message>(&self, key: &str) -> Result<Publisher<M>, BusError> {
+        let inner = self
+            .session
+            .declare_publisher(key.to_owned())
+            .express(true)
+            .priority(Priority::RealTime)
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(zenoh_error)?;
+        Ok(Publisher { inner, _message: PhantomData })
+    }
+
+    /// [`Bus::publisher_lossless`] in lockstep, [`Bus::publisher`] in realtime.
+    pub fn publisher_for<M: Message>(&self, key: &str, lockstep: bool) -> Result<Publisher<M>, BusError> {
+        if lockstep {
+            self.publisher_lossless(key)
+        } else {
+            self.publisher(key)
+        }
+    }
+
     /// Calls `handler` for every payload on `key` (which may hold wildcards), decoded as
     /// `M`; a payload that does not decode is handed over as the error, never dropped
     /// silently.
@@ -238,6 +269,60 @@ impl Bus {
             }
         }
         Ok(None)
+    }
+
+    /// Calls `handler(key, payload, receive time in ns since the Unix epoch)` for every
+    /// sample on `key` (wildcards allowed), undecoded: the launcher's recording.
+    pub fn subscribe_raw<F>(&self, key: &str, handler: F) -> Result<Subscription, BusError>
+    where
+        F: Fn(&str, Vec<u8>, u64) + Send + Sync + 'static,
+    {
+        let inner = self
+            .session
+            .declare_subscriber(key.to_owned())
+            .callback(move |sample| {
+                let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
+                handler(sample.key_expr().as_str(), sample.payload().to_bytes().into_owned(), now);
+            })
+            .wait()
+            .map_err(zenoh_error)?;
+        Ok(Subscription { _inner: inner })
+    }
+
+    /// Answers every query on `key` that carries a UTF-8 payload with `reply(payload)`:
+    /// `Ok(text)` as a reply, `Err(text)` as an error reply (the launcher's control
+    /// requests, `strata add-task` / `strata remove-task`).
+    pub fn serve_text<F>(&self, key: &str, reply: F) -> Result<Service, BusError>
+    where
+        F: Fn(&str) -> Result<String, String> + Send + Sync + 'static,
+    {
+        let inner = self
+            .session
+            .declare_queryable(key.to_owned())
+            .callback(move |query| {
+                let text = query.payload().map(|p| String::from_utf8_lossy(&p.to_bytes()).into_owned()).unwrap_or_default();
+                let sent = match reply(&text) {
+                    Ok(ok) => query.reply(query.key_expr().clone(), ok).wait(),
+                    Err(e) => query.reply_err(e).wait(),
+                };
+                if let Err(e) = sent {
+                    eprintln!("strata-bus: reply on {} failed: {e}", query.key_expr());
+                }
+            })
+            .wait()
+            .map_err(zenoh_error)?;
+        Ok(Service { _inner: inner })
+    }
+
+    /// Sends `payload` as a query on `key` and returns the first answer of a
+    /// [`Bus::serve_text`] service (`Ok` reply or `Err` error reply); `None` if nobody
+    /// answers within `timeout`.
+    pub fn query_text(&self, key: &str, payload: &str, timeout: Duration) -> Result<Option<Result<String, String>>, BusError> {
+        let replies = self.session.get(key.to_owned()).payload(payload.to_owned()).timeout(timeout).wait().map_err(zenoh_error)?;
+        Ok(replies.recv().ok().map(|reply| match reply.result() {
+            Ok(sample) => Ok(String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned()),
+            Err(e) => Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+        }))
     }
 
     /// The zenoh session, for what this crate does not wrap.
@@ -336,23 +421,70 @@ pub struct BusArgs {
     /// zenoh JSON5 config file (see deploy/zenoh/); `--connect` still adds endpoints.
     #[arg(long, value_name = "CONFIG")]
     pub zenoh: Option<PathBuf>,
-    /// Router endpoint to connect to [default: tcp/127.0.0.1:7447]. Repeatable.
+    /// Router endpoint to connect to [default: tcp/127.0.0.1:7447]. Repeatable: with more
+    /// than one (e.g. the router and another component's `--listen`), the component runs
+    /// as a zenoh peer linked to each.
     #[arg(long, value_name = "ENDPOINT")]
     pub connect: Vec<String>,
+    /// Run as a zenoh peer listening on ENDPOINT (repeatable), so that other components can
+    /// link to this one directly with `--connect` instead of going through the router.
+    /// Default: a client of the router, listening nowhere.
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Run this process's threads under SCHED_FIFO at PRIO (1–99) for a steadier cycle
+    /// on a busy machine; needs root or CAP_SYS_NICE. Default: ordinary scheduling.
+    #[arg(long, value_name = "PRIO", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub rt_priority: Option<u8>,
+    /// Pin this process's threads to these CPUs (e.g. `1` or `0,2-3`). Together with
+    /// `--rt-priority`, put every process of the cycle on the same CPU: wake-ups then
+    /// stay on one CPU (see strata_bus::realtime). Default: any CPU.
+    #[arg(long, value_name = "LIST")]
+    pub cpus: Option<realtime::CpuList>,
 }
 
 impl BusArgs {
     /// Session options of a client component.
     pub fn options(&self) -> BusOptions {
         let connect = if self.connect.is_empty() && self.zenoh.is_none() { vec![DEFAULT_ENDPOINT.to_owned()] } else { self.connect.clone() };
-        BusOptions { robot: self.robot.clone(), config: self.zenoh.clone(), mode: SessionMode::Client, connect, listen: Vec::new() }
+        // A component that listens, or links to more than one endpoint, must be a peer:
+        // a client holds exactly one session, to one router.
+        let mode = if self.listen.is_empty() && connect.len() <= 1 { SessionMode::Client } else { SessionMode::Peer };
+        BusOptions { robot: self.robot.clone(), config: self.zenoh.clone(), mode, connect, listen: self.listen.clone() }
     }
 
-    /// Opens the session, naming the endpoint when no router answers.
+    /// Opens the session, naming the endpoint when no router answers. With
+    /// `--rt-priority` the process first switches to SCHED_FIFO, so that zenoh's threads
+    /// inherit it.
     pub fn open(&self) -> Result<Bus, Exit> {
         keys::check_id(&self.robot).map_err(|e| Exit::Input(format!("--robot: {e}")))?;
-        Bus::open(&self.options()).map_err(Exit::from)
+        apply_scheduling(self.rt_priority, self.cpus.as_ref().map(|c| c.0.as_slice()))?;
+        let options = self.options();
+        match Bus::open(&options) {
+            // A direct link is an optimisation: when its port is taken (another set grabbed
+            // it between the launcher picking it and this process binding it), go on
+            // without it; the peers linked to it reach this component through the router.
+            Err(BusError::Open(e)) if !options.listen.is_empty() => {
+                eprintln!("strata: cannot listen on {} ({e}); going on without the direct link", options.listen.join(", "));
+                let fallback = BusOptions { listen: Vec::new(), ..options };
+                Bus::open(&fallback).map_err(Exit::from)
+            }
+            other => other.map_err(Exit::from),
+        }
     }
+}
+
+/// Pins the calling thread to `cpus` and switches it to SCHED_FIFO at `priority` (see
+/// [`realtime`]); `None` leaves either alone. Call before opening the bus, so that
+/// zenoh's threads inherit both. A refusal is a failure (exit 1): a control process asked
+/// to run realtime must not silently run without it.
+pub fn apply_scheduling(priority: Option<u8>, cpus: Option<&[usize]>) -> Result<(), Exit> {
+    if let Some(cpus) = cpus {
+        realtime::set_cpu_affinity(cpus).map_err(|e| Exit::Failure(format!("--cpus: {e}")))?;
+    }
+    if let Some(p) = priority {
+        realtime::set_fifo_priority(p).map_err(|e| Exit::Failure(format!("--rt-priority {p}: {e}")))?;
+    }
+    Ok(())
 }
 
 /// A flag that turns true on SIGINT or SIGTERM: the loop of every node polls it and

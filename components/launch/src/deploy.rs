@@ -15,15 +15,19 @@
 //! max_age = 2
 //! blend_s = 0.3
 //!
+//! [estimator]                    # optional; exactly a `strata estimator --config` file
+//! id = "door"
+//!
 //! [[task]]                       # exactly a `strata task --config` file each
 //! id = ".."
 //! [task.subspace]
 //! [task.desired]
 //! ```
 //!
-//! The `[hardware]` and every `[[task]]` section are cut out of the text with their line
-//! numbers kept (other lines blanked) and checked by the component's own parser, so every
-//! error names the deploy file, the line and the key.
+//! The `[hardware]`, `[estimator]` and every `[[task]]` section are cut out of the text
+//! with their line numbers kept (other lines blanked) and checked by the component's own
+//! parser, so every error names the deploy file, the line and the key. A task that takes
+//! σ_d `from_constraint` must name the set's estimator.
 
 use serde::Deserialize;
 use std::path::Path;
@@ -46,6 +50,9 @@ pub struct Deploy {
     pub force_target_n: Option<f64>,
     /// The scene is not free space.
     pub contact_scene: bool,
+    /// The `[estimator]` section: (its id, the section as a `strata estimator --config`
+    /// file).
+    pub estimator: Option<(String, String)>,
 }
 
 /// One `[[task]]`.
@@ -73,6 +80,9 @@ struct RawDeploy {
     combiner: Option<RawCombiner>,
     #[serde(default)]
     task: Vec<toml::Table>,
+    #[serde(default)]
+    #[allow(dead_code)]
+    estimator: Option<toml::Table>,
 }
 
 #[derive(Deserialize, Default)]
@@ -115,6 +125,7 @@ fn header(line: &str) -> Option<(bool, String, String)> {
 enum Owner {
     Root,
     Hardware,
+    Estimator,
     Task(usize),
 }
 
@@ -123,13 +134,14 @@ enum Owner {
 /// (text with the deploy file's line numbers, stand-alone text) of one section.
 type Section = (String, String);
 
-fn sections(text: &str) -> (Option<Section>, Vec<Section>) {
+fn sections(text: &str) -> (Option<Section>, Option<Section>, Vec<Section>) {
     let lines: Vec<&str> = text.lines().collect();
     let mut owner = Owner::Root;
     let mut owners = Vec::with_capacity(lines.len());
     let mut rewritten: Vec<Option<String>> = Vec::with_capacity(lines.len());
     let mut tasks = 0;
     let mut hardware = false;
+    let mut estimator = false;
     for l in &lines {
         let mut new = None;
         if let Some((array, name, rest)) = header(l) {
@@ -142,6 +154,14 @@ fn sections(text: &str) -> (Option<Section>, Vec<Section>) {
                 owner = Owner::Hardware;
                 hardware = true;
                 new = Some(wrap(sub));
+            } else if name == "estimator" && !array {
+                owner = Owner::Estimator;
+                estimator = true;
+                new = Some(String::new());
+            } else if let (Some(sub), false) = (name.strip_prefix("estimator."), array) {
+                owner = Owner::Estimator;
+                estimator = true;
+                new = Some(format!("[{sub}]{rest}"));
             } else if name == "task" && array {
                 owner = Owner::Task(tasks);
                 tasks += 1;
@@ -172,7 +192,8 @@ fn sections(text: &str) -> (Option<Section>, Vec<Section>) {
         (padded, plain.trim_start_matches('\n').to_owned())
     };
     let hw = hardware.then(|| build(Owner::Hardware));
-    (hw, (0..tasks).map(|i| build(Owner::Task(i))).collect())
+    let est = estimator.then(|| build(Owner::Estimator));
+    (hw, est, (0..tasks).map(|i| build(Owner::Task(i))).collect())
 }
 
 /// σ_d along base x of a wrench task whose subspace contains x.
@@ -239,7 +260,7 @@ impl Deploy {
             Some(b) => *b.get_ref(),
             None => 0.3,
         };
-        let (hw, task_sections) = sections(text);
+        let (hw, est, task_sections) = sections(text);
         let (hw_padded, hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
         let node = strata_lwr_sim::node::NodeConfig::parse(&hw_padded).map_err(|e| format!("{file}{e}"))?;
         node.sim_config().map_err(|e| format!("{file}: hardware{e}"))?;
@@ -254,17 +275,33 @@ impl Deploy {
         // that dimension and frame errors also show before anything starts.
         let model = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL))
             .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
+        let estimator = match &est {
+            Some((padded, plain)) => {
+                let c = strata_estimator::config::Config::parse(file, padded).map_err(|e| e.to_string())?;
+                Some((c.id, plain.clone()))
+            }
+            None => None,
+        };
         let mut tasks: Vec<DeployTask> = Vec::new();
         for (padded, plain) in &task_sections {
             let cfg = RawConfig::parse(file, padded).map_err(|e| e.to_string())?;
-            cfg.resolve(&model, Some(strata_core::KUKA_LWR4_TOOL), None).map_err(|e| e.to_string())?;
+            let resolved = cfg.resolve(&model, Some(strata_core::KUKA_LWR4_TOOL), None).map_err(|e| e.to_string())?;
+            if let Some(fc) = &resolved.from_constraint {
+                match &estimator {
+                    Some((id, _)) if *id == fc.estimator => {}
+                    Some((id, _)) => {
+                        return Err(format!("{file}: task '{}': from_constraint.estimator: '{}' is not the set's estimator '{id}'", cfg.id, fc.estimator))
+                    }
+                    None => return Err(format!("{file}: task '{}': from_constraint.estimator: '{}', but the set has no [estimator]", cfg.id, fc.estimator)),
+                }
+            }
             if tasks.iter().any(|t| t.id == cfg.id) {
                 return Err(format!("{file}: task: id '{}' is used twice", cfg.id));
             }
             tasks.push(DeployTask { id: cfg.id.clone(), priority: cfg.priority, text: plain.clone() });
         }
         let force_target_n = raw.task.iter().find_map(force_target);
-        Ok(Deploy { name, duration_s, settle_s, hardware_text, method, max_age, blend_s, tasks, force_target_n, contact_scene })
+        Ok(Deploy { name, duration_s, settle_s, hardware_text, method, max_age, blend_s, tasks, force_target_n, contact_scene, estimator })
     }
 }
 
@@ -286,6 +323,36 @@ mod tests {
         assert!(d.contact_scene);
         strata_task::RawConfig::parse("t", &d.tasks[1].text).unwrap();
         strata_lwr_sim::node::NodeConfig::parse(&d.hardware_text).unwrap();
+    }
+
+    #[test]
+    fn an_estimator_section_is_cut_out_and_must_match_the_tasks() {
+        let set = SET.replace("[[task]]\nid = \"w\"", "[estimator]\nid = \"door\"\nwindow_m = 0.2\n\n[[task]]\nid = \"w\"");
+        let d = Deploy::parse("s.toml", &set).unwrap();
+        let (id, text) = d.estimator.clone().unwrap();
+        assert_eq!(id, "door");
+        assert_eq!(text.trim_end(), "id = \"door\"\nwindow_m = 0.2");
+        assert_eq!(d.tasks.len(), 2);
+        let bad = set.replace("window_m = 0.2", "window_m = -1");
+        let e = Deploy::parse("s.toml", &bad).unwrap_err();
+        assert!(e.starts_with("s.toml:14: window_m:"), "{e}");
+        let fc = "type = \"wrench\"\ngain = 2.5\nfrom_constraint = { estimator = \"drawer\", magnitude = 10.0 }\n[task.subspace]\naxes = [0]\n";
+        let wrong = set.replace("type = \"wrench\"\ngain = 2.5\n[task.subspace]\naxes = [0]\n[task.desired]\nbase = [8.0]\nin = \"subspace\"\n", fc);
+        let e = Deploy::parse("s.toml", &wrong).unwrap_err();
+        assert!(e.contains("'drawer' is not the set's estimator 'door'"), "{e}");
+        let none = SET.replace("type = \"wrench\"\ngain = 2.5\n[task.subspace]\naxes = [0]\n[task.desired]\nbase = [8.0]\nin = \"subspace\"\n", fc);
+        let e = Deploy::parse("s.toml", &none).unwrap_err();
+        assert!(e.contains("the set has no [estimator]"), "{e}");
+    }
+
+    #[test]
+    fn the_door_and_drawer_sets_parse() {
+        for f in ["door_opening.toml", "door_opening_mirrored.toml", "drawer_opening.toml", "drawer_opening_30deg.toml"] {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy").join(f);
+            let d = Deploy::load(&path).unwrap_or_else(|e| panic!("{e}"));
+            assert!(d.estimator.is_some(), "{f}");
+            assert_eq!(d.tasks.len(), 4, "{f}: Table VI has four tasks");
+        }
     }
 
     #[test]

@@ -1,0 +1,188 @@
+//! `DIR/recording.mcap`: every sample on `strata/{robot}/**` during a run, in MCAP
+//! (<https://mcap.dev>), which Foxglove Studio, the `mcap` CLI and the `mcap` Python and
+//! Rust libraries open.
+//!
+//! Two channels per key:
+//! - `strata/{robot}/…` (the key itself): the payload bytes exactly as sent, message
+//!   encoding `strata-bincode`, schema named after the message (`strata.State`, …) with
+//!   encoding `strata-bincode-v{SCHEMA_VERSION}`; the byte layout is schemas/README.md, and
+//!   `schemas/python/` decodes it. This is the faithful record (replayable, bit-exact).
+//! - `json/strata/{robot}/…`: the same message decoded and written as JSON (message
+//!   encoding `json`, a `jsonschema` schema), which Foxglove plots without any plugin —
+//!   e.g. `json/strata/lwr/truth.contacts[0].force[0]`.
+//!
+//! Log time is the launcher's receive time (ns since the Unix epoch); the simulated time
+//! is in every message's `time` field. Samples reach the writer thread through a bounded
+//! queue: when it is full the sample is dropped and counted (never blocking the bus
+//! callback, so recording cannot stall the control loop).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use strata_schemas::{decode, Kind, Message, HEADER_LEN, SCHEMA_VERSION};
+
+/// Samples the queue holds before new ones are dropped (a few seconds of a lockstep run).
+pub const QUEUE: usize = 1 << 15;
+
+/// Message encoding of the raw channels.
+pub const RAW_ENCODING: &str = "strata-bincode";
+/// Topic prefix of the JSON channels.
+pub const JSON_PREFIX: &str = "json/";
+
+enum Item {
+    Sample { key: String, payload: Vec<u8>, log_time: u64 },
+    Stop,
+}
+
+/// What was written.
+#[derive(Debug, Clone)]
+pub struct Summary {
+    pub path: PathBuf,
+    /// Samples written (each on its raw channel, and on its JSON channel when it decoded).
+    pub messages: u64,
+    /// Samples dropped because the writer fell behind.
+    pub dropped: u64,
+    /// Messages per topic (raw and JSON channels).
+    pub per_topic: BTreeMap<String, u64>,
+}
+
+/// A running recording; see the module docs.
+pub struct Recorder {
+    tx: SyncSender<Item>,
+    dropped: Arc<AtomicU64>,
+    thread: JoinHandle<Result<Summary, String>>,
+}
+
+impl Recorder {
+    /// Creates `path` (so that an unwritable directory shows before the run) and starts
+    /// the writer thread; `metadata` goes into an MCAP metadata record named `strata`.
+    pub fn create(path: &Path, json: bool, metadata: BTreeMap<String, String>) -> Result<Recorder, String> {
+        let file = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let mut writer = mcap::WriteOptions::new()
+            // zstd at its fastest level: JSON shrinks ~10×, at little CPU.
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(1)
+            .profile("strata")
+            .create(BufWriter::new(file))
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+        writer.write_metadata(&mcap::records::Metadata { name: "strata".into(), metadata }).map_err(|e| format!("{}: {e}", path.display()))?;
+        let (tx, rx) = sync_channel(QUEUE);
+        let p = path.to_owned();
+        let thread = std::thread::Builder::new()
+            .name("recorder".into())
+            .spawn(move || write_all(writer, rx, json, p))
+            .map_err(|e| format!("cannot start the recorder thread: {e}"))?;
+        Ok(Recorder { tx, dropped: Arc::new(AtomicU64::new(0)), thread })
+    }
+
+    /// The callback for [`strata_bus::Bus::subscribe_raw`]: queues, never blocks.
+    pub fn sink(&self) -> impl Fn(&str, Vec<u8>, u64) + Send + Sync + 'static {
+        let tx = self.tx.clone();
+        let dropped = self.dropped.clone();
+        move |key, payload, log_time| {
+            if let Err(TrySendError::Full(_)) = tx.try_send(Item::Sample { key: key.to_owned(), payload, log_time }) {
+                dropped.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+    }
+
+    /// Writes what is queued, the summary section and closes the file.
+    pub fn finish(self) -> Result<Summary, String> {
+        // A blocking send: Stop comes after every queued sample.
+        let _ = self.tx.send(Item::Stop);
+        let mut s = self.thread.join().map_err(|_| "the recorder thread panicked".to_owned())??;
+        s.dropped = self.dropped.load(Ordering::Relaxed);
+        Ok(s)
+    }
+}
+
+fn kind_of(payload: &[u8]) -> Option<Kind> {
+    if payload.len() < HEADER_LEN || u16::from_le_bytes([payload[0], payload[1]]) != SCHEMA_VERSION {
+        return None;
+    }
+    Kind::from_byte(payload[2])
+}
+
+fn to_json<M: Message>(payload: &[u8]) -> Option<Vec<u8>> {
+    serde_json::to_vec(&decode::<M>(payload).ok()?).ok()
+}
+
+/// The payload decoded and written as JSON, if it is a message of this schema version.
+pub fn json_of(payload: &[u8]) -> Option<(Kind, Vec<u8>)> {
+    use strata_schemas::*;
+    let kind = kind_of(payload)?;
+    let json = match kind {
+        Kind::State => to_json::<State>(payload),
+        Kind::Command => to_json::<Command>(payload),
+        Kind::Contribution => to_json::<Contribution>(payload),
+        Kind::Constraint => to_json::<Constraint>(payload),
+        Kind::Status => to_json::<Status>(payload),
+        Kind::Truth => to_json::<Truth>(payload),
+        Kind::Model => to_json::<Model>(payload),
+    }?;
+    Some((kind, json))
+}
+
+struct Channels {
+    /// topic → (channel id, next sequence number).
+    ids: BTreeMap<String, (u16, u32)>,
+    schemas: BTreeMap<(String, bool), u16>,
+}
+
+type W = mcap::Writer<BufWriter<File>>;
+
+impl Channels {
+    fn schema(&mut self, w: &mut W, kind: Option<Kind>, json: bool) -> mcap::McapResult<u16> {
+        let name = format!("strata.{}", kind.map(|k| k.name()).unwrap_or("Unknown"));
+        if let Some(id) = self.schemas.get(&(name.clone(), json)) {
+            return Ok(*id);
+        }
+        let id = if json {
+            let schema = serde_json::json!({"title": name, "type": "object", "description": "a strata message decoded from strata-bincode (schemas/README.md)"});
+            w.add_schema(&name, "jsonschema", schema.to_string().as_bytes())?
+        } else {
+            let note = format!("strata wire format v{SCHEMA_VERSION}: 3-byte header (u16 LE version, u8 kind) + bincode 2 legacy body; see schemas/README.md");
+            w.add_schema(&name, &format!("strata-bincode-v{SCHEMA_VERSION}"), note.as_bytes())?
+        };
+        self.schemas.insert((name, json), id);
+        Ok(id)
+    }
+
+    fn write(&mut self, w: &mut W, topic: &str, kind: Option<Kind>, json: bool, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
+        if !self.ids.contains_key(topic) {
+            let schema = self.schema(w, kind, json)?;
+            let encoding = if json { "json" } else { RAW_ENCODING };
+            let id = w.add_channel(schema, topic, encoding, &BTreeMap::new())?;
+            self.ids.insert(topic.to_owned(), (id, 0));
+        }
+        let e = self.ids.get_mut(topic).unwrap();
+        let header = mcap::records::MessageHeader { channel_id: e.0, sequence: e.1, log_time, publish_time: log_time };
+        e.1 = e.1.wrapping_add(1);
+        w.write_to_known_channel(&header, data)
+    }
+}
+
+fn write_all(mut w: W, rx: Receiver<Item>, json: bool, path: PathBuf) -> Result<Summary, String> {
+    let err = |e: mcap::McapError| format!("{}: {e}", path.display());
+    let mut ch = Channels { ids: BTreeMap::new(), schemas: BTreeMap::new() };
+    let mut messages = 0;
+    // Ends on Stop, or when every sender is gone.
+    while let Ok(Item::Sample { key, payload, log_time }) = rx.recv() {
+        let kind = kind_of(&payload);
+        ch.write(&mut w, &key, kind, false, log_time, &payload).map_err(err)?;
+        if json {
+            if let Some((kind, j)) = json_of(&payload) {
+                ch.write(&mut w, &format!("{JSON_PREFIX}{key}"), Some(kind), true, log_time, &j).map_err(err)?;
+            }
+        }
+        messages += 1;
+    }
+    w.finish().map_err(err)?;
+    let per_topic = ch.ids.iter().map(|(t, (_, n))| (t.clone(), *n as u64)).collect();
+    Ok(Summary { path, messages, dropped: 0, per_topic })
+}
