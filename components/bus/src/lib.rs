@@ -384,6 +384,36 @@ pub struct Service {
     _inner: zenoh::query::Queryable<()>,
 }
 
+/// An error in a component's config file, shown as `file:line: key: message`: one type
+/// for every role's parser (task, estimator), so that all of them report alike.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ConfigError {
+    /// The file as given.
+    pub file: String,
+    /// 1-based line, when known.
+    pub line: Option<usize>,
+    /// The key at fault ("" for the file as a whole).
+    pub key: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}", self.file)?;
+        if let Some(line) = self.line {
+            write!(f, ":{line}")?;
+        }
+        if self.key.is_empty() {
+            write!(f, ": {}", self.message)
+        } else {
+            write!(f, ": {}: {}", self.key, self.message)
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
 /// How a component ends when it cannot go on: bad input (exit status 2) or a failure
 /// while running (exit status 1). The message names what was wrong.
 #[derive(Debug, Clone, PartialEq, Eq)]

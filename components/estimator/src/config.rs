@@ -18,33 +18,9 @@
 use crate::estimate::EstimatorConfig;
 use nalgebra::Vector3;
 use serde::Deserialize;
-use std::fmt;
 use toml::{Spanned, Value};
 
-/// `file:line: key: message`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConfigError {
-    pub file: String,
-    pub line: Option<usize>,
-    pub key: String,
-    pub message: String,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}", self.file)?;
-        if let Some(l) = self.line {
-            write!(f, ":{l}")?;
-        }
-        if self.key.is_empty() {
-            write!(f, ": {}", self.message)
-        } else {
-            write!(f, ": {}: {}", self.key, self.message)
-        }
-    }
-}
-
-impl std::error::Error for ConfigError {}
+pub use strata_bus::ConfigError;
 
 /// A checked estimator config.
 #[derive(Debug, Clone, PartialEq)]

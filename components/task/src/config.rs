@@ -33,39 +33,11 @@
 
 use nalgebra::{DMatrix, DVector};
 use serde::Deserialize;
-use std::fmt;
 use std::ops::Range;
 use strata_core::{Base, DesiredIn, Feedback, Gain, RobotModel, Subspace, TaskKind, TaskSpec, Term, Trajectory};
 use toml::{Spanned, Value};
 
-/// A config error: `file:line: key: message`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConfigError {
-    /// The file as given.
-    pub file: String,
-    /// 1-based line, when known.
-    pub line: Option<usize>,
-    /// The key at fault ("" for the file as a whole).
-    pub key: String,
-    /// What is wrong.
-    pub message: String,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}", self.file)?;
-        if let Some(line) = self.line {
-            write!(f, ":{line}")?;
-        }
-        if self.key.is_empty() {
-            write!(f, ": {}", self.message)
-        } else {
-            write!(f, ": {}: {}", self.key, self.message)
-        }
-    }
-}
-
-impl std::error::Error for ConfigError {}
+pub use strata_bus::ConfigError;
 
 /// Where σ_d of a wrench task comes from when an estimator supplies it.
 #[derive(Debug, Clone, PartialEq)]
