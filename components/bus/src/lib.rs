@@ -325,6 +325,26 @@ impl Bus {
         }))
     }
 
+    /// Asks the hardware's queryable for its Model until one answers, `timeout` seconds
+    /// at most, or `stop` is set: how every role learns the robot it works for.
+    pub fn wait_for_model(&self, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<strata_schemas::Model, Exit> {
+        let key = self.keys.model();
+        let deadline = std::time::Instant::now() + Duration::from_secs_f64(timeout.max(0.0));
+        loop {
+            if stop.load(std::sync::atomic::Ordering::SeqCst) {
+                return Err(Exit::Failure("stopped while waiting for the Model".into()));
+            }
+            match self.query::<strata_schemas::Model>(&key, Duration::from_millis(500))? {
+                Some(Ok(model)) => return Ok(model),
+                Some(Err(e)) => return Err(Exit::Failure(format!("the Model on {key} does not decode: {e}"))),
+                None if std::time::Instant::now() > deadline => {
+                    return Err(Exit::Failure(format!("no Model on {key} within {timeout} s (is the hardware node running?)")))
+                }
+                None => std::thread::sleep(Duration::from_millis(100)),
+            }
+        }
+    }
+
     /// The zenoh session, for what this crate does not wrap.
     pub fn session(&self) -> &zenoh::Session {
         &self.session

@@ -21,9 +21,9 @@ use std::collections::BTreeMap;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
-use strata_bus::{stop_flag, Bus, BusArgs, Exit, Liveliness, Role};
+use strata_bus::{stop_flag, BusArgs, Exit, Liveliness, Role};
 use strata_core::{Method, RobotModel};
-use strata_schemas::{Command, Contribution, Model, State, Status};
+use strata_schemas::{Command, Contribution, State, Status};
 
 /// Options of `strata combiner`.
 #[derive(clap::Args, Debug)]
@@ -79,21 +79,6 @@ enum Event {
     Alive(Liveliness),
 }
 
-fn query_model(bus: &Bus, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<Model, Exit> {
-    let deadline = Instant::now() + Duration::from_secs_f64(timeout.max(0.0));
-    loop {
-        if stop.load(Ordering::SeqCst) {
-            return Err(Exit::Failure("stopped while waiting for the Model".into()));
-        }
-        match bus.query::<Model>(&bus.keys().model(), Duration::from_millis(500))? {
-            Some(Ok(m)) => return Ok(m),
-            Some(Err(e)) => return Err(Exit::Failure(format!("the Model does not decode: {e}"))),
-            None if Instant::now() > deadline => return Err(Exit::Failure(format!("no Model on {} within {timeout} s", bus.keys().model()))),
-            None => std::thread::sleep(Duration::from_millis(100)),
-        }
-    }
-}
-
 /// Logs the first few refusals of each task and reason, then every 1000th.
 #[derive(Default)]
 struct RefusalLog(BTreeMap<(String, &'static str), u64>);
@@ -127,7 +112,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model_msg = query_model(&bus, args.model_timeout, &stop)?;
+    let model_msg = bus.wait_for_model(args.model_timeout, &stop)?;
     let model = RobotModel::from_urdf_str(&model_msg.urdf, Some(&model_msg.base_link), Some(&model_msg.tool_link))
         .map_err(|e| Exit::Failure(format!("the hardware's URDF: {e}")))?;
     if !(model_msg.rate_hz > 0.0 && model_msg.rate_hz.is_finite()) {

@@ -18,9 +18,9 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use strata_bus::{stop_flag, BusArgs, Exit, Role};
-use strata_schemas::{Constraint, ConstraintKind, Model, Pose, State};
+use strata_schemas::{Constraint, ConstraintKind, Pose, State};
 
 /// Options of `strata estimator`.
 #[derive(clap::Args, Debug)]
@@ -67,23 +67,6 @@ pub fn constraint(seq: u64, id: &str, e: &Estimate) -> Constraint {
     }
 }
 
-fn fetch_model(bus: &strata_bus::Bus, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<Model, Exit> {
-    let deadline = Instant::now() + Duration::from_secs_f64(timeout.max(0.0));
-    loop {
-        if stop.load(Ordering::SeqCst) {
-            return Err(Exit::Failure("stopped while waiting for the Model".into()));
-        }
-        match bus.query::<Model>(&bus.keys().model(), Duration::from_millis(500))? {
-            Some(Ok(model)) => return Ok(model),
-            Some(Err(e)) => return Err(Exit::Failure(format!("the Model on {} does not decode: {e}", bus.keys().model()))),
-            None if Instant::now() > deadline => {
-                return Err(Exit::Failure(format!("no Model on {} within {timeout} s (is the hardware node running?)", bus.keys().model())))
-            }
-            None => std::thread::sleep(Duration::from_millis(100)),
-        }
-    }
-}
-
 /// Runs the node until SIGINT/SIGTERM.
 pub fn run(args: Args) -> Result<(), Exit> {
     let mut config = Config::read(&args.config).map_err(|e| Exit::Input(e.to_string()))?;
@@ -93,7 +76,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model = fetch_model(&bus, args.model_timeout, &stop)?;
+    let model = bus.wait_for_model(args.model_timeout, &stop)?;
     let base = isometry(&model.base_pose);
     let mut cfg = config.estimator.clone();
     // The guess is written in the robot base frame; the estimate lives in the world.

@@ -119,23 +119,6 @@ impl Constraints {
 }
 
 /// Queries the Model until it answers, the timeout passes or `stop` is set.
-pub fn fetch_model(bus: &strata_bus::Bus, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<Model, Exit> {
-    let deadline = Instant::now() + Duration::from_secs_f64(timeout.max(0.0));
-    loop {
-        if stop.load(Ordering::SeqCst) {
-            return Err(Exit::Failure("stopped while waiting for the Model".into()));
-        }
-        match bus.query::<Model>(&bus.keys().model(), Duration::from_millis(500))? {
-            Some(Ok(model)) => return Ok(model),
-            Some(Err(e)) => return Err(Exit::Failure(format!("the Model on {} does not decode: {e}", bus.keys().model()))),
-            None if Instant::now() > deadline => {
-                return Err(Exit::Failure(format!("no Model on {} within {timeout} s (is the hardware node running?)", bus.keys().model())))
-            }
-            None => std::thread::sleep(Duration::from_millis(100)),
-        }
-    }
-}
-
 /// The robot model of a Model message: the chain from its base link to its tool link.
 pub fn robot_model(model: &Model) -> Result<RobotModel, Exit> {
     let m = RobotModel::from_urdf_str(&model.urdf, Some(&model.base_link), Some(&model.tool_link))
@@ -205,7 +188,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model_msg = fetch_model(&bus, args.model_timeout, &stop)?;
+    let model_msg = bus.wait_for_model(args.model_timeout, &stop)?;
     let model = robot_model(&model_msg)?;
     let TaskConfig { id, spec, from_constraint } =
         raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref()).map_err(|e| Exit::Input(e.to_string()))?;
