@@ -6,6 +6,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::{assert_gone, children};
+
 fn dir(test: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("strata-run-{}-{test}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -36,38 +40,10 @@ fn wait(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus
     None
 }
 
-fn children(out: &Path) -> Vec<(String, u32)> {
-    let text = std::fs::read_to_string(out.join("children.json")).unwrap_or_else(|_| "[]".into());
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    v.as_array().unwrap().iter().map(|c| (c["name"].as_str().unwrap().to_owned(), c["pid"].as_u64().unwrap() as u32)).collect()
-}
-
-/// A pid that still exists and is not a zombie.
-fn alive(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => !stat.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'),
-        Err(_) => false,
-    }
-}
-
 fn assert_no_orphans(out: &Path) {
     let kids = children(out);
     assert!(kids.len() >= 2, "children.json lists {kids:?}");
-    // Give the kernel a moment to finish tearing down.
-    let deadline = Instant::now() + Duration::from_secs(2);
-    loop {
-        let left: Vec<_> = kids.iter().filter(|(_, p)| alive(*p)).collect();
-        if left.is_empty() {
-            return;
-        }
-        if Instant::now() > deadline {
-            for (_, p) in &left {
-                let _ = Command::new("kill").args(["-9", &p.to_string()]).status();
-            }
-            panic!("children still alive after strata run exited: {left:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    assert_gone(&kids);
 }
 
 fn stderr_of(dir: &Path) -> String {

@@ -7,6 +7,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::{alive, assert_gone, children};
+
 fn dir(test: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("strata-tools-{}-{test}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -43,37 +47,6 @@ fn wait(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus
 
 fn stderr_of(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("run.err")).unwrap_or_default()
-}
-
-fn children(out: &Path) -> Vec<(String, u32)> {
-    let text = std::fs::read_to_string(out.join("children.json")).unwrap_or_else(|_| "[]".into());
-    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    v.as_array().unwrap().iter().map(|c| (c["name"].as_str().unwrap().to_owned(), c["pid"].as_u64().unwrap() as u32)).collect()
-}
-
-/// A pid that still exists and is not a zombie.
-fn alive(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        Ok(stat) => !stat.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'),
-        Err(_) => false,
-    }
-}
-
-fn assert_gone(pids: &[(String, u32)]) {
-    let deadline = Instant::now() + Duration::from_secs(3);
-    loop {
-        let left: Vec<_> = pids.iter().filter(|(_, p)| alive(*p)).collect();
-        if left.is_empty() {
-            return;
-        }
-        if Instant::now() > deadline {
-            for (_, p) in &left {
-                let _ = Command::new("kill").args(["-9", &p.to_string()]).status();
-            }
-            panic!("processes still alive: {left:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
 }
 
 fn metrics(out: &Path) -> serde_json::Value {

@@ -265,3 +265,37 @@ impl Recorder {
 pub fn max_diff(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
 }
+
+/// The (name, pid) of every child a `strata run` wrote into OUT/children.json.
+pub fn children(out: &std::path::Path) -> Vec<(String, u32)> {
+    let text = std::fs::read_to_string(out.join("children.json")).unwrap_or_else(|_| "[]".into());
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v.as_array().unwrap().iter().map(|c| (c["name"].as_str().unwrap().to_owned(), c["pid"].as_u64().unwrap() as u32)).collect()
+}
+
+/// A pid that still exists and is not a zombie.
+pub fn alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => !stat.rsplit(')').next().unwrap_or("").trim_start().starts_with('Z'),
+        Err(_) => false,
+    }
+}
+
+/// Every pid gone within 3 s (the kernel may take a moment to tear down); otherwise
+/// kills the rest and fails naming them.
+pub fn assert_gone(pids: &[(String, u32)]) {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        let left: Vec<_> = pids.iter().filter(|(_, p)| alive(*p)).collect();
+        if left.is_empty() {
+            return;
+        }
+        if Instant::now() > deadline {
+            for (_, p) in &left {
+                let _ = Command::new("kill").args(["-9", &p.to_string()]).status();
+            }
+            panic!("processes still alive: {left:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}

@@ -434,6 +434,11 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// The 1-based line of byte `offset` in `text` (a TOML span's start), for [`ConfigError`].
+pub fn line_of(text: &str, offset: usize) -> usize {
+    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
+}
+
 /// How a component ends when it cannot go on: bad input (exit status 2) or a failure
 /// while running (exit status 1). The message names what was wrong.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -48,9 +48,7 @@ struct Raw {
     confidence_travel_m: V,
 }
 
-fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
-}
+use strata_bus::line_of;
 
 fn number(v: &Value) -> Option<f64> {
     match v {

@@ -96,9 +96,7 @@ struct RawCombiner {
     blend_s: Option<Spanned<f64>>,
 }
 
-fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
-}
+use strata_bus::line_of;
 
 /// A table header line: (array?, dotted name, the rest of the line after the brackets).
 fn header(line: &str) -> Option<(bool, String, String)> {

@@ -131,9 +131,7 @@ pub struct RawConfig {
     pub priority: u32,
 }
 
-fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
-}
+use strata_bus::line_of;
 
 /// A number, integer or float.
 fn number(v: &Value) -> Option<f64> {
