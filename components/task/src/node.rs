@@ -118,7 +118,6 @@ impl Constraints {
     }
 }
 
-/// Queries the Model until it answers, the timeout passes or `stop` is set.
 /// The robot model of a Model message: the chain from its base link to its tool link.
 pub fn robot_model(model: &Model) -> Result<RobotModel, Exit> {
     let m = RobotModel::from_urdf_str(&model.urdf, Some(&model.base_link), Some(&model.tool_link))
