@@ -31,7 +31,7 @@ use std::sync::{Arc, Mutex};
 use strata_bus::{Bus, BusError, Subscription};
 use strata_core::tasks::pose_error;
 use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
-use strata_schemas::{Command, State, Truth};
+use strata_schemas::{Command, Contribution, State, Truth};
 
 use crate::deploy::Deploy;
 
@@ -39,8 +39,11 @@ use crate::deploy::Deploy;
 struct PoseReference {
     id: String,
     spec: TaskSpec,
-    /// σ_init and the time of the first State.
+    /// σ_init and t0: the pose and time of the State its first Contribution answers (as
+    /// the task process starts its trajectory; in realtime that need not be the first State).
     start: Option<(nalgebra::DVector<f64>, f64)>,
+    /// Until then, (seq, pose value, time) of the recent States.
+    recent: std::collections::VecDeque<(u64, nalgebra::DVector<f64>, f64)>,
 }
 
 /// What the accuracy metrics accumulate (one per run).
@@ -105,7 +108,7 @@ impl Accuracy {
             let Ok(raw) = strata_task::config::RawConfig::parse("deploy", &t.text) else { continue };
             let Ok(tc) = raw.resolve(&model, Some(KUKA_LWR4_TOOL), Some(&t.id)) else { continue };
             if matches!(tc.spec.kind, TaskKind::Pose { .. }) && reference.as_ref().is_none_or(|(p, _)| tc.spec.priority < *p) {
-                reference = Some((tc.spec.priority, PoseReference { id: tc.id, spec: tc.spec, start: None }));
+                reference = Some((tc.spec.priority, PoseReference { id: tc.id, spec: tc.spec, start: None, recent: Default::default() }));
             }
         }
         Accuracy {
@@ -143,7 +146,7 @@ impl Accuracy {
         t <= self.duration_s + 1e-9
     }
 
-    /// A State: σ_init (first State), the settling seq, the joint limits.
+    /// A State: a candidate σ_init, the settling seq, the joint limits.
     pub fn on_state(&mut self, st: &State) {
         if self.last_state_seq.is_some_and(|s| st.seq <= s) || st.q.len() != self.limits.len() {
             return;
@@ -153,7 +156,10 @@ impl Accuracy {
             if r.start.is_none() && st.q_v.len() == self.limits.len() {
                 let stiffness = vec![0.0; st.q.len()];
                 let robot = RobotState { q: &st.q, qdot: &st.qdot, q_v: &st.q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
-                r.start = Some((r.spec.current_value(&self.model, &robot), st.time));
+                r.recent.push_back((st.seq, r.spec.current_value(&self.model, &robot), st.time));
+                if r.recent.len() > 5000 {
+                    r.recent.pop_front();
+                }
             }
         }
         if self.settle_seq.is_none() && st.time >= self.settle_s - 1e-9 {
@@ -170,6 +176,18 @@ impl Accuracy {
     }
 
     /// A Command: ‖q̇_v‖ and its cycle-to-cycle jump.
+    /// A Contribution of the reference pose task: its first fixes σ_init and t0.
+    pub fn on_contribution(&mut self, c: &Contribution) {
+        let Some(r) = &mut self.reference else { return };
+        if r.start.is_some() || c.task_id != r.id {
+            return;
+        }
+        if let Some((_, value, time)) = r.recent.iter().find(|(seq, _, _)| *seq == c.state_seq) {
+            r.start = Some((value.clone(), *time));
+            r.recent.clear();
+        }
+    }
+
     pub fn on_command(&mut self, c: &Command) {
         let Some(settle) = self.settle_seq else { return };
         if c.seq < settle || self.last_command.is_some_and(|(s, _)| c.seq <= s) {
@@ -290,7 +308,17 @@ pub fn subscribe(bus: &Bus, accuracy: &Arc<Mutex<Accuracy>>) -> Result<Vec<Subsc
             a.lock().unwrap().on_command(&m);
         }
     })?;
-    Ok(vec![states, truths, commands])
+    let mut subs = vec![states, truths, commands];
+    let reference = accuracy.lock().unwrap().reference.as_ref().map(|r| r.id.clone());
+    if let Some(id) = reference {
+        let a = accuracy.clone();
+        subs.push(bus.subscribe::<Contribution, _>(&bus.keys().task(&id), move |r| {
+            if let Ok(m) = r.message {
+                a.lock().unwrap().on_contribution(&m);
+            }
+        })?);
+    }
+    Ok(subs)
 }
 
 #[cfg(test)]
@@ -330,6 +358,29 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         State { seq, time, command_seq: 0, q: q.to_vec(), qdot: vec![0.0; 7], q_v: q.to_vec(), tau_measured: vec![0.0; 7], wrench: [0.0; 6], tool_pose: p.clone(), tool_pose_virtual: p, jacobian: m.clone(), jacobian_virtual: m, flags: 0 }
     }
 
+    fn answer(task: &str, state_seq: u64) -> Contribution {
+        Contribution { task_id: task.into(), priority: 2, state_seq, a: Matrix { rows: 0, cols: 7, data: vec![] }, lambda: vec![], error_norm: 0.0 }
+    }
+
+    /// In realtime a task may first answer a later State, after the robot moved: σ_init
+    /// and t0 are that State's, as in the task process, not the first State's.
+    #[test]
+    fn the_reference_starts_at_the_state_its_first_contribution_answers() {
+        let set = Deploy::parse("t.toml", SET).unwrap();
+        let mut a = Accuracy::new(&set, 4.0);
+        let moved = [Q0[0] + 0.2, Q0[1], Q0[2], Q0[3], Q0[4], Q0[5], Q0[6]];
+        a.on_state(&state(0, 0.002, Q0));
+        a.on_state(&state(1, 0.004, moved));
+        a.on_contribution(&answer("joints", 0));
+        assert!(a.reference.as_ref().unwrap().start.is_none(), "another task's answer does not start the reference");
+        a.on_contribution(&answer("circle", 1));
+        let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap();
+        let moved_pose = frame_pose(&model, &forward_kinematics(&model, &moved), model.tip);
+        let (initial, t0) = a.reference.as_ref().unwrap().start.clone().unwrap();
+        assert_eq!(t0, 0.004);
+        assert!((initial.rows(0, 3) - moved_pose.translation.vector).norm() < 1e-12, "σ_init {initial} is the moved pose");
+    }
+
     /// Known offsets of the true pose from σ_d: only the subspace rows count (y, z and the
     /// rotation about z; x and the other rotations are outside S).
     #[test]
@@ -339,6 +390,7 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap();
         let start = frame_pose(&model, &forward_kinematics(&model, &Q0), model.tip);
         a.on_state(&state(0, 0.002, Q0));
+        a.on_contribution(&answer("circle", 0));
         let mut seq = 0;
         for (t, dx, dy, dz, rz, rx) in [(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)] {
             seq += 1;
