@@ -27,10 +27,12 @@
 //!
 //! Every process is a guard that is killed and reaped on drop, also on panic.
 
-#[path = "../tests/common/mod.rs"]
+#[path = "../../tests/common/mod.rs"]
 mod common;
+mod platform;
 
 use common::{Proc, Set};
+use platform::{CpuUse, StallProbe};
 use std::collections::BTreeMap;
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -52,10 +54,12 @@ struct Opts {
     cpus: Option<String>,
     /// Topologies to run: `false` every process a client of the router, `true` the mesh.
     topologies: Vec<bool>,
+    /// Run the platform stall probe beside the sets.
+    probe: bool,
 }
 
 fn parse_opts() -> Opts {
-    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true] };
+    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     let mut seconds_given = false;
@@ -78,6 +82,7 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--no-lockstep" => o.lockstep = false,
+            "--no-probe" => o.probe = false,
             "--topology" => {
                 o.topologies = match next(i).as_str() {
                     "router" => vec![false],
@@ -228,12 +233,25 @@ struct RunResult {
     status_cycles: u64,
     /// Commands per second (lockstep: cycles per second).
     rate: f64,
+    /// Platform stalls (probe) in the window: count, per CPU, longest (ms), total (ms).
+    stalls: usize,
+    stalls_per_cpu: String,
+    stall_max_ms: f64,
+    stall_total_ms: f64,
+    /// Stolen time (/proc/stat) in the window, ms.
+    steal_ms: f64,
+    /// Observer misses whose cycle overlaps a platform stall.
+    obs_miss_in_stall: usize,
+    /// Fraction of all cycles of the window that overlap a platform stall.
+    cycles_in_stall: f64,
+    /// CPU µs and context switches per cycle: router, hardware, combiner, mean task.
+    cpu: [(f64, f64); 4],
 }
 
 /// One mode of one set: starts lwr-sim and the combiner, waits for commands, settles,
 /// measures for `seconds`, then kills both (guards).
 #[allow(clippy::too_many_arguments)]
-fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool, opts: &Opts, ids: &[String], alive: &mpsc::Receiver<(String, bool)>, rt: &[&str], mesh: Option<&(String, String)>) -> RunResult {
+fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate: f64, lockstep: bool, opts: &Opts, ids: &[String], alive: &mpsc::Receiver<(String, bool)>, rt: &[&str], mesh: Option<&(String, String)>) -> RunResult {
     let tag = format!("{}-{}{}{}", n_tasks, rate as u64, if lockstep { "-ls" } else { "" }, if rt.is_empty() { "" } else { "-rt" });
     let sim_file = set.file(&format!("lwr-sim-{tag}.toml"), &format!("q0 = {}\n[controller]\nrate_hz = {rate:?}\n", list(&Q0)));
     let mut sim_args = vec!["lwr-sim", "--connect", &set.endpoint, "--config", &sim_file];
@@ -292,6 +310,9 @@ fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool
     std::thread::sleep(Duration::from_secs_f64(opts.settle));
     obs.drain();
 
+    let pids: Vec<u32> = [set.router.pid(), _sim.pid(), _combiner.pid()].into_iter().chain(set.procs.iter().map(|p| p.pid())).collect();
+    let cpu_before: Vec<Option<CpuUse>> = pids.iter().map(|&p| CpuUse::of(p)).collect();
+    let steal_before = platform::steal_ms();
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(opts.seconds);
     let mut states: BTreeMap<u64, Instant> = BTreeMap::new();
@@ -317,6 +338,8 @@ fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool
         }
     }
     let elapsed = end.duration_since(start).as_secs_f64();
+    let cpu_after: Vec<Option<CpuUse>> = pids.iter().map(|&p| CpuUse::of(p)).collect();
+    let steal_after = platform::steal_ms();
     let alive_procs = {
         let mut s = _sim;
         let mut c = _combiner;
@@ -333,25 +356,50 @@ fn run_mode(set: &Set, obs: &Observer, n_tasks: usize, rate: f64, lockstep: bool
     let mut lat = Vec::new();
     let mut missed = 0usize;
     let keys: Vec<u64> = states.keys().copied().collect();
+    // A cycle "overlaps a stall" when a probe stall touches [State k − 1 ms, State k + one
+    // tick]: the State itself may have come late from it, or the answer.
+    let stalls = probe.between(start - Duration::from_millis(5), end + Duration::from_millis(5));
+    let tick = Duration::from_secs_f64(1.0 / rate);
+    let in_stall = |s_at: Instant| platform::overlaps(&stalls, s_at - Duration::from_millis(1), s_at + tick);
+    let (mut missed_in_stall, mut cycles_in_stall) = (0usize, 0usize);
     for (i, k) in keys.iter().enumerate() {
         let s_at = states[k];
+        let stalled = in_stall(s_at);
+        cycles_in_stall += stalled as usize;
         let next_state = keys.get(i + 1).filter(|n| **n == k + 1).map(|n| states[n]);
-        match cmds.get(k) {
+        let miss = match cmds.get(k) {
             Some(c_at) => {
                 lat.push(c_at.saturating_duration_since(s_at).as_secs_f64() * 1e6);
-                if next_state.is_some_and(|n| *c_at > n) {
-                    missed += 1;
-                }
+                next_state.is_some_and(|n| *c_at > n)
             }
-            None => {
-                // Only count it when the observer saw the next State (the window's last one
-                // has no "next").
-                if i + 1 < keys.len() {
-                    missed += 1;
-                }
-            }
+            // Only count it when the observer saw the next State (the window's last one has
+            // no "next").
+            None => i + 1 < keys.len(),
+        };
+        if miss {
+            missed += 1;
+            missed_in_stall += stalled as usize;
         }
     }
+    let in_window: Vec<_> = stalls.iter().filter(|s| s.from >= start && s.from <= end).collect();
+    res.stalls = in_window.len();
+    res.stalls_per_cpu = platform::per_cpu(&in_window.iter().map(|s| **s).collect::<Vec<_>>());
+    res.stall_max_ms = in_window.iter().map(|s| s.length.as_secs_f64() * 1e3).fold(0.0, f64::max);
+    res.stall_total_ms = in_window.iter().map(|s| s.length.as_secs_f64() * 1e3).sum();
+    res.steal_ms = match (steal_before, steal_after) {
+        (Some(a), Some(b)) => b - a,
+        _ => f64::NAN,
+    };
+    res.obs_miss_in_stall = missed_in_stall;
+    res.cycles_in_stall = cycles_in_stall as f64 / keys.len().max(1) as f64;
+    let cycles = keys.len() as u64;
+    let use_of = |i: usize| match (&cpu_before[i], &cpu_after[i]) {
+        (Some(a), Some(b)) => a.per_cycle(b, cycles),
+        _ => (f64::NAN, f64::NAN),
+    };
+    let task_uses: Vec<(f64, f64)> = (3..pids.len()).map(use_of).collect();
+    let mean = |f: fn(&(f64, f64)) -> f64| task_uses.iter().map(f).sum::<f64>() / task_uses.len().max(1) as f64;
+    res.cpu = [use_of(0), use_of(1), use_of(2), (mean(|u| u.0), mean(|u| u.1))];
     res.obs = pcts(lat);
     res.obs_miss_n = missed;
     res.obs_miss = missed as f64 / keys.len().saturating_sub(1).max(1) as f64;
@@ -479,6 +527,7 @@ fn main() {
         }
         strata_bus::realtime::set_fifo_priority(*p).unwrap_or_else(|e| panic!("--rt-priority {p}: {e}"));
     }
+    let probe = if opts.probe { StallProbe::start() } else { StallProbe::off() };
     let t0 = Instant::now();
     println!(
         "cycle bench: tasks {:?}, rates {:?} Hz realtime{}, {} s measured per run after {} s settling",
@@ -569,7 +618,7 @@ fn main() {
             modes.push((500.0, true));
         }
         for (rate, lockstep) in modes {
-            let r = run_mode(&set, &obs, n, rate, lockstep, &opts, &ids, &arx, &rt, mesh.as_ref());
+            let r = run_mode(&set, &obs, &probe, n, rate, lockstep, &opts, &ids, &arx, &rt, mesh.as_ref());
             let label = format!(
                 "{}{}{}",
                 if lockstep { "lockstep".to_string() } else { format!("{} Hz", rate as u64) },
@@ -589,6 +638,17 @@ fn main() {
                 r.rate,
                 r.note,
                 t0.elapsed().as_secs_f64()
+            );
+            eprintln!(
+                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do)",
+                r.stalls,
+                platform::STALL_THRESHOLD.as_micros(),
+                r.stalls_per_cpu,
+                r.stall_max_ms,
+                r.steal_ms,
+                r.obs_miss_in_stall,
+                r.obs_miss_n,
+                100.0 * r.cycles_in_stall
             );
             rows.push((n, label, r));
         }
@@ -658,6 +718,38 @@ fn main() {
         );
     }
     println!("(lockstep rows: ×1 is 1-task cycles/s ÷ this row's cycles/s, i.e. how much longer a cycle takes.)");
+    println!();
+    println!(
+        "Platform: a thread per CPU, pinned, SCHED_FIFO 99{}, sleeping {} µs in a loop; a wake-up ≥ {} µs late is a stall of the machine itself (the vCPU was not running).",
+        match (opts.probe, probe.fifo) {
+            (false, _) => " (off in this run: --no-probe)",
+            (true, true) => "",
+            (true, false) => " (FIFO refused here: ordinary priority, so stalls include the guest's own scheduling)",
+        },
+        platform::PROBE_PERIOD.as_micros(),
+        platform::STALL_THRESHOLD.as_micros()
+    );
+    println!("CPU per cycle: utime + stime of the process over the window ÷ cycles (µs), and context switches per cycle; task = mean over the set's tasks.");
+    println!();
+    println!("| tasks | mode | stalls | longest stall (ms) | stalled (ms) | steal (ms) | misses (obs) | of them in a stall | cycles in a stall | router µs, sw | hardware µs, sw | combiner µs, sw | task µs, sw |");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    for (n, label, r) in rows.iter().filter(|(_, _, r)| r.ok) {
+        let c = |i: usize| format!("{}, {:.1}", f(r.cpu[i].0), r.cpu[i].1);
+        println!(
+            "| {n} | {label} | {} | {:.1} | {:.1} | {:.0} | {} | {} | {:.2} % | {} | {} | {} | {} |",
+            r.stalls,
+            r.stall_max_ms,
+            r.stall_total_ms,
+            r.steal_ms,
+            r.obs_miss_n,
+            r.obs_miss_in_stall,
+            100.0 * r.cycles_in_stall,
+            c(0),
+            c(1),
+            c(2),
+            c(3)
+        );
+    }
     for (arm_label, base) in &baselines {
         println!(
             "baseline zenoh round trip{arm_label} ({bytes} B, two sessions on one router): p50 {} µs, p99 {} µs, p99.9 {} µs, max {} µs ({} samples)",
