@@ -6,8 +6,10 @@
 //! `strata/{robot}/alive/combiner/{id}`.
 //!
 //! Every State k opens a cycle. It is combined as soon as every awaited task (see
-//! [`crate::machine::Combiner::waiting_for`]) has contributed for k, or when the wait
-//! ends: `--deadline-ms` after the State arrived in realtime mode (default ¾ of a tick),
+//! [`crate::machine::Combiner::waiting_for`]) has contributed for k — inside the zenoh
+//! callback that brought the last contribution, so the cycle's path has no hop to another
+//! thread (each costs a context switch, and those, not the math, dominate a component's
+//! CPU) — or, by the main thread, when the wait ends: `--deadline-ms` after the State arrived in realtime mode (default ¾ of a tick),
 //! `--lockstep-timeout-ms` in lockstep mode (a task that misses it is not waited for
 //! again until it answers; a hung task thus costs one timeout, then ages out after
 //! `max_age`, or after `max_stall` when no task answers at all). In realtime mode a newer State replaces one not yet combined (counted as a
@@ -19,9 +21,9 @@
 use crate::machine::{Combiner, Config};
 use std::collections::BTreeMap;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use strata_bus::{stop_flag, BusArgs, Exit, Liveliness, Role};
+use strata_bus::{stop_flag, BusArgs, Exit, Liveliness, Publisher, Role};
 use strata_core::{Method, RobotModel};
 use strata_schemas::{Command, Contribution, State, Status};
 
@@ -73,12 +75,6 @@ pub struct Args {
     pub model_timeout: f64,
 }
 
-enum Event {
-    State(Box<State>, Instant),
-    Contribution(String, Result<Contribution, String>),
-    Alive(Liveliness),
-}
-
 /// Logs the first few refusals of each task and reason, then every 1000th.
 #[derive(Default)]
 struct RefusalLog(BTreeMap<(String, &'static str), u64>);
@@ -120,36 +116,44 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let dt = 1.0 / model_msg.rate_hz;
     let config = Config { method, max_age: args.max_age, max_stall: args.max_stall, blend_s: args.blend_s, damping: args.damping, ..Config::default() };
-    let mut machine = Combiner::new(model.limits(), dt, config);
+    let machine = Combiner::new(model.limits(), dt, config);
     let wait = if args.lockstep {
         Duration::from_secs_f64(args.lockstep_timeout_ms.max(0.0) / 1e3)
     } else {
         Duration::from_secs_f64(args.deadline_ms.map_or(0.75 * dt, |ms| ms.max(0.0) / 1e3))
     };
 
-    let (tx, rx) = mpsc::channel::<Event>();
-    let alive_tx = tx.clone();
-    let _alive = bus.watch_alive(Some(Role::Task), move |l| {
-        let _ = alive_tx.send(Event::Alive(l));
-    })?;
+    let cycle = Arc::new(Mutex::new(Cycle {
+        machine,
+        commands: bus.publisher_for::<Command>(&bus.keys().command(), args.lockstep)?,
+        lockstep: args.lockstep,
+        expect: args.expect.clone(),
+        wait,
+        pending: None,
+        last: None,
+        last_arrival: None,
+        skipped: 0,
+        latency_ns: 0,
+        compute_ns: 0,
+        refusals: RefusalLog::default(),
+        failed: None,
+    }));
+    let c = cycle.clone();
+    let _alive = bus.watch_alive(Some(Role::Task), move |l| c.lock().expect("cycle").alive(l))?;
     let keys = bus.keys().clone();
-    let task_tx = tx.clone();
+    let c = cycle.clone();
     let _tasks = bus.subscribe::<Contribution, _>(&keys.all_tasks(), move |r| {
         let Some(id) = keys.task_id_of(&r.key) else { return };
-        let _ = task_tx.send(Event::Contribution(id.to_owned(), r.message.map_err(|e| e.to_string())));
+        c.lock().expect("cycle").contribution(id, r.message.map_err(|e| e.to_string()));
     })?;
     // Let the liveliness history arrive before the first State, so that tasks already
     // running are waited for from the first cycle.
     std::thread::sleep(Duration::from_millis(300));
-    let state_tx = tx.clone();
+    let c = cycle.clone();
     let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| match r.message {
-        Ok(s) => {
-            let _ = state_tx.send(Event::State(Box::new(s), Instant::now()));
-        }
+        Ok(s) => c.lock().expect("cycle").state(Box::new(s), Instant::now()),
         Err(e) => eprintln!("strata combiner: a State payload does not decode: {e}"),
     })?;
-    drop(tx);
-    let commands = bus.publisher_for::<Command>(&bus.keys().command(), args.lockstep)?;
     let statuses = bus.publisher_for::<Status>(&bus.keys().status(), args.lockstep)?;
     let _token = bus.alive_token(Role::Combiner, &args.id)?;
     eprintln!(
@@ -164,99 +168,138 @@ pub fn run(args: Args) -> Result<(), Exit> {
         if args.lockstep { "lockstep" } else { "realtime" }
     );
 
+    // The callbacks combine as soon as the last awaited contribution is in; this thread
+    // only ends waits that time out and sends Status. It wakes when the wait for the
+    // pending State ends, or, with none pending, when the next State's wait would end if
+    // it came on time: once per cycle in the steady state.
+    let tick = Duration::from_secs_f64(dt);
     let status_period = Duration::from_secs_f64(1.0 / args.status_hz);
     let mut next_status = Instant::now();
     let mut status_seq = 0u64;
-    let mut pending: Option<(Box<State>, Instant)> = None;
-    let mut last: Option<Command> = None;
-    let mut skipped = 0u64;
-    let (mut latency_ns, mut compute_ns) = (0u64, 0u64);
-    let mut refusals = RefusalLog::default();
-
     while !stop.load(Ordering::SeqCst) {
-        let now = Instant::now();
-        let mut timeout = next_status.saturating_duration_since(now).min(Duration::from_millis(100));
-        if let Some((_, arrived)) = &pending {
-            timeout = timeout.min((*arrived + wait).saturating_duration_since(now));
-        }
-        // Take every event that has arrived, not just one: under load a backlog would
-        // otherwise make each answer later than the last. Only the newest State counts.
-        let mut next = match rx.recv_timeout(timeout) {
-            Ok(event) => Some(event),
-            Err(mpsc::RecvTimeoutError::Timeout) => None,
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
+        let wake = {
+            let mut c = cycle.lock().expect("cycle");
+            if let Some(e) = c.failed.take() {
+                return Err(e);
+            }
+            c.combine_if_due();
+            let now = Instant::now();
+            if now >= next_status {
+                let mut status = c.machine.status(status_seq);
+                status.latency_ns = c.latency_ns;
+                status.compute_ns = c.compute_ns;
+                status.deadline_misses += c.skipped;
+                statuses.put(&status)?;
+                status_seq += 1;
+                next_status += status_period;
+                if next_status < now {
+                    next_status = now + status_period;
+                }
+            }
+            let wake = match (&c.pending, c.last_arrival) {
+                (Some((_, arrived)), _) => *arrived + wait,
+                (None, Some(last)) if now.duration_since(last) < 10 * tick => (last + tick + wait).max(now + tick / 4),
+                (None, _) => now + Duration::from_millis(10),
+            };
+            wake.min(next_status)
         };
-        while let Some(event) = next.take() {
-            match event {
-                Event::State(state, arrived) => {
-                    let answered = last.as_ref().map(|c| c.seq);
-                    if answered.is_some_and(|a| state.seq == a) {
-                        // The hardware repeats a State we answered: repeat the answer.
-                        if let Some(c) = &last {
-                            commands.put(c)?;
-                        }
-                    } else if pending.as_ref().is_some_and(|(p, _)| p.seq == state.seq) {
-                        // A repeat of the State being waited on.
-                    } else {
-                        if let Some((old, _)) = &pending {
-                            if args.lockstep {
-                                eprintln!("strata combiner: State {} replaced State {} before it was answered", state.seq, old.seq);
-                            }
-                            skipped += 1;
-                        }
-                        pending = Some((state, arrived));
-                    }
-                }
-                Event::Contribution(id, payload) => {
-                    if let Err(refusal) = machine.contribution(&id, payload) {
-                        refusals.log(&refusal);
-                    }
-                }
-                Event::Alive(l) => {
-                    eprintln!("strata combiner: task {} {}", l.id, if l.alive { "alive" } else { "gone (liveliness)" });
-                    machine.alive(&l.id, l.alive);
-                }
-            }
-            next = rx.try_recv().ok();
-        }
-        // Combine when nobody is awaited any more or the wait is over; the first State
-        // waits for every `--expect`ed task without a time limit.
-        let due = pending.as_ref().is_some_and(|(s, arrived)| {
-            let expected = last.is_some() || args.expect.iter().all(|id| machine.has_answered(id, s.seq));
-            expected && (machine.waiting_for(s.seq).is_empty() || arrived.elapsed() >= wait)
-        });
-        if due {
-            let (state, arrived) = pending.take().expect("due implies pending");
-            let started = Instant::now();
-            match machine.cycle(&state) {
-                Ok(cycle) => {
-                    compute_ns = ns(started.elapsed());
-                    commands.put(&cycle.command)?;
-                    latency_ns = ns(arrived.elapsed());
-                    for id in &cycle.joined {
-                        eprintln!("strata combiner: task {id} joined at State {}", state.seq);
-                    }
-                    for id in &cycle.left {
-                        eprintln!("strata combiner: task {id} left at State {}", state.seq);
-                    }
-                    last = Some(cycle.command);
-                }
-                Err(e) => eprintln!("strata combiner: refused {e}"),
-            }
-        }
-        if Instant::now() >= next_status {
-            let mut status = machine.status(status_seq);
-            status.latency_ns = latency_ns;
-            status.compute_ns = compute_ns;
-            status.deadline_misses += skipped;
-            statuses.put(&status)?;
-            status_seq += 1;
-            next_status += status_period;
-            if next_status < Instant::now() {
-                next_status = Instant::now() + status_period;
-            }
+        std::thread::sleep(wake.saturating_duration_since(Instant::now()));
+    }
+    let cycles = cycle.lock().expect("cycle").machine.status(0).cycles;
+    eprintln!("strata combiner {}: stopped after {cycles} cycles", args.id);
+    Ok(())
+}
+
+/// The node's state between the zenoh callbacks (State, contributions, liveliness) and the
+/// main thread (timeouts, Status).
+struct Cycle {
+    machine: Combiner,
+    commands: Publisher<Command>,
+    lockstep: bool,
+    expect: Vec<String>,
+    /// How long after its arrival a State is combined at the latest.
+    wait: Duration,
+    /// The State being waited on, and when it arrived.
+    pending: Option<(Box<State>, Instant)>,
+    /// The last Command sent (a repeated State gets it again).
+    last: Option<Command>,
+    last_arrival: Option<Instant>,
+    /// States replaced before they were answered (deadline misses).
+    skipped: u64,
+    latency_ns: u64,
+    compute_ns: u64,
+    refusals: RefusalLog,
+    /// A publish failed: the node stops with this.
+    failed: Option<Exit>,
+}
+
+impl Cycle {
+    fn publish(&mut self, command: &Command) {
+        if let Err(e) = self.commands.put(command) {
+            self.failed.get_or_insert(e.into());
         }
     }
-    eprintln!("strata combiner {}: stopped after {} cycles", args.id, machine.status(0).cycles);
-    Ok(())
+
+    fn state(&mut self, state: Box<State>, arrived: Instant) {
+        self.last_arrival = Some(arrived);
+        if self.last.as_ref().is_some_and(|c| c.seq == state.seq) {
+            // The hardware repeats a State we answered: repeat the answer.
+            let c = self.last.clone().expect("checked");
+            self.publish(&c);
+            return;
+        }
+        if self.pending.as_ref().is_some_and(|(p, _)| p.seq == state.seq) {
+            return; // a repeat of the State being waited on
+        }
+        if let Some((old, _)) = &self.pending {
+            if self.lockstep {
+                eprintln!("strata combiner: State {} replaced State {} before it was answered", state.seq, old.seq);
+            }
+            self.skipped += 1;
+        }
+        self.pending = Some((state, arrived));
+        self.combine_if_due();
+    }
+
+    fn contribution(&mut self, id: &str, payload: Result<Contribution, String>) {
+        if let Err(refusal) = self.machine.contribution(id, payload) {
+            self.refusals.log(&refusal);
+        }
+        self.combine_if_due();
+    }
+
+    fn alive(&mut self, l: Liveliness) {
+        eprintln!("strata combiner: task {} {}", l.id, if l.alive { "alive" } else { "gone (liveliness)" });
+        self.machine.alive(&l.id, l.alive);
+        self.combine_if_due();
+    }
+
+    /// Combines the pending State when nobody is awaited any more or its wait is over; the
+    /// first State waits for every `--expect`ed task without a time limit.
+    fn combine_if_due(&mut self) {
+        let due = self.pending.as_ref().is_some_and(|(s, arrived)| {
+            let expected = self.last.is_some() || self.expect.iter().all(|id| self.machine.has_answered(id, s.seq));
+            expected && (self.machine.waiting_for(s.seq).is_empty() || arrived.elapsed() >= self.wait)
+        });
+        if !due {
+            return;
+        }
+        let (state, arrived) = self.pending.take().expect("due implies pending");
+        let started = Instant::now();
+        match self.machine.cycle(&state) {
+            Ok(cycle) => {
+                self.compute_ns = ns(started.elapsed());
+                self.publish(&cycle.command);
+                self.latency_ns = ns(arrived.elapsed());
+                for id in &cycle.joined {
+                    eprintln!("strata combiner: task {id} joined at State {}", state.seq);
+                }
+                for id in &cycle.left {
+                    eprintln!("strata combiner: task {id} left at State {}", state.seq);
+                }
+                self.last = Some(cycle.command);
+            }
+            Err(e) => eprintln!("strata combiner: refused {e}"),
+        }
+    }
 }

@@ -8,7 +8,9 @@
 //! Every State: A, λ and σ̃ from strata-core for the task's own frame, from q, q̇ and q_v
 //! in the State (measured wrench and torques for `feedback = "measured"`), at
 //! t = State.time − time of the first State seen; published as a Contribution stamped with
-//! the State's seq. When several States queued up, only the newest is answered; a repeated State gets the same answer again.
+//! the State's seq. The answer is computed in the zenoh callback that received the State
+//! (a thread hop costs a context switch per cycle, and those, not the math, are most of a
+//! task's CPU); a repeated State gets the same answer again.
 //!
 //! `from_constraint` (Table VI): σ_d = magnitude·d with d from the newest Constraint whose
 //! seq (the State it answers) is at most the State's seq, turned from the world into the
@@ -23,7 +25,7 @@
 use crate::config::{self, TaskConfig};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{stop_flag, BusArgs, Exit, Role};
 use strata_core::{Base, RobotModel, RobotState, Task};
@@ -172,11 +174,113 @@ pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, stiffness: &[
     Ok(c)
 }
 
-enum Event {
-    State(Box<State>),
-    Constraint(Constraint),
-    /// The estimator's token appeared (true) or vanished.
-    EstimatorAlive(bool),
+/// Everything a task needs to answer a State, shared by the zenoh callbacks (which answer
+/// at once, on zenoh's receiving thread: no hop to another thread on the cycle's path) and
+/// the main thread (which only handles the lockstep wait for a Constraint timing out).
+struct Responder {
+    id: String,
+    model: RobotModel,
+    stiffness: Vec<f64>,
+    task: Task,
+    publisher: strata_bus::Publisher<Contribution>,
+    constraints: Option<Constraints>,
+    lockstep: bool,
+    constraint_wait: f64,
+    source: Option<Source>,
+    t0: Option<f64>,
+    last_error: Option<String>,
+    /// The newest State not answered yet (lockstep, waiting for its Constraint).
+    pending: Option<Box<State>>,
+    waiting_since: Option<Instant>,
+    /// A publish failed: the node stops with this.
+    failed: Option<Exit>,
+}
+
+impl Responder {
+    fn state(&mut self, s: State) {
+        // Each State is answered as it arrives (zenoh keeps one publisher's samples in
+        // order; a lower seq than the last one is a hardware that started over). Only a
+        // State still waiting for its Constraint is replaced by a newer one.
+        if self.pending.as_ref().is_some_and(|p| s.seq < p.seq) {
+            return;
+        }
+        self.pending = Some(Box::new(s));
+        self.answer();
+    }
+
+    fn constraint(&mut self, c: Constraint) {
+        let cs = self.constraints.as_mut().expect("subscribed only with from_constraint");
+        let d = c.direction;
+        let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if !(norm.is_finite() && norm > 1e-9 && c.confidence.is_finite()) {
+            eprintln!("strata task {}: refused Constraint {} from {}: direction {d:?} is not usable", self.id, c.seq, c.estimator_id);
+            return;
+        }
+        let unit = [d[0] / norm, d[1] / norm, d[2] / norm];
+        cs.insert(Constraint { direction: unit, ..c });
+        self.answer();
+    }
+
+    fn estimator_alive(&mut self, alive: bool) {
+        let cs = self.constraints.as_mut().expect("watched only with from_constraint");
+        if cs.alive != Some(alive) {
+            eprintln!("strata task {}: estimator '{}' {}", self.id, cs.from.estimator, if alive { "is alive" } else { "is gone" });
+        }
+        cs.alive = Some(alive);
+        self.answer();
+    }
+
+    /// Answers the pending State unless, in lockstep, its Constraint is still awaited.
+    fn answer(&mut self) {
+        let Some(seq) = self.pending.as_ref().map(|s| s.seq) else { return };
+        if let (Some(cs), true) = (self.constraints.as_mut(), self.lockstep) {
+            // Deterministic: State k is answered with the Constraint of State k.
+            if !cs.has(seq) && cs.alive != Some(false) && !cs.hung {
+                let since = *self.waiting_since.get_or_insert_with(Instant::now);
+                let limit = self.constraint_wait * if cs.alive.is_none() { 30.0 } else { 1.0 };
+                if since.elapsed().as_secs_f64() < limit {
+                    return;
+                }
+                eprintln!("strata task {}: no Constraint for State {seq} within {limit} s; σ_d = 0 until one arrives", self.id);
+                cs.hung = true;
+            }
+        }
+        self.waiting_since = None;
+        let state = self.pending.take().expect("checked above");
+        if let Some(cs) = &self.constraints {
+            let (desired, now) = cs.desired(state.seq);
+            let changed = match (&self.source, &now) {
+                (Some(Source::Estimate(_)), Source::Estimate(_)) => false,
+                (old, new) => old.as_ref() != Some(new),
+            };
+            if changed {
+                match &now {
+                    Source::Estimate(c) => eprintln!("strata task {}: State {}: σ_d from estimator '{}' (Constraint {c})", self.id, state.seq, cs.from.estimator),
+                    Source::Fallback(why) => eprintln!("strata task {}: State {}: σ_d = 0 ({why})", self.id, state.seq),
+                }
+            }
+            self.source = Some(now);
+            self.task.spec.desired.base = Base::Constant(desired);
+        }
+        // A lockstep hardware repeats State(k) while it waits; the answer is repeated too
+        // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
+        // which lets a combiner that started late find it.
+        let start = *self.t0.get_or_insert(state.time);
+        match contribution(&mut self.task, &self.id, &self.model, &self.stiffness, &state, state.time - start) {
+            Ok(c) => {
+                self.last_error = None;
+                if let Err(e) = self.publisher.put(&c) {
+                    self.failed.get_or_insert(e.into());
+                }
+            }
+            Err(e) => {
+                if self.last_error.as_deref() != Some(e.as_str()) {
+                    eprintln!("strata task {}: {e}", self.id);
+                }
+                self.last_error = Some(e);
+            }
+        }
+    }
 }
 
 /// Runs the node until SIGINT/SIGTERM.
@@ -191,46 +295,11 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let model = robot_model(&model_msg)?;
     let TaskConfig { id, spec, from_constraint } =
         raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref()).map_err(|e| Exit::Input(e.to_string()))?;
-    let stiffness = model_msg.stiffness.clone();
-
-    let publisher = bus.publisher_for::<Contribution>(&bus.keys().task(&id), args.lockstep)?;
-    let (tx, rx) = mpsc::channel::<Event>();
-    let state_tx = tx.clone();
-    let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| match r.message {
-        Ok(s) => {
-            let _ = state_tx.send(Event::State(Box::new(s)));
-        }
-        Err(e) => eprintln!("strata task: a State payload does not decode: {e}"),
-    })?;
-    let _constraints = match &from_constraint {
-        Some(fc) => {
-            let key = bus.keys().constraint(&fc.estimator);
-            let ctx = tx.clone();
-            let sub = bus.subscribe::<Constraint, _>(&key, move |r| match r.message {
-                Ok(c) => {
-                    let _ = ctx.send(Event::Constraint(c));
-                }
-                Err(e) => eprintln!("strata task: a Constraint payload does not decode: {e}"),
-            })?;
-            let atx = tx.clone();
-            let estimator = fc.estimator.clone();
-            let alive = bus.watch_alive(Some(Role::Estimator), move |l| {
-                if l.id == estimator {
-                    let _ = atx.send(Event::EstimatorAlive(l.alive));
-                }
-            })?;
-            Some((sub, alive))
-        }
-        None => None,
-    };
-    drop(tx);
-    let _token = bus.alive_token(Role::Task, &id)?;
-    eprintln!("strata task {id}: priority {}, {} rows, publishing on {}", spec.priority, spec.subspace.rows(), bus.keys().task(&id));
 
     let base = &model_msg.base_pose;
     let [x, y, z, w] = base.orientation;
     let to_base = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).inverse();
-    let mut constraints = from_constraint.clone().map(|from| Constraints {
+    let constraints = from_constraint.clone().map(|from| Constraints {
         from,
         received: Default::default(),
         alive: None,
@@ -238,95 +307,59 @@ pub fn run(args: Args) -> Result<(), Exit> {
         max_age: args.constraint_max_age,
         to_base,
     });
-    let mut source: Option<Source> = None;
-    let mut task = Task::new(spec);
-    let mut t0: Option<f64> = None;
-    let mut last_error: Option<String> = None;
-    let mut pending: Option<Box<State>> = None;
-    let mut waiting_since: Option<Instant> = None;
+    eprintln!("strata task {id}: priority {}, {} rows, publishing on {}", spec.priority, spec.subspace.rows(), bus.keys().task(&id));
+    let responder = Arc::new(Mutex::new(Responder {
+        id: id.clone(),
+        model,
+        stiffness: model_msg.stiffness.clone(),
+        task: Task::new(spec),
+        publisher: bus.publisher_for::<Contribution>(&bus.keys().task(&id), args.lockstep)?,
+        constraints,
+        lockstep: args.lockstep,
+        constraint_wait: args.constraint_wait,
+        source: None,
+        t0: None,
+        last_error: None,
+        pending: None,
+        waiting_since: None,
+        failed: None,
+    }));
+    let _constraints = match &from_constraint {
+        Some(fc) => {
+            let r = responder.clone();
+            let sub = bus.subscribe::<Constraint, _>(&bus.keys().constraint(&fc.estimator), move |m| match m.message {
+                Ok(c) => r.lock().expect("responder").constraint(c),
+                Err(e) => eprintln!("strata task: a Constraint payload does not decode: {e}"),
+            })?;
+            let r = responder.clone();
+            let estimator = fc.estimator.clone();
+            let alive = bus.watch_alive(Some(Role::Estimator), move |l| {
+                if l.id == estimator {
+                    r.lock().expect("responder").estimator_alive(l.alive);
+                }
+            })?;
+            Some((sub, alive))
+        }
+        None => None,
+    };
+    let r = responder.clone();
+    let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |m| match m.message {
+        Ok(s) => r.lock().expect("responder").state(s),
+        Err(e) => eprintln!("strata task: a State payload does not decode: {e}"),
+    })?;
+    let _token = bus.alive_token(Role::Task, &id)?;
+
     while !stop.load(Ordering::SeqCst) {
-        let timeout = Duration::from_millis(if pending.is_some() { 5 } else { 100 });
-        let mut events = Vec::new();
-        match rx.recv_timeout(timeout) {
-            Ok(e) => events.push(e),
-            Err(mpsc::RecvTimeoutError::Timeout) => {}
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        }
-        // Take everything queued; answer only the newest State.
-        events.extend(rx.try_iter());
-        for event in events {
-            match event {
-                Event::State(s) => {
-                    if pending.as_ref().is_none_or(|n| s.seq >= n.seq) {
-                        pending = Some(s);
-                    }
-                }
-                Event::Constraint(c) => {
-                    let cs = constraints.as_mut().expect("subscribed only with from_constraint");
-                    let d = c.direction;
-                    let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-                    if !(norm.is_finite() && norm > 1e-9 && c.confidence.is_finite()) {
-                        eprintln!("strata task {id}: refused Constraint {} from {}: direction {d:?} is not usable", c.seq, c.estimator_id);
-                        continue;
-                    }
-                    let unit = [d[0] / norm, d[1] / norm, d[2] / norm];
-                    cs.insert(Constraint { direction: unit, ..c });
-                }
-                Event::EstimatorAlive(a) => {
-                    let cs = constraints.as_mut().expect("watched only with from_constraint");
-                    if cs.alive != Some(a) {
-                        eprintln!("strata task {id}: estimator '{}' {}", cs.from.estimator, if a { "is alive" } else { "is gone" });
-                    }
-                    cs.alive = Some(a);
-                }
+        let waiting = {
+            let mut r = responder.lock().expect("responder");
+            if let Some(e) = r.failed.take() {
+                return Err(e);
             }
-        }
-        let Some(seq) = pending.as_ref().map(|s| s.seq) else { continue };
-        if let (Some(cs), true) = (constraints.as_mut(), args.lockstep) {
-            // Deterministic: State k is answered with the Constraint of State k.
-            if !cs.has(seq) && cs.alive != Some(false) && !cs.hung {
-                let since = *waiting_since.get_or_insert_with(Instant::now);
-                let limit = args.constraint_wait * if cs.alive.is_none() { 30.0 } else { 1.0 };
-                if since.elapsed().as_secs_f64() < limit {
-                    continue;
-                }
-                eprintln!("strata task {id}: no Constraint for State {seq} within {limit} s; σ_d = 0 until one arrives");
-                cs.hung = true;
-            }
-        }
-        waiting_since = None;
-        let state = pending.take().expect("checked above");
-        if let Some(cs) = &constraints {
-            let (desired, now) = cs.desired(state.seq);
-            let changed = match (&source, &now) {
-                (Some(Source::Estimate(_)), Source::Estimate(_)) => false,
-                (old, new) => old.as_ref() != Some(new),
-            };
-            if changed {
-                match &now {
-                    Source::Estimate(c) => eprintln!("strata task {id}: State {}: σ_d from estimator '{}' (Constraint {c})", state.seq, cs.from.estimator),
-                    Source::Fallback(why) => eprintln!("strata task {id}: State {}: σ_d = 0 ({why})", state.seq),
-                }
-            }
-            source = Some(now);
-            task.spec.desired.base = Base::Constant(desired);
-        }
-        // A lockstep hardware repeats State(k) while it waits; the answer is repeated too
-        // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
-        // which lets a combiner that started late find it.
-        let start = *t0.get_or_insert(state.time);
-        match contribution(&mut task, &id, &model, &stiffness, &state, state.time - start) {
-            Ok(c) => {
-                last_error = None;
-                publisher.put(&c)?;
-            }
-            Err(e) => {
-                if last_error.as_deref() != Some(e.as_str()) {
-                    eprintln!("strata task {id}: {e}");
-                }
-                last_error = Some(e);
-            }
-        }
+            // A lockstep wait for a Constraint that never comes ends here.
+            r.answer();
+            r.pending.is_some()
+        };
+        std::thread::sleep(Duration::from_millis(if waiting { 5 } else { 100 }));
     }
     eprintln!("strata task {id}: stopped");
     Ok(())
