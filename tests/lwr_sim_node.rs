@@ -290,3 +290,43 @@ fn pressing_on_the_flexible_surface_the_state_wrench_matches_truth_and_the_model
     let plate = truth.objects.iter().find(|o| o.object == "surface").expect("the plate's joint");
     assert!(plate.position > 0.0, "the plate is pressed in ({} m)", plate.position);
 }
+
+#[test]
+fn a_realtime_hardware_stalled_for_200_ms_resumes_on_its_period_instead_of_catching_up() {
+    let mut set = Set::start("lwr-sim-stall");
+    let bus = set.client();
+    let (tx, rx) = mpsc::channel();
+    let _sub = bus
+        .subscribe::<State, _>(&bus.keys().state(), move |r| {
+            let _ = tx.send((Instant::now(), r.message.expect("State decodes")));
+        })
+        .unwrap();
+    let sim = lwr_sim(&mut set, &[]);
+    recv(&rx, "first State", LONG);
+    std::thread::sleep(Duration::from_millis(500));
+    // The machine taking the process away, as a hypervisor does: SIGSTOP for 200 ms.
+    set.proc(sim).signal("STOP");
+    std::thread::sleep(Duration::from_millis(200));
+    set.proc(sim).signal("CONT");
+    let mut seen: Vec<(Instant, State)> = Vec::new();
+    let end = Instant::now() + Duration::from_millis(800);
+    while Instant::now() < end {
+        if let Ok(s) = rx.recv_timeout(Duration::from_millis(50)) {
+            seen.push(s);
+        }
+    }
+    let gap = seen.windows(2).position(|w| w[1].0 - w[0].0 > Duration::from_millis(100)).expect("the stop shows as a gap in the States");
+    let resumed = seen[gap + 1].0;
+    // Catching up would publish the ≈ 100 missed ticks back to back; restarting the schedule
+    // publishes one per 2 ms period: ≈ 10 in the first 20 ms.
+    let burst = seen[gap + 1..].iter().filter(|(at, _)| *at - resumed < Duration::from_millis(20)).count();
+    assert!(burst <= 25, "{burst} States in the first 20 ms after the stall: the hardware caught up instead of restarting its schedule");
+    // Simulated time goes on one period per tick, without a jump.
+    for w in seen.windows(2) {
+        assert_eq!(w[1].1.seq, w[0].1.seq + 1, "every tick is published");
+        assert!((w[1].1.time - w[0].1.time - 0.002).abs() < 1e-9, "State.time advances one period per tick");
+    }
+    set.proc(sim).terminate(LONG);
+    let log = set.proc(sim).log_text();
+    assert!(log.contains("the schedule restarts from now"), "the restart is logged:\n{log}");
+}

@@ -3,7 +3,9 @@
 //! Every tick k it publishes State(k) and Truth(k); it applies the q_v of Command(k)
 //! at tick k + 1. In **lockstep** it steps only once Command(k) has arrived (and
 //! republishes State(k) while it waits, so a late combiner finds it); in **realtime**
-//! it ticks on the wall clock and applies the newest valid command. Safety (§2): a
+//! it ticks on the wall clock and applies the newest valid command that arrived before the
+//! tick. A tick that starts more than a period late (the machine stalled the process)
+//! restarts the schedule from now rather than catching up with a burst of ticks. Safety (§2): a
 //! command with the wrong n, a non-finite number, a target beyond the joint limits or a
 //! step beyond `max_step_rad` is refused, logged and counted, never applied; after
 //! `watchdog` ticks without a valid command the node holds its last q_v and says so in
@@ -16,7 +18,7 @@ use crate::{LwrSim, SimConfig, Step};
 use serde::Deserialize;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc;
+use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{stop_flag, BusArgs, Exit, Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
@@ -245,9 +247,17 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let state_pub = bus.publisher_for::<State>(&keys.state(), args.lockstep)?;
     let truth_pub = bus.publisher_for::<Truth>(&keys.truth(), args.lockstep)?;
     let base = sim.config().base_pose.isometry();
-    let (tx, commands) = mpsc::channel::<Received<Command>>();
+    // Commands queue up here; the tick takes them all at its deadline. In realtime nothing
+    // wakes this thread when one arrives (it sleeps to the deadline anyway: a wake-up per
+    // Command would cost a context switch per cycle); in lockstep the arrival is signalled.
+    let inbox = Arc::new((Mutex::new(Vec::<Received<Command>>::new()), Condvar::new()));
+    let queued = inbox.clone();
+    let signal = args.lockstep;
     let _command_sub = bus.subscribe::<Command, _>(&keys.command(), move |r| {
-        let _ = tx.send(r);
+        queued.0.lock().expect("inbox").push(r);
+        if signal {
+            queued.1.notify_one();
+        }
     })?;
     let _token = bus.alive_token(Role::Hardware, &args.id)?;
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
@@ -262,7 +272,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mut rejected_total: u64 = 0;
     let mut rejected_last = false;
     let ticks_total = args.duration.map(|d| (d / period).round() as u64);
-    let started = Instant::now();
+    let period_d = Duration::from_secs_f64(period);
+    // When Command(seq) is due: the start of the next tick.
+    let mut deadline = Instant::now();
+    let mut late_restarts: u64 = 0;
 
     loop {
         if stop.load(Ordering::SeqCst) || ticks_total.is_some_and(|t| seq >= t) {
@@ -289,56 +302,71 @@ pub fn run(args: Args) -> Result<(), Exit> {
 
         // Wait for Command(seq): forever in lockstep (republishing), until the next tick in
         // realtime.
-        let deadline = started + Duration::from_secs_f64(period * (seq + 1) as f64);
+        deadline += period_d;
         let mut next: Option<Vec<f64>> = None;
         let mut republish = Instant::now() + Duration::from_millis(50);
-        loop {
-            let wait = if args.lockstep {
-                Duration::from_millis(10)
-            } else {
-                deadline.saturating_duration_since(Instant::now())
+        'wait: loop {
+            let received = {
+                let (queue, arrived) = &*inbox;
+                let mut queue = queue.lock().expect("inbox");
+                if args.lockstep {
+                    if queue.is_empty() {
+                        queue = arrived.wait_timeout(queue, Duration::from_millis(10)).expect("inbox").0;
+                    }
+                } else {
+                    drop(queue);
+                    std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+                    queue = inbox.0.lock().expect("inbox");
+                }
+                std::mem::take(&mut *queue)
             };
-            match commands.recv_timeout(wait) {
-                Ok(received) => {
-                    let verdict = match received.message {
-                        Err(e) => Err(Refusal::Invalid(format!("payload does not decode: {e}"))),
-                        Ok(cmd) if cmd.seq > seq || (args.lockstep && cmd.seq != seq) => {
-                            if cmd.seq < seq {
-                                continue; // a late answer to an older State: superseded, not an error
-                            }
-                            Err(Refusal::WrongSeq { seq: cmd.seq, expected: seq })
+            for received in received {
+                let verdict = match received.message {
+                    Err(e) => Err(Refusal::Invalid(format!("payload does not decode: {e}"))),
+                    Ok(cmd) if cmd.seq > seq || (args.lockstep && cmd.seq != seq) => {
+                        if cmd.seq < seq {
+                            continue; // a late answer to an older State: superseded, not an error
                         }
-                        Ok(cmd) => check_command(&cmd, &applied, &limits, config.max_step_rad).map(|()| cmd),
-                    };
-                    match verdict {
-                        Ok(cmd) => {
-                            command_seq = cmd.seq;
-                            next = Some(cmd.q_v);
-                            if args.lockstep {
-                                break;
-                            }
-                        }
-                        Err(refusal) => {
-                            rejected_total += 1;
-                            rejected_last = true;
-                            eprintln!("strata lwr-sim: refused a command ({refusal}); {rejected_total} refused so far");
-                        }
+                        Err(Refusal::WrongSeq { seq: cmd.seq, expected: seq })
+                    }
+                    Ok(cmd) => check_command(&cmd, &applied, &limits, config.max_step_rad).map(|()| cmd),
+                };
+                match verdict {
+                    Ok(cmd) => {
+                        command_seq = cmd.seq;
+                        next = Some(cmd.q_v);
+                    }
+                    Err(refusal) => {
+                        rejected_total += 1;
+                        rejected_last = true;
+                        eprintln!("strata lwr-sim: refused a command ({refusal}); {rejected_total} refused so far");
                     }
                 }
-                Err(mpsc::RecvTimeoutError::Timeout) => {
-                    if !args.lockstep {
-                        break;
-                    }
-                    if stop.load(Ordering::SeqCst) {
-                        return Ok(());
-                    }
-                    if Instant::now() >= republish {
-                        state_pub.put(&state)?;
-                        republish = Instant::now() + Duration::from_millis(50);
-                    }
-                }
-                Err(mpsc::RecvTimeoutError::Disconnected) => return Err(Exit::Failure("command subscription closed".into())),
             }
+            if !args.lockstep || next.is_some() {
+                break 'wait;
+            }
+            if stop.load(Ordering::SeqCst) {
+                return Ok(());
+            }
+            if Instant::now() >= republish {
+                state_pub.put(&state)?;
+                republish = Instant::now() + Duration::from_millis(50);
+            }
+        }
+        // A tick that starts more than a period late (the machine stalled this process)
+        // starts the schedule over from now instead of catching up with a burst of ticks
+        // that no controller could answer in time: the simulated world pauses with it.
+        if !args.lockstep && Instant::now() > deadline + period_d {
+            late_restarts += 1;
+            if late_restarts <= 5 || late_restarts % 100 == 0 {
+                eprintln!(
+                    "strata lwr-sim: tick {} started {:.1} ms late; the schedule restarts from now ({late_restarts} so far)",
+                    seq + 1,
+                    (Instant::now() - deadline).as_secs_f64() * 1e3
+                );
+            }
+            deadline = Instant::now();
         }
         match next {
             Some(q_v) => {
@@ -358,6 +386,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
         last = sim.step(&applied);
         seq += 1;
     }
-    eprintln!("strata lwr-sim: stopped after {seq} ticks ({:.3} s simulated); {rejected_total} commands refused", last.time);
+    eprintln!(
+        "strata lwr-sim: stopped after {seq} ticks ({:.3} s simulated); {rejected_total} commands refused; the schedule restarted {late_restarts} times",
+        last.time
+    );
     Ok(())
 }
