@@ -4,7 +4,8 @@
 //! baseline.
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000]
-//! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST]`
+//! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
+//! [--no-probe]`
 //!
 //! `--rt-priority P` runs every process (router, hardware, combiner, tasks) under
 //! SCHED_FIFO at P (`--rt-priority` of each role); `--rt-compare P` runs every set twice in
@@ -24,6 +25,11 @@
 //! the State → tasks → combiner → Command path as seen one hop downstream of the hardware
 //! (the hop common to both cancels to first order). The combiner's own view (State received
 //! → Command published, and its compute time) comes from Status, sampled at 200 Hz.
+//!
+//! Beside every run (see `platform.rs`): a stall probe per CPU, which tells the machine's
+//! own stalls from the software's misses, and each role's CPU time and context switches
+//! per cycle. `STRATA_BENCH_BIN=PATH` runs the sets with another build of `strata`, for
+//! an A/B comparison on the same machine at (nearly) the same time.
 //!
 //! Every process is a guard that is killed and reaped on drop, also on panic.
 
@@ -246,6 +252,8 @@ struct RunResult {
     cycles_in_stall: f64,
     /// CPU µs and context switches per cycle: router, hardware, combiner, mean task.
     cpu: [(f64, f64); 4],
+    /// All the set's CPU per cycle over what the machine has per cycle (cores × tick).
+    cpu_demand: f64,
 }
 
 /// One mode of one set: starts lwr-sim and the combiner, waits for commands, settles,
@@ -400,6 +408,11 @@ fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate:
     let task_uses: Vec<(f64, f64)> = (3..pids.len()).map(use_of).collect();
     let mean = |f: fn(&(f64, f64)) -> f64| task_uses.iter().map(f).sum::<f64>() / task_uses.len().max(1) as f64;
     res.cpu = [use_of(0), use_of(1), use_of(2), (mean(|u| u.0), mean(|u| u.1))];
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get()) as f64;
+    let total_us: f64 = (0..pids.len()).map(|i| use_of(i).0).filter(|u| u.is_finite()).sum();
+    // Per cycle of the window (lockstep: cycles are shorter than a tick).
+    let cycle_us = elapsed * 1e6 / cycles.max(1) as f64;
+    res.cpu_demand = total_us / (cores * cycle_us);
     res.obs = pcts(lat);
     res.obs_miss_n = missed;
     res.obs_miss = missed as f64 / keys.len().saturating_sub(1).max(1) as f64;
@@ -730,13 +743,14 @@ fn main() {
         platform::STALL_THRESHOLD.as_micros()
     );
     println!("CPU per cycle: utime + stime of the process over the window ÷ cycles (µs), and context switches per cycle; task = mean over the set's tasks.");
+    println!("CPU busy: the whole set's CPU time over the window ÷ (cores × window): above ≈ 100 % the set cannot keep its rate on this machine.");
     println!();
-    println!("| tasks | mode | stalls | longest stall (ms) | stalled (ms) | steal (ms) | misses (obs) | of them in a stall | cycles in a stall | router µs, sw | hardware µs, sw | combiner µs, sw | task µs, sw |");
-    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| tasks | mode | stalls | longest stall (ms) | stalled (ms) | steal (ms) | misses (obs) | of them in a stall | cycles in a stall | router µs, sw | hardware µs, sw | combiner µs, sw | task µs, sw | CPU busy |");
+    println!("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (n, label, r) in rows.iter().filter(|(_, _, r)| r.ok) {
         let c = |i: usize| format!("{}, {:.1}", f(r.cpu[i].0), r.cpu[i].1);
         println!(
-            "| {n} | {label} | {} | {:.1} | {:.1} | {:.0} | {} | {} | {:.2} % | {} | {} | {} | {} |",
+            "| {n} | {label} | {} | {:.1} | {:.1} | {:.0} | {} | {} | {:.2} % | {} | {} | {} | {} | {:.0} % |",
             r.stalls,
             r.stall_max_ms,
             r.stall_total_ms,
@@ -747,7 +761,8 @@ fn main() {
             c(0),
             c(1),
             c(2),
-            c(3)
+            c(3),
+            100.0 * r.cpu_demand
         );
     }
     for (arm_label, base) in &baselines {

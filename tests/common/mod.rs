@@ -13,6 +13,12 @@ use std::time::{Duration, Instant};
 use strata_bus::{Bus, BusOptions, Subscription};
 use strata_schemas::{Command as CommandMsg, Contribution, State, Status};
 
+/// The `strata` binary the processes run: this build's, or `$STRATA_BENCH_BIN` (the cycle
+/// bench against another build, for A/B comparisons on the same machine).
+pub fn strata_bin() -> String {
+    std::env::var("STRATA_BENCH_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_strata").to_owned())
+}
+
 /// A child process, killed (and continued first, if stopped) and reaped on drop.
 pub struct Proc {
     pub child: Child,
@@ -24,7 +30,7 @@ impl Proc {
     pub fn spawn(dir: &std::path::Path, name: &str, args: &[&str]) -> Proc {
         let log = dir.join(format!("{name}.log"));
         let err = File::create(&log).expect("log file");
-        let child = Command::new(env!("CARGO_BIN_EXE_strata"))
+        let child = Command::new(strata_bin())
             .args(args)
             .stdout(Stdio::null())
             .stderr(err)
