@@ -3,7 +3,7 @@
 //! and the same sets in lockstep mode; the raw zenoh round trip through the router as the
 //! baseline.
 //!
-//! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000]
+//! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
 //! [--no-probe]`
 //!
@@ -84,7 +84,9 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--rates" => {
-                o.rates = next(i).split(',').map(|s| s.trim().parse().expect("--rates 500,1000")).collect();
+                let v = next(i);
+                // `none`: lockstep only.
+                o.rates = if v == "none" { Vec::new() } else { v.split(',').map(|s| s.trim().parse().expect("--rates 500,1000 or none")).collect() };
                 i += 1;
             }
             "--no-lockstep" => o.lockstep = false,

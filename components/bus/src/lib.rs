@@ -7,7 +7,9 @@
 //!
 //! Topology: one zenoh router (`strata router`), every component a client of it. On
 //! loopback with multicast scouting off, peers neither find nor relay for each other, so
-//! the router is where all traffic meets.
+//! the router is where all traffic meets — unless components are linked directly as peers
+//! (`--listen` / several `--connect`, what `strata run --topology mesh` does for the
+//! cycle's hardware, tasks and combiner).
 
 pub mod keys;
 pub mod realtime;
@@ -79,6 +81,14 @@ impl BusOptions {
                 config.insert_json5("mode", mode).map_err(|e| setting("mode", e))?;
                 // Loopback deployments: no multicast discovery, the router is configured.
                 config.insert_json5("scouting/multicast/enabled", "false").map_err(|e| setting("scouting", e))?;
+                // Room for 16 express samples per link instead of zenoh's 2. With 2, a
+                // router fanning in many tasks' contributions waits up to 1 ms per sample for
+                // a slot and then drops it (cycle bench, 16 tasks at 500 Hz through the
+                // router: 35–45 % misses with 2, 6–7 % with 16; 64 tasks in lockstep: 3 → 58
+                // cycles/s). Batching the contributions instead (not express) did better
+                // still for 64 tasks in lockstep (≈ 200 cycles/s) but cost every realtime
+                // set ≈ 70 µs of p50 latency and more at p99, so every sample stays express.
+                config.insert_json5("transport/link/tx/queue/size/real_time", "16").map_err(|e| setting("queue", e))?;
                 config
             }
         };
@@ -550,4 +560,27 @@ pub fn stop_flag() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>, Exit
     ctrlc::set_handler(move || set.store(true, std::sync::atomic::Ordering::SeqCst))
         .map_err(|e| Exit::Failure(format!("cannot install the signal handler: {e}")))?;
     Ok(flag)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn real_time_queue(config: &zenoh::Config) -> String {
+        config.get_json("transport/link/tx/queue/size/real_time").expect("the key exists")
+    }
+
+    #[test]
+    fn sessions_and_the_deploy_configs_give_express_samples_16_queue_slots_per_link() {
+        let default = zenoh::Config::default();
+        assert_eq!(real_time_queue(&default), "2", "zenoh's own default, which stalls a router fanning in many tasks");
+        for options in [BusOptions::client("lwr", DEFAULT_ENDPOINT), BusOptions::router(DEFAULT_ENDPOINT)] {
+            assert_eq!(real_time_queue(&options.zenoh_config().unwrap()), "16", "{:?}", options.mode);
+        }
+        for file in ["client.json5", "router.json5"] {
+            let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/zenoh")).join(file);
+            let options = BusOptions { config: Some(path), ..BusOptions::client("lwr", DEFAULT_ENDPOINT) };
+            assert_eq!(real_time_queue(&options.zenoh_config().unwrap()), "16", "deploy/zenoh/{file}");
+        }
+    }
 }
