@@ -197,7 +197,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 }
             }
             let wake = match (&c.pending, c.last_arrival) {
-                (Some((_, arrived)), _) => *arrived + wait,
+                (Some((_, arrived)), _) if *arrived + wait > now => *arrived + wait,
+                // Past its wait and still pending: the first State, waiting for every
+                // `--expect`ed task; look again in a millisecond.
+                (Some(_), _) => now + Duration::from_millis(1),
                 (None, Some(last)) if now.duration_since(last) < 10 * tick => (last + tick + wait).max(now + tick / 4),
                 (None, _) => now + Duration::from_millis(10),
             };
