@@ -5,7 +5,7 @@
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
-//! [--no-probe]`
+//! [--no-probe] [--trace-misses N]`
 //!
 //! `--rt-priority P` runs every process (router, hardware, combiner, tasks) under
 //! SCHED_FIFO at P (`--rt-priority` of each role); `--rt-compare P` runs every set twice in
@@ -62,10 +62,12 @@ struct Opts {
     topologies: Vec<bool>,
     /// Run the platform stall probe beside the sets.
     probe: bool,
+    /// Print the timeline of the first N missed cycles of every run.
+    trace_misses: usize,
 }
 
 fn parse_opts() -> Opts {
-    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true };
+    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true, trace_misses: 0 };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     let mut seconds_given = false;
@@ -91,6 +93,10 @@ fn parse_opts() -> Opts {
             }
             "--no-lockstep" => o.lockstep = false,
             "--no-probe" => o.probe = false,
+            "--trace-misses" => {
+                o.trace_misses = next(i).parse().expect("--trace-misses N");
+                i += 1;
+            }
             "--topology" => {
                 o.topologies = match next(i).as_str() {
                     "router" => vec![false],
@@ -176,6 +182,7 @@ enum Ev {
     State(u64, Instant),
     Command(u64, Instant),
     Status(Box<Status>, Instant),
+    Contribution(String, u64, Instant),
 }
 
 /// Subscriptions of the observer; events go into one channel with their arrival time.
@@ -185,8 +192,24 @@ struct Observer {
 }
 
 impl Observer {
-    fn new(bus: &Bus) -> Observer {
+    /// With `trace`, the contributions too (they then also travel to the observer, which
+    /// adds a little traffic to the cycle: for `--trace-misses` only).
+    fn new(bus: &Bus, trace: bool) -> Observer {
         let (tx, rx) = mpsc::channel();
+        let mut subs = Vec::new();
+        if trace {
+            let t = tx.clone();
+            let keys = bus.keys().clone();
+            subs.push(
+                bus.subscribe::<strata_schemas::Contribution, _>(&bus.keys().all_tasks(), move |r| {
+                    let at = Instant::now();
+                    if let (Some(id), Ok(m)) = (keys.task_id_of(&r.key), r.message) {
+                        let _ = t.send(Ev::Contribution(id.to_owned(), m.state_seq, at));
+                    }
+                })
+                .unwrap(),
+            );
+        }
         let t = tx.clone();
         let s1 = bus
             .subscribe::<State, _>(&bus.keys().state(), move |r| {
@@ -214,7 +237,8 @@ impl Observer {
                 }
             })
             .unwrap();
-        Observer { rx, _subs: vec![s1, s2, s3] }
+        subs.extend([s1, s2, s3]);
+        Observer { rx, _subs: subs }
     }
 
     fn drain(&self) {
@@ -328,6 +352,7 @@ fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate:
     let mut states: BTreeMap<u64, Instant> = BTreeMap::new();
     let mut cmds: BTreeMap<u64, Instant> = BTreeMap::new();
     let mut statuses: Vec<(Status, Instant)> = Vec::new();
+    let mut contributions: BTreeMap<u64, Vec<(String, Instant)>> = BTreeMap::new();
     while Instant::now() < end {
         match obs.rx.recv_timeout(end.saturating_duration_since(Instant::now())) {
             Ok(Ev::State(k, at)) => {
@@ -337,6 +362,7 @@ fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate:
                 cmds.entry(k).or_insert(at);
             }
             Ok(Ev::Status(s, at)) => statuses.push((*s, at)),
+            Ok(Ev::Contribution(id, k, at)) => contributions.entry(k).or_default().push((id, at)),
             Err(_) => {}
         }
     }
@@ -389,6 +415,22 @@ fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate:
         if miss {
             missed += 1;
             missed_in_stall += stalled as usize;
+            if missed <= opts.trace_misses {
+                let us = |t: Instant| format!("{:+.0}", (t.saturating_duration_since(s_at).as_secs_f64() - s_at.saturating_duration_since(t).as_secs_f64()) * 1e6);
+                let tasks: Vec<String> = contributions.get(k).map_or(Vec::new(), |c| c.iter().map(|(id, at)| format!("{id} {}", us(*at))).collect());
+                let near: Vec<String> = stalls
+                    .iter()
+                    .filter(|st| st.from + st.length + Duration::from_millis(3) >= s_at && st.from <= s_at + Duration::from_millis(3))
+                    .map(|st| format!("cpu{} {} for {:.0}", st.cpu, us(st.from), st.length.as_secs_f64() * 1e6))
+                    .collect();
+                eprintln!(
+                    "           miss at State {k}: contributions [{}], Command {}, next State {}, stalls nearby [{}] (µs from State {k})",
+                    tasks.join(", "),
+                    cmds.get(k).map_or("never".into(), |c| us(*c)),
+                    next_state.map_or("—".into(), us),
+                    near.join(", ")
+                );
+            }
         }
     }
     let in_window: Vec<_> = stalls.iter().filter(|s| s.from >= start && s.from <= end).collect();
@@ -606,7 +648,7 @@ fn main() {
             })
             .unwrap(),
         };
-        let obs = Observer::new(&bus);
+        let obs = Observer::new(&bus, opts.trace_misses > 0);
         let (atx, arx) = mpsc::channel();
         let _alive = bus
             .watch_alive(Some(Role::Task), move |l| {
