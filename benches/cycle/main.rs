@@ -5,7 +5,7 @@
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
-//! [--no-probe] [--trace-misses N]`
+//! [--no-probe] [--trace-misses N] [--platform-only S]`
 //!
 //! `--rt-priority P` runs every process (router, hardware, combiner, tasks) under
 //! SCHED_FIFO at P (`--rt-priority` of each role); `--rt-compare P` runs every set twice in
@@ -64,10 +64,12 @@ struct Opts {
     probe: bool,
     /// Print the timeline of the first N missed cycles of every run.
     trace_misses: usize,
+    /// Only watch the machine for this many seconds (no sets).
+    platform_only: Option<f64>,
 }
 
 fn parse_opts() -> Opts {
-    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true, trace_misses: 0 };
+    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true, trace_misses: 0, platform_only: None };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     let mut seconds_given = false;
@@ -93,6 +95,10 @@ fn parse_opts() -> Opts {
             }
             "--no-lockstep" => o.lockstep = false,
             "--no-probe" => o.probe = false,
+            "--platform-only" => {
+                o.platform_only = Some(next(i).parse().expect("--platform-only SECONDS"));
+                i += 1;
+            }
             "--trace-misses" => {
                 o.trace_misses = next(i).parse().expect("--trace-misses N");
                 i += 1;
@@ -574,6 +580,31 @@ fn f(x: f64) -> String {
     }
 }
 
+/// `--platform-only S`: the stall probe alone on an otherwise idle machine.
+fn platform_only(probe: &StallProbe, seconds: f64) {
+    let steal_before = platform::steal_ms();
+    let start = Instant::now();
+    std::thread::sleep(Duration::from_secs_f64(seconds));
+    let end = Instant::now();
+    let stalls: Vec<_> = probe.between(start, end).into_iter().filter(|s| s.from >= start).collect();
+    let over = |ms: f64| stalls.iter().filter(|s| s.length.as_secs_f64() * 1e3 >= ms).count();
+    println!(
+        "platform, {seconds} s with nothing else of this bench running: probe threads SCHED_FIFO 99 {}; {} stalls ≥ {} µs ({}), {} ≥ 1 ms, {} ≥ 2 ms, {} ≥ 5 ms, longest {:.1} ms; steal {:.0} ms",
+        if probe.fifo { "(granted)" } else { "(refused: ordinary priority)" },
+        stalls.len(),
+        platform::STALL_THRESHOLD.as_micros(),
+        platform::per_cpu(&stalls),
+        over(1.0),
+        over(2.0),
+        over(5.0),
+        stalls.iter().map(|s| s.length.as_secs_f64() * 1e3).fold(0.0, f64::max),
+        match (steal_before, platform::steal_ms()) {
+            (Some(a), Some(b)) => b - a,
+            _ => f64::NAN,
+        }
+    );
+}
+
 fn main() {
     let opts = parse_opts();
     // The measuring end runs at the arms' priority in every arm (before any zenoh thread).
@@ -585,6 +616,10 @@ fn main() {
         strata_bus::realtime::set_fifo_priority(*p).unwrap_or_else(|e| panic!("--rt-priority {p}: {e}"));
     }
     let probe = if opts.probe { StallProbe::start() } else { StallProbe::off() };
+    if let Some(seconds) = opts.platform_only {
+        platform_only(&probe, seconds);
+        return;
+    }
     let t0 = Instant::now();
     println!(
         "cycle bench: tasks {:?}, rates {:?} Hz realtime{}, {} s measured per run after {} s settling",
