@@ -5,7 +5,10 @@
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
-//! [--no-probe] [--trace-misses N] [--platform-only S]`
+//! [--no-probe] [--trace-misses N] [--platform-only S] [--goals]`
+//!
+//! `--goals`: issue 4's goals — 4 tasks at 500 Hz for 60 s, realtime, mesh, with
+//! `--rt-compare`/`--cpus` as given — and a verdict for each.
 //!
 //! `--rt-priority P` runs every process (router, hardware, combiner, tasks) under
 //! SCHED_FIFO at P (`--rt-priority` of each role); `--rt-compare P` runs every set twice in
@@ -66,10 +69,12 @@ struct Opts {
     trace_misses: usize,
     /// Only watch the machine for this many seconds (no sets).
     platform_only: Option<f64>,
+    /// Check issue 4's goals and say whether each is met.
+    goals: bool,
 }
 
 fn parse_opts() -> Opts {
-    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true, trace_misses: 0, platform_only: None };
+    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true, trace_misses: 0, platform_only: None, goals: false };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     let mut seconds_given = false;
@@ -83,6 +88,7 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--quick" => quick = true,
+            "--goals" => o.goals = true,
             "--tasks" => {
                 o.tasks = next(i).split(',').map(|s| s.trim().parse().expect("--tasks 1,4,..")).collect();
                 i += 1;
@@ -127,6 +133,13 @@ fn parse_opts() -> Opts {
             other => eprintln!("cycle bench: ignoring argument {other}"),
         }
         i += 1;
+    }
+    if o.goals {
+        // Issue 4: 4 tasks at 500 Hz for 60 s, realtime, the default (mesh) topology.
+        (o.tasks, o.rates, o.lockstep, o.topologies) = (vec![4], vec![500.0], false, vec![true]);
+        if !seconds_given {
+            o.seconds = 60.0;
+        }
     }
     if quick {
         if !seconds_given {
@@ -853,6 +866,22 @@ fn main() {
             f(base.max),
             base.n
         );
+    }
+    if opts.goals {
+        println!();
+        for (n, label, r) in rows.iter().filter(|(n, l, _)| *n == 4 && l.starts_with("500 Hz")) {
+            let verdict = |ok: bool| if ok { "met" } else { "NOT met" };
+            println!("goal p99 ≤ 600 µs with {n} tasks ({label}): {} (p99 {} µs)", verdict(r.ok && r.obs.p99 <= 600.0), f(r.obs.p99));
+            println!(
+                "goal no deadline miss in {} s at 500 Hz with {n} tasks ({label}): {} ({} observer misses, {} of them during a platform stall; {} combiner misses)",
+                opts.seconds,
+                verdict(r.ok && r.obs_miss_n == 0 && r.status_miss_n == 0),
+                r.obs_miss_n,
+                r.obs_miss_in_stall,
+                r.status_miss_n
+            );
+        }
+        println!("goal cost no worse than linear in the task count: see `--seconds 10` over 1, 4, 16, 64 tasks (CPU per cycle per task process, compute ×1 column)");
     }
     println!("total {:.0} s", t0.elapsed().as_secs_f64());
 }
