@@ -26,5 +26,9 @@ python3 --version
 step "cargo test --workspace"
 cargo test --workspace --locked
 
+# The benchmarks are not run here (they measure, they do not assert), but they must build.
+step "cargo build --benches"
+cargo build --workspace --locked --benches
+
 step "python codec (schemas/python)"
 python3 -m unittest discover -s schemas/python
