@@ -21,11 +21,6 @@ use strata_lwr_sim::node::NodeConfig;
 use strata_lwr_sim::{LwrSim, Step};
 use strata_schemas::{Contribution, Matrix, Pose, State};
 
-fn pose_message(iso: &nalgebra::Isometry3<f64>) -> Pose {
-    let q = iso.rotation.coords;
-    Pose { position: iso.translation.vector.into(), orientation: [q.x, q.y, q.z, q.w] }
-}
-
 fn matrix(m: DMatrix<f64>) -> Matrix {
     Matrix { rows: m.nrows() as u32, cols: m.ncols() as u32, data: m.transpose().as_slice().to_vec() }
 }
@@ -42,8 +37,8 @@ fn state_of(model: &RobotModel, step: &Step, seq: u64) -> State {
         q_v: step.q_v.clone(),
         tau_measured: step.tau_measured.clone(),
         wrench: step.tool_wrench, // identity mount assumed (checked below)
-        tool_pose: pose_message(&frame_pose(model, &at_q, model.tip)),
-        tool_pose_virtual: pose_message(&frame_pose(model, &at_qv, model.tip)),
+        tool_pose: Pose::from_isometry(&frame_pose(model, &at_q, model.tip)),
+        tool_pose_virtual: Pose::from_isometry(&frame_pose(model, &at_qv, model.tip)),
         jacobian: matrix(jacobian(model, &at_q, model.tip)),
         jacobian_virtual: matrix(jacobian(model, &at_qv, model.tip)),
         flags: 0,

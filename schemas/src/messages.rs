@@ -103,6 +103,27 @@ impl Pose {
     };
 }
 
+#[cfg(feature = "nalgebra")]
+impl Pose {
+    /// The pose of an isometry (quaternion scalar last, as on the wire).
+    pub fn from_isometry(iso: &nalgebra::Isometry3<f64>) -> Pose {
+        let q = iso.rotation.coords; // nalgebra stores [x, y, z, w] too
+        Pose { position: iso.translation.vector.into(), orientation: [q.x, q.y, q.z, q.w] }
+    }
+
+    /// The rotation; the quaternion is normalised, so a slightly denormalised one on the
+    /// wire still gives a rotation.
+    pub fn rotation(&self) -> nalgebra::UnitQuaternion<f64> {
+        let [x, y, z, w] = self.orientation;
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z))
+    }
+
+    /// This pose as an isometry.
+    pub fn isometry(&self) -> nalgebra::Isometry3<f64> {
+        nalgebra::Isometry3::from_parts(nalgebra::Vector3::from(self.position).into(), self.rotation())
+    }
+}
+
 /// The robot's state at one hardware tick, published on `strata/{robot}/state`.
 ///
 /// `n` is the number of joints; every joint vector has length `n` and both
@@ -353,6 +374,22 @@ pub struct Model {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(feature = "nalgebra")]
+    #[test]
+    fn a_pose_turns_into_the_isometry_it_names_and_back() {
+        // 90° about z, scalar last on the wire: sin 45° = cos 45°.
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let pose = Pose { position: [1.0, 2.0, 3.0], orientation: [0.0, 0.0, h, h] };
+        let iso = pose.isometry();
+        let x = iso * nalgebra::Point3::new(1.0, 0.0, 0.0);
+        assert!((x - nalgebra::Point3::new(1.0, 3.0, 3.0)).norm() < 1e-12, "x axis goes to +y, then is moved: {x}");
+        let back = Pose::from_isometry(&iso);
+        assert_eq!(back.position, pose.position);
+        for (a, b) in back.orientation.iter().zip(pose.orientation) {
+            assert!((a - b).abs() < 1e-15, "{:?}", back.orientation);
+        }
+    }
 
     #[test]
     fn matrix_helpers() {

@@ -14,13 +14,13 @@
 
 use crate::config::Config;
 use crate::estimate::{Estimate, Estimator, Kind};
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::time::Duration;
 use strata_bus::{stop_flag, BusArgs, Exit, Role};
-use strata_schemas::{Constraint, ConstraintKind, Pose, State};
+use strata_schemas::{Constraint, ConstraintKind, State};
 
 /// Options of `strata estimator`.
 #[derive(clap::Args, Debug)]
@@ -36,15 +36,6 @@ pub struct Args {
     /// How long to wait for the hardware's Model (s).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub model_timeout: f64,
-}
-
-/// A Pose message as an isometry.
-pub fn isometry(p: &Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.orientation;
-    Isometry3::from_parts(
-        Translation3::new(p.position[0], p.position[1], p.position[2]),
-        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-    )
 }
 
 /// The Constraint message of an estimate.
@@ -77,7 +68,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
     let model = bus.wait_for_model(args.model_timeout, &stop)?;
-    let base = isometry(&model.base_pose);
+    let base = model.base_pose.isometry();
     let mut cfg = config.estimator.clone();
     // The guess is written in the robot base frame; the estimate lives in the world.
     cfg.initial_direction = base.rotation * cfg.initial_direction;

@@ -25,7 +25,7 @@
 //!
 //! Position, orientation and q̇_v metrics start at the deploy file's `settle_s`.
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Vector3};
 use serde_json::json;
 use std::sync::{Arc, Mutex};
 use strata_bus::{Bus, BusError, Subscription};
@@ -82,14 +82,6 @@ pub struct Accuracy {
     after_contact_positive: u64,
     /// Largest force norm on each scene object, N.
     object_force_max: std::collections::BTreeMap<String, f64>,
-}
-
-fn iso(p: &strata_schemas::Pose) -> Isometry3<f64> {
-    let [x, y, z, w] = p.orientation;
-    Isometry3::from_parts(
-        Translation3::new(p.position[0], p.position[1], p.position[2]),
-        UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)),
-    )
 }
 
 impl Accuracy {
@@ -209,7 +201,7 @@ impl Accuracy {
             return;
         }
         self.last_truth_seq = Some(t.seq);
-        let pose = self.base_inv * iso(&t.tool_pose);
+        let pose = self.base_inv * t.tool_pose.isometry();
         let p = pose.translation.vector;
         let start = *self.tool_start.get_or_insert(p);
         self.tool_max_displacement = self.tool_max_displacement.max((p - start).norm());
@@ -347,14 +339,9 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
 "#;
     const Q0: [f64; 7] = [0.0894, -0.6835, -0.0033, 1.4887, 0.1528, 0.6067, 0.0];
 
-    fn pose(iso: &Isometry3<f64>) -> Pose {
-        let q = iso.rotation.coords;
-        Pose { position: iso.translation.vector.into(), orientation: [q.x, q.y, q.z, q.w] }
-    }
-
     fn state(seq: u64, time: f64, q: [f64; 7]) -> State {
         let m = Matrix { rows: 0, cols: 0, data: vec![] };
-        let p = pose(&Isometry3::identity());
+        let p = Pose::from_isometry(&Isometry3::identity());
         State { seq, time, command_seq: 0, q: q.to_vec(), qdot: vec![0.0; 7], q_v: q.to_vec(), tau_measured: vec![0.0; 7], wrench: [0.0; 6], tool_pose: p.clone(), tool_pose_virtual: p, jacobian: m.clone(), jacobian_virtual: m, flags: 0 }
     }
 
@@ -400,8 +387,8 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
             p.y += 0.05 * w.cos() - 0.05 + dy;
             p.z += 0.05 * w.sin() + dz;
             p.x += dx;
-            let r = UnitQuaternion::from_euler_angles(rx, 0.0, rz) * start.rotation;
-            let truth = Truth { seq, time: t, tool_pose: pose(&Isometry3::from_parts(p.into(), r)), contacts: vec![ContactTruth { object: "x".into(), force: [1.0, 0.0, 0.0], torque: [0.0; 3] }], objects: vec![] };
+            let r = nalgebra::UnitQuaternion::from_euler_angles(rx, 0.0, rz) * start.rotation;
+            let truth = Truth { seq, time: t, tool_pose: Pose::from_isometry(&Isometry3::from_parts(p.into(), r)), contacts: vec![ContactTruth { object: "x".into(), force: [1.0, 0.0, 0.0], torque: [0.0; 3] }], objects: vec![] };
             a.on_truth(&truth);
         }
         let m = a.json();

@@ -154,11 +154,6 @@ pub fn check_command(command: &Command, applied: &[f64], limits: &[JointLimits],
     Ok(())
 }
 
-fn pose_message(iso: &nalgebra::Isometry3<f64>) -> Pose {
-    let q = iso.rotation.coords; // [x, y, z, w]
-    Pose { position: iso.translation.vector.into(), orientation: [q.x, q.y, q.z, q.w] }
-}
-
 /// The F/T wrench of a tick in the robot's base frame (the simulator reports it in the
 /// world; the moment is about the tool origin either way).
 fn wrench_in_base(world: [f64; 6], base: &nalgebra::Isometry3<f64>) -> [f64; 6] {
@@ -174,7 +169,7 @@ fn truth_message(sim: &LwrSim, seq: u64) -> Truth {
     Truth {
         seq,
         time: truth.time,
-        tool_pose: pose_message(&truth.tool_pose),
+        tool_pose: Pose::from_isometry(&truth.tool_pose),
         contacts: truth.contacts.into_iter().map(|c| ContactTruth { object: c.object, force: c.force, torque: c.torque }).collect(),
         objects: truth.objects.into_iter().map(|o| ObjectJointTruth { object: o.object, position: o.position, velocity: o.velocity }).collect(),
     }
@@ -198,8 +193,8 @@ fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, fl
         q_v: step.q_v.clone(),
         tau_measured: step.tau_measured.clone(),
         wrench,
-        tool_pose: pose_message(&frame_pose(model, &at_q, model.tip)),
-        tool_pose_virtual: pose_message(&frame_pose(model, &at_qv, model.tip)),
+        tool_pose: Pose::from_isometry(&frame_pose(model, &at_q, model.tip)),
+        tool_pose_virtual: Pose::from_isometry(&frame_pose(model, &at_qv, model.tip)),
         jacobian: matrix(jacobian(model, &at_q, model.tip)),
         jacobian_virtual: matrix(jacobian(model, &at_qv, model.tip)),
         flags,
@@ -238,7 +233,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         base_link: model.root_link.clone(),
         tool_link: model.frames[model.tip].name.clone(),
         joint_names: model.joint_names(),
-        base_pose: pose_message(&sim.config().base_pose.isometry()),
+        base_pose: Pose::from_isometry(&sim.config().base_pose.isometry()),
         stiffness: sim.config().stiffness.clone(),
         damping: sim.damping_gains(&q0),
         rate_hz: sim.config().rate_hz,

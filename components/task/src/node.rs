@@ -296,9 +296,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let TaskConfig { id, spec, from_constraint } =
         raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref()).map_err(|e| Exit::Input(e.to_string()))?;
 
-    let base = &model_msg.base_pose;
-    let [x, y, z, w] = base.orientation;
-    let to_base = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)).inverse();
+    let to_base = model_msg.base_pose.rotation().inverse();
     let constraints = from_constraint.clone().map(|from| Constraints {
         from,
         received: Default::default(),
