@@ -3,12 +3,12 @@
 //! (the launcher lists its children's pids in DIR/children.json).
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{assert_gone, children};
+use common::{assert_gone, children, start_run, wait_or_kill};
 
 fn dir(test: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("strata-run-{}-{test}", std::process::id()));
@@ -21,24 +21,6 @@ fn surface_tracking() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/surface_tracking.toml").display().to_string()
 }
 
-/// `strata run ARGS…` with stderr to `dir/run.err`.
-fn start(dir: &Path, args: &[&str]) -> Child {
-    let err = std::fs::File::create(dir.join("run.err")).unwrap();
-    Command::new(env!("CARGO_BIN_EXE_strata")).arg("run").args(args).stdout(Stdio::null()).stderr(err).spawn().expect("strata run")
-}
-
-fn wait(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if let Some(s) = child.try_wait().unwrap() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
-}
 
 fn assert_no_orphans(out: &Path) {
     let kids = children(out);
@@ -63,8 +45,8 @@ fn wait_started(dir: &Path, out: &Path, count: usize) {
 fn short_lockstep_run_writes_metrics_and_leaves_nothing_behind() {
     let d = dir("short");
     let out = d.join("out");
-    let mut run = start(&d, &[&surface_tracking(), "--lockstep", "--duration", "4", "--out", out.to_str().unwrap()]);
-    let status = wait(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
+    let mut run = start_run(&d, &[&surface_tracking(), "--lockstep", "--duration", "4", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
     let err = stderr_of(&d);
     assert_eq!(status.code(), Some(0), "{err}");
     assert_no_orphans(&out);
@@ -94,11 +76,11 @@ fn short_lockstep_run_writes_metrics_and_leaves_nothing_behind() {
 fn sigterm_mid_run_stops_everything_with_status_130() {
     let d = dir("sigterm");
     let out = d.join("out");
-    let mut run = start(&d, &[&surface_tracking(), "--lockstep", "--duration", "1000", "--out", out.to_str().unwrap()]);
+    let mut run = start_run(&d, &[&surface_tracking(), "--lockstep", "--duration", "1000", "--out", out.to_str().unwrap()]);
     wait_started(&d, &out, 6);
     std::thread::sleep(Duration::from_secs(1));
     Command::new("kill").args(["-TERM", &run.id().to_string()]).status().unwrap();
-    let status = wait(&mut run, Duration::from_secs(20)).expect("strata run did not stop on SIGTERM");
+    let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run did not stop on SIGTERM");
     assert_eq!(status.code(), Some(130), "{}", stderr_of(&d));
     assert_no_orphans(&out);
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
@@ -115,8 +97,8 @@ fn broken_task_fails_before_starting_anything() {
     let file = d.join("broken.toml");
     std::fs::write(&file, bad).unwrap();
     let out = d.join("out");
-    let mut run = start(&d, &[file.to_str().unwrap(), "--lockstep", "--out", out.to_str().unwrap()]);
-    let status = wait(&mut run, Duration::from_secs(20)).expect("strata run hung on a broken file");
+    let mut run = start_run(&d, &[file.to_str().unwrap(), "--lockstep", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on a broken file");
     let err = stderr_of(&d);
     assert_eq!(status.code(), Some(2), "{err}");
     assert!(err.contains(&format!("broken.toml:{line}: priority:")), "{err}");
@@ -124,8 +106,8 @@ fn broken_task_fails_before_starting_anything() {
     // An error only the robot model shows (axis 9 of a 6-D pose) is also caught up front.
     let line = text.lines().position(|l| l.starts_with("axes = [1, 2, 4, 5]")).unwrap() + 1;
     std::fs::write(&file, text.replace("axes = [1, 2, 4, 5]", "axes = [1, 2, 4, 9]")).unwrap();
-    let mut run = start(&d, &[file.to_str().unwrap(), "--out", out.to_str().unwrap()]);
-    let status = wait(&mut run, Duration::from_secs(20)).expect("strata run hung on a broken file");
+    let mut run = start_run(&d, &[file.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on a broken file");
     let err = stderr_of(&d);
     assert_eq!(status.code(), Some(2), "{err}");
     assert!(err.contains(&format!("broken.toml:{line}: subspace.axes:")), "{err}");
@@ -137,11 +119,11 @@ fn broken_task_fails_before_starting_anything() {
 fn crashing_child_is_named_and_fails_the_run() {
     let d = dir("crash");
     let out = d.join("out");
-    let mut run = start(&d, &[&surface_tracking(), "--lockstep", "--duration", "1000", "--out", out.to_str().unwrap()]);
+    let mut run = start_run(&d, &[&surface_tracking(), "--lockstep", "--duration", "1000", "--out", out.to_str().unwrap()]);
     wait_started(&d, &out, 6);
     let (_, sim) = children(&out).into_iter().find(|(n, _)| n == "lwr-sim").unwrap();
     Command::new("kill").args(["-9", &sim.to_string()]).status().unwrap();
-    let status = wait(&mut run, Duration::from_secs(30)).expect("strata run did not notice the crash");
+    let status = wait_or_kill(&mut run, Duration::from_secs(30)).expect("strata run did not notice the crash");
     let err = stderr_of(&d);
     assert_eq!(status.code(), Some(1), "{err}");
     assert!(err.contains("lwr-sim (pid") && err.contains("exited on its own"), "{err}");

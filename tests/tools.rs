@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{alive, assert_gone, children};
+use common::{alive, assert_gone, children, start_run, wait_or_kill};
 
 fn dir(test: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("strata-tools-{}-{test}", std::process::id()));
@@ -26,24 +26,6 @@ fn strata() -> Command {
     Command::new(env!("CARGO_BIN_EXE_strata"))
 }
 
-/// `strata run ARGS…` with stderr to `dir/run.err`.
-fn start(dir: &Path, args: &[&str]) -> Child {
-    let err = std::fs::File::create(dir.join("run.err")).unwrap();
-    strata().arg("run").args(args).stdout(Stdio::null()).stderr(err).spawn().expect("strata run")
-}
-
-fn wait(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if let Some(s) = child.try_wait().unwrap() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    None
-}
 
 fn stderr_of(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("run.err")).unwrap_or_default()
@@ -71,8 +53,8 @@ fn png_facts(path: &Path) -> (u32, u32, usize) {
 fn run_writes_an_mcap_recording_and_png_plots() {
     let d = dir("record");
     let out = d.join("out");
-    let mut run = start(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "3", "--out", out.to_str().unwrap()]);
-    let status = wait(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
+    let mut run = start_run(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "3", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
     assert_eq!(status.code(), Some(0), "{}", stderr_of(&d));
     assert_gone(&children(&out));
     let m = metrics(&out);
@@ -155,7 +137,7 @@ fn add_task_and_remove_task_change_a_running_lockstep_set() {
     let d = dir("addremove");
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let mut run = start(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "1000", "--record", "off", "--no-plots", "--out", o]);
+    let mut run = start_run(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "1000", "--record", "off", "--no-plots", "--out", o]);
     let at = wait_tasks(&d, 3, 0);
     let joints = repo("deploy/tasks/table2_joints.toml");
     let (code, text) = tool(&["add-task", &joints, "--id", "extra", "--run", o]);
@@ -174,7 +156,7 @@ fn add_task_and_remove_task_change_a_running_lockstep_set() {
     assert_eq!(code, Some(2), "unknown id: {text}");
     assert!(run.try_wait().unwrap().is_none(), "the set stopped:\n{}", stderr_of(&d));
     Command::new("kill").args(["-TERM", &run.id().to_string()]).status().unwrap();
-    let status = wait(&mut run, Duration::from_secs(30)).expect("strata run did not stop");
+    let status = wait_or_kill(&mut run, Duration::from_secs(30)).expect("strata run did not stop");
     assert_eq!(status.code(), Some(130), "{}", stderr_of(&d));
     assert_gone(&children(&out));
     let m = metrics(&out);
@@ -232,7 +214,7 @@ fn shell_script_runs_the_set_by_hand_and_cleans_up() {
     let logs = d.join("logs");
     std::fs::create_dir_all(&logs).unwrap();
     let mut sh = script(&logs, &["--lockstep", "--duration", "2"]);
-    let status = wait(&mut sh, Duration::from_secs(90)).expect("script did not finish");
+    let status = wait_or_kill(&mut sh, Duration::from_secs(90)).expect("script did not finish");
     let err = std::fs::read_to_string(logs.with_extension("err")).unwrap();
     assert_eq!(status.code(), Some(0), "{err}");
     let pids = script_pids(&logs);
@@ -253,7 +235,7 @@ fn shell_script_runs_the_set_by_hand_and_cleans_up() {
         std::thread::sleep(Duration::from_millis(100));
     }
     Command::new("kill").args(["-TERM", &sh.id().to_string()]).status().unwrap();
-    let status = wait(&mut sh, Duration::from_secs(20)).expect("script did not stop on SIGTERM");
+    let status = wait_or_kill(&mut sh, Duration::from_secs(20)).expect("script did not stop on SIGTERM");
     assert_eq!(status.code(), Some(130));
     assert_gone(&script_pids(&logs));
     let _ = std::fs::remove_dir_all(&d);
@@ -332,8 +314,8 @@ fn set_overrides_reach_the_run_and_bad_ones_name_the_key() {
 fn the_recording_opens_with_the_python_mcap_reader() {
     let d = dir("pymcap");
     let out = d.join("out");
-    let mut run = start(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "1", "--no-plots", "--out", out.to_str().unwrap()]);
-    let status = wait(&mut run, Duration::from_secs(90)).expect("strata run did not finish");
+    let mut run = start_run(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "1", "--no-plots", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(90)).expect("strata run did not finish");
     assert_eq!(status.code(), Some(0), "{}", stderr_of(&d));
     let o = Command::new("python3").arg(repo("tests/tools/read_mcap.py")).arg(out.join("recording.mcap")).output().expect("python3");
     assert!(o.status.success(), "python3 with the mcap package (pip install -r tests/tools/requirements.txt): {}", String::from_utf8_lossy(&o.stderr));

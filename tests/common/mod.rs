@@ -19,6 +19,26 @@ pub fn strata_bin() -> String {
     std::env::var("STRATA_BENCH_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_strata").to_owned())
 }
 
+/// `strata run ARGS…` with stderr to `dir/run.err`.
+pub fn start_run(dir: &std::path::Path, args: &[&str]) -> Child {
+    let err = File::create(dir.join("run.err")).expect("run.err");
+    Command::new(strata_bin()).arg("run").args(args).stdout(Stdio::null()).stderr(err).spawn().expect("strata run")
+}
+
+/// The exit status of `child` within `timeout`; after that it is killed and `None`.
+pub fn wait_or_kill(child: &mut Child, timeout: Duration) -> Option<std::process::ExitStatus> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Some(s) = child.try_wait().expect("try_wait") {
+            return Some(s);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    None
+}
+
 /// A child process, killed (and continued first, if stopped) and reaped on drop.
 pub struct Proc {
     pub child: Child,
