@@ -159,15 +159,7 @@ impl Bus {
     /// real-time priority, and dropping rather than blocking when congested (a stale
     /// sample is worthless to a 2 ms loop).
     pub fn publisher<M: Message>(&self, key: &str) -> Result<Publisher<M>, BusError> {
-        let inner = self
-            .session
-            .declare_publisher(key.to_owned())
-            .express(true)
-            .priority(Priority::RealTime)
-            .congestion_control(CongestionControl::Drop)
-            .wait()
-            .map_err(zenoh_error)?;
-        Ok(Publisher { inner, _message: PhantomData })
+        self.declare_publisher(key, CongestionControl::Drop)
     }
 
     /// A publisher like [`Bus::publisher`] that never drops: when the link is congested,
@@ -175,12 +167,16 @@ impl Bus {
     /// cycle waits anyway and every sample counts — a dropped Truth or State sample would
     /// make the launcher's figures differ between two identical runs.
     pub fn publisher_lossless<M: Message>(&self, key: &str) -> Result<Publisher<M>, BusError> {
+        self.declare_publisher(key, CongestionControl::Block)
+    }
+
+    fn declare_publisher<M: Message>(&self, key: &str, congestion: CongestionControl) -> Result<Publisher<M>, BusError> {
         let inner = self
             .session
             .declare_publisher(key.to_owned())
             .express(true)
             .priority(Priority::RealTime)
-            .congestion_control(CongestionControl::Block)
+            .congestion_control(congestion)
             .wait()
             .map_err(zenoh_error)?;
         Ok(Publisher { inner, _message: PhantomData })

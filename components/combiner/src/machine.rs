@@ -124,6 +124,13 @@ struct Entry {
     late: bool,
 }
 
+impl Entry {
+    /// Its contribution for State `seq` is still awaited (see [`Combiner::waiting_for`]).
+    fn awaited_for(&self, seq: u64) -> bool {
+        !self.gone && !self.late && self.latest.as_ref().is_none_or(|c| c.state_seq < seq)
+    }
+}
+
 type SetKey = Vec<(String, u32)>;
 
 #[derive(Debug, Clone)]
@@ -276,11 +283,13 @@ impl Combiner {
     /// not late, and without a contribution for `seq`. Lockstep waits until this is empty;
     /// realtime until it is empty or the deadline passes.
     pub fn waiting_for(&self, seq: u64) -> Vec<String> {
-        self.tasks
-            .iter()
-            .filter(|(_, e)| !e.gone && !e.late && e.latest.as_ref().is_none_or(|c| c.state_seq < seq))
-            .map(|(id, _)| id.clone())
-            .collect()
+        self.tasks.iter().filter(|(_, e)| e.awaited_for(seq)).map(|(id, _)| id.clone()).collect()
+    }
+
+    /// Whether [`Combiner::waiting_for`] is not empty, without listing (asked on every
+    /// contribution).
+    pub fn is_waiting(&self, seq: u64) -> bool {
+        self.tasks.values().any(|e| e.awaited_for(seq))
     }
 
     /// Whether task `id` has contributed for State `seq` (or a newer one).

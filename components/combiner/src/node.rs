@@ -282,7 +282,7 @@ impl Cycle {
     fn combine_if_due(&mut self) {
         let due = self.pending.as_ref().is_some_and(|(s, arrived)| {
             let expected = self.last.is_some() || self.expect.iter().all(|id| self.machine.has_answered(id, s.seq));
-            expected && (self.machine.waiting_for(s.seq).is_empty() || arrived.elapsed() >= self.wait)
+            expected && (!self.machine.is_waiting(s.seq) || arrived.elapsed() >= self.wait)
         });
         if !due {
             return;

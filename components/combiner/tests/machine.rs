@@ -171,6 +171,7 @@ fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back()
     assert!(out.missed && out.live == ["t", "u"]);
     assert_eq!(c.waiting_for(11), ["u"], "a late task is not waited for");
     answer_u(&mut c, 11);
+    assert!(!c.is_waiting(11), "the late t is not waited for and u has answered");
     assert_eq!(c.cycle(&state(11, &q)).unwrap().live, ["t", "u"]);
     answer_u(&mut c, 12);
     let out = c.cycle(&state(12, &q)).unwrap();
@@ -182,6 +183,7 @@ fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back()
     let out = c.cycle(&state(13, &q)).unwrap();
     assert_eq!(out.joined, ["t"]);
     assert_eq!(c.waiting_for(14), ["t", "u"]);
+    assert!(c.is_waiting(14));
 }
 
 #[test]
