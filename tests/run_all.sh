@@ -7,6 +7,13 @@ cd "$(dirname "$0")/.."
 
 step() { printf '\n== %s\n' "$*"; }
 
+# A cold build writes about 2.6 GB into target/ (measured: `du -sm target` after this
+# script on a fresh clone); warn early instead of failing with ENOSPC half way through.
+avail_mb=$(df -Pm . | awk 'NR == 2 { print $4 }')
+if [ "${avail_mb:-0}" -lt 4096 ]; then
+  echo "warning: only ${avail_mb} MB free on $(df -P . | awk 'NR == 2 { print $6 }'); a cold build needs about 2600 MB in target/" >&2
+fi
+
 step "python venv (.venv)"
 if [ ! -x .venv/bin/python ]; then
   if ! python3 -m venv .venv 2>/dev/null; then
@@ -27,8 +34,10 @@ step "cargo test --workspace"
 cargo test --workspace --locked
 
 # The benchmarks are not run here (they measure, they do not assert), but they must build.
-step "cargo build --benches"
-cargo build --workspace --locked --benches
+# Built with the test profile, so they reuse everything `cargo test` built above (with
+# `cargo build` the workspace would be compiled and linked a second time, at opt-level 0).
+step "benchmarks build (cargo test --benches --no-run)"
+cargo test --workspace --locked --benches --no-run
 
 step "python codec (schemas/python)"
 python3 -m unittest discover -s schemas/python
