@@ -78,7 +78,8 @@ pub struct Args {
     pub no_plots: bool,
     /// Change one value of the deploy file before it is checked, e.g.
     /// `hardware.controller.stiffness=[800,800,800,800,800,800,800]` or
-    /// `task.circle.gain=5.0` (a task by its id). Repeatable.
+    /// `task.circle.gain=5.0` (a task by its id). VALUE is TOML; a bare word is a string
+    /// (`task.wrench_x.feedback=model_damped`). Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
 }

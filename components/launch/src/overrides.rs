@@ -3,7 +3,8 @@
 //!
 //! KEY is the dotted path of the value: `duration_s`, `hardware.controller.stiffness`,
 //! `combiner.method`; a task is named by its id: `task.circle.gain`,
-//! `task.circle.desired.terms`. VALUE is TOML (`400.0`, `[800, 800]`, `"eq27"`). The
+//! `task.circle.desired.terms`. VALUE is TOML (`400.0`, `[800, 800]`, `"eq27"`); a bare
+//! word that is not TOML (`eq27`, what a shell leaves of `"eq27"`) is taken as a string. The
 //! text is edited line-wise, so every other line keeps its number and errors still name
 //! the file's line; an error in an overridden value names the `--set`.
 
@@ -60,7 +61,8 @@ pub fn apply(text: &str, sets: &[String]) -> Result<Edited, String> {
     let mut origins: Vec<Origin> = (1..=lines.len()).map(Origin::File).collect();
     for kv in sets {
         let (key, value) = kv.split_once('=').ok_or_else(|| format!("--set {kv}: expected KEY=VALUE"))?;
-        let (key, value) = (key.trim(), value.trim());
+        let (key, value) = (key.trim(), toml_value(value.trim()));
+        let value = value.as_str();
         let path: Vec<&str> = key.split('.').collect();
         if path.iter().any(|p| p.is_empty()) || value.is_empty() {
             return Err(format!("--set {kv}: expected KEY=VALUE with a dotted KEY"));
@@ -139,6 +141,18 @@ pub fn apply(text: &str, sets: &[String]) -> Result<Edited, String> {
     Ok(Edited { text, origins })
 }
 
+/// `value` as TOML text: itself, or quoted when it is a bare word that TOML would refuse
+/// (`model_damped` → `"model_damped"`; `true`, `400`, `[1, 2]` and `inf` stay as they are).
+fn toml_value(value: &str) -> String {
+    let bare_word = value.starts_with(|c: char| c.is_ascii_alphabetic())
+        && value.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if bare_word && toml::from_str::<toml::Table>(&format!("v = {value}")).is_err() {
+        format!("\"{value}\"")
+    } else {
+        value.to_owned()
+    }
+}
+
 /// Reads `path`, applies `sets` and checks the result as a deploy file.
 pub fn load(path: &std::path::Path, sets: &[String]) -> Result<(crate::deploy::Deploy, String), String> {
     let file = path.display().to_string();
@@ -168,6 +182,19 @@ mod tests {
         let hw = strata_lwr_sim::node::NodeConfig::parse(&d.hardware_text).unwrap();
         assert_eq!(hw.controller.stiffness, vec![800.0; 7]);
         assert_eq!(hw.watchdog, 7);
+    }
+
+    #[test]
+    fn a_bare_word_is_a_string_and_toml_stays_toml() {
+        let e = apply(SET, &["task.w.feedback=model_damped".into(), "combiner.method=\"eq27\"".into(), "task.j.feedforward=true".into()]).unwrap();
+        let d = crate::deploy::Deploy::parse("s.toml", &e.text).unwrap();
+        assert!(d.tasks[0].text.contains("feedback = \"model_damped\""), "{}", d.tasks[0].text);
+        assert!(d.tasks[1].text.contains("feedforward = true"), "{}", d.tasks[1].text);
+        assert!(e.text.contains("method = \"eq27\""), "{}", e.text);
+        assert_eq!(toml_value("inf"), "inf");
+        assert_eq!(toml_value("1e-3"), "1e-3");
+        // Not a bare word: left for the TOML parser to name.
+        assert_eq!(toml_value("[1, 2"), "[1, 2");
     }
 
     #[test]
