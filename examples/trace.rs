@@ -57,6 +57,8 @@ fn main() {
     let mut sim = LwrSim::new(cfg, &q0).unwrap();
     let model = sim.model().clone();
     let stiffness = sim.config().stiffness.clone();
+    // D at the start, as the hardware's Model gives it to `strata task`.
+    let damping = sim.damping_gains(&q0);
     let tool = model.frames[model.tip].name.clone();
     let mut tasks: Vec<(String, Task)> = set
         .tasks
@@ -94,6 +96,7 @@ fn main() {
             qdot: &state.qdot,
             q_v: &state.q_v,
             stiffness: &stiffness,
+            damping: &damping,
             measured_wrench: Some(state.wrench),
             measured_torque: Some(&state.tau_measured),
         };

@@ -14,13 +14,22 @@ fn set_file(name: &str) -> String {
 
 /// `strata run deploy/<name>.toml --lockstep [--duration S]`; the parsed metrics.json.
 fn run(name: &str, duration: Option<f64>) -> serde_json::Value {
-    let dir: PathBuf = std::env::temp_dir().join(format!("strata-sets-{}-{name}", std::process::id()));
+    run_with(name, duration, &[])
+}
+
+/// [`run`] with `--set KEY=VALUE` overrides.
+fn run_with(name: &str, duration: Option<f64>, overrides: &[&str]) -> serde_json::Value {
+    let tag: String = overrides.iter().flat_map(|o| o.chars().filter(|c| c.is_ascii_alphanumeric())).collect();
+    let dir: PathBuf = std::env::temp_dir().join(format!("strata-sets-{}-{name}{tag}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("out");
     let mut args = vec![set_file(name), "--lockstep".into(), "--out".into(), out.display().to_string()];
     if let Some(d) = duration {
         args.extend(["--duration".into(), d.to_string()]);
+    }
+    for o in overrides {
+        args.extend(["--set".into(), o.to_string()]);
     }
     let err = std::fs::File::create(dir.join("run.err")).unwrap();
     let mut child = Command::new(env!("CARGO_BIN_EXE_strata")).arg("run").args(&args).stdout(Stdio::null()).stderr(err).spawn().expect("strata run");
@@ -66,6 +75,22 @@ fn surface_tracking_k400_tracks_8_n_and_the_circle() {
     // The circle was really drawn (2R = 0.1 m across), not held still with a zero error.
     assert!(num(&m, "tool_max_displacement_m") > 0.08, "{m}");
     assert_eq!(num(&m, "max_joint_limit_violation_rad"), 0.0, "{m}");
+}
+
+/// `feedback = "model_damped"` takes the IFC's damping torque D q̇ out of identity (15):
+/// while the circle is drawn the true contact force stays much closer to 8 N than with
+/// the paper's static model wrench (20 s runs: RMS error 0.38 N against 1.06 N).
+#[test]
+fn surface_tracking_holds_the_force_tighter_with_the_damped_model_wrench() {
+    let paper = run("surface_tracking", Some(12.0));
+    let damped = run_with("surface_tracking", Some(12.0), &["task.wrench_x.feedback=\"model_damped\""]);
+    assert!(damped["overrides"].to_string().contains("model_damped"), "the override was not applied: {damped}");
+    let (e_paper, e_damped) = (num(&paper, "force_rms_error_n"), num(&damped, "force_rms_error_n"));
+    println!("force RMS error: identity (15) {e_paper:.3} N, model_damped {e_damped:.3} N");
+    assert!(e_damped < 0.6 * e_paper, "model_damped {e_damped:.3} N is not clearly better than identity (15) {e_paper:.3} N");
+    assert!((num(&damped, "force_mean_n") - 8.0).abs() < 0.3, "{damped}");
+    // The circle is drawn as well as before.
+    assert!(num(&damped, "position_rms_error_m") <= 0.010, "{damped}");
 }
 
 /// The second third-task variant (joint torque 0) tracks just as well.

@@ -21,7 +21,7 @@ fn table2_rows(model: &RobotModel) -> Vec<TaskRows> {
     let q_v: Vec<f64> = q.iter().map(|v| v + 0.01).collect();
     let qdot = [0.01; 7];
     let k = [400.0; 7];
-    let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &k, measured_wrench: None, measured_torque: None };
+    let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &k, damping: &[], measured_wrench: None, measured_torque: None };
     table2_surface_tracking(model, 0.1, 0.1)
         .iter()
         .map(|s| {

@@ -11,7 +11,7 @@ fn main() {
     let q_v = [0.1, 0.82, -0.1, -1.28, 0.1, 0.9, 0.0];
     let qdot = [0.0; 7];
     let stiffness = [400.0; 7];
-    let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+    let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
     let ids = ["wrench_x", "circle_yz", "joints_home"];
     let tasks: Vec<String> = table2_surface_tracking(&model, 0.1, 0.1)
         .iter()

@@ -155,6 +155,11 @@ pub enum Feedback {
     /// The static model wrench/torque of identity (15): h = J^{T+} K (q_v − q).
     #[default]
     Model,
+    /// The model wrench/torque without the IFC's damping torque, h = J^{T+}(K (q_v − q) −
+    /// D q̇): eq. 4 balanced quasi-statically (M q̈ and C q̇ neglected). Identity (15) reads
+    /// D q̇ as contact force whenever the robot moves, and J^{T+} D q̇ grows like 1/σ_min²
+    /// near a singularity; this one does not. Needs [`RobotState::damping`].
+    ModelDamped,
     /// The measured wrench (F/T sensor) or joint torques supplied in [`RobotState`].
     Measured,
 }
@@ -204,6 +209,9 @@ pub struct RobotState<'a> {
     pub q_v: &'a [f64],
     /// Diagonal of the IFC stiffness K (eq. 4).
     pub stiffness: &'a [f64],
+    /// Diagonal of the IFC damping D (eq. 4), for [`Feedback::ModelDamped`]; may be empty
+    /// for the other feedback sources.
+    pub damping: &'a [f64],
     /// Measured external wrench at the task frame, world frame, [f; m] (for
     /// [`Feedback::Measured`]).
     pub measured_wrench: Option<[f64; 6]>,
@@ -429,19 +437,37 @@ pub fn model_torque(stiffness: &[f64], q_v: &[f64], q: &[f64]) -> DVector<f64> {
     DVector::from_iterator(q.len(), stiffness.iter().zip(q_v).zip(q).map(|((k, qv), q)| k * (qv - q)))
 }
 
-/// σ of a wrench task: the measured wrench, or J^{T+} K (q_v − q) with the J^{T+} the
-/// caller already has (it is the cycle's most expensive factor).
+/// The quasi-static torque the IFC applies without gravity, τ = K (q_v − q) − D q̇ (eq. 4
+/// with M q̈ and C q̇ neglected): [`Feedback::ModelDamped`].
+///
+/// # Panics
+/// When `damping` and `qdot` are not as long as `q`.
+pub fn damped_model_torque(stiffness: &[f64], damping: &[f64], q_v: &[f64], q: &[f64], qdot: &[f64]) -> DVector<f64> {
+    assert!(damping.len() == q.len() && qdot.len() == q.len(), "damping ({}) and q̇ ({}) must have the {} entries of q", damping.len(), qdot.len(), q.len());
+    model_torque(stiffness, q_v, q) - DVector::from_iterator(q.len(), damping.iter().zip(qdot).map(|(d, v)| d * v))
+}
+
+/// σ of a wrench task: the measured wrench, or the model wrench of `feedback` with the
+/// J^{T+} the caller already has (it is the cycle's most expensive factor).
 fn measured_or_model_wrench(feedback: Feedback, j_t_pinv: &DMatrix<f64>, state: &RobotState<'_>) -> DVector<f64> {
     match (feedback, state.measured_wrench) {
         (Feedback::Measured, Some(h)) => DVector::from_column_slice(&h),
-        _ => j_t_pinv * model_torque(state.stiffness, state.q_v, state.q),
+        _ => j_t_pinv * model_torque_of(feedback, state),
     }
 }
 
 fn measured_or_model_torque(feedback: Feedback, state: &RobotState<'_>, n: usize) -> DVector<f64> {
     match (feedback, state.measured_torque) {
         (Feedback::Measured, Some(t)) => DVector::from_column_slice(&t[..n]),
-        _ => model_torque(state.stiffness, state.q_v, state.q),
+        _ => model_torque_of(feedback, state),
+    }
+}
+
+/// The model torque `feedback` asks for (identity 15's without a measurement).
+fn model_torque_of(feedback: Feedback, state: &RobotState<'_>) -> DVector<f64> {
+    match feedback {
+        Feedback::ModelDamped => damped_model_torque(state.stiffness, state.damping, state.q_v, state.q, state.qdot),
+        Feedback::Model | Feedback::Measured => model_torque(state.stiffness, state.q_v, state.q),
     }
 }
 

@@ -26,7 +26,7 @@ fn run_alone(model: &RobotModel, task: &mut Task, q0: &[f64], dt: f64, steps: us
     let zero = vec![0.0; 7];
     let mut errors = Vec::with_capacity(steps);
     for k in 0..steps {
-        let state = RobotState { q: &q_v, qdot: &zero, q_v: &q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+        let state = RobotState { q: &q_v, qdot: &zero, q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
         let out = task.evaluate(model, &state, k as f64 * dt);
         errors.push(out.error.norm());
         let (qdot, _) = combine(&[Level { priority: 1, a: out.a, lambda: out.lambda }], &[false; 7], &HierarchyOptions::default());
@@ -123,7 +123,7 @@ fn ifc_run(model: &RobotModel, spec: TaskSpec, seconds: f64) -> (DVector<f64>, f
     for k in 0..steps {
         let t = k as f64 * dt;
         let (q, qdot) = q_of(t);
-        let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+        let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
         let out = task.evaluate(model, &state, t);
         last = -out.error.clone();
         if t > seconds - 1.0 {
@@ -166,7 +166,7 @@ fn without_the_eta_compensation_the_wrench_task_lags_a_moving_robot() {
         let t = k as f64 * dt;
         let q: Vec<f64> = (0..7).map(|j| [0.2, 0.7, -0.1, -1.4, 0.2, 0.8, 0.1][j] + 0.1 * (0.7 * t + j as f64).sin()).collect();
         let qdot: Vec<f64> = (0..7).map(|j| 0.07 * (0.7 * t + j as f64).cos()).collect();
-        let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+        let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
         let out = task.evaluate(&model, &state, t);
         let lambda = DVector::from_element(1, 2.5 * out.error[0]); // Λσ̃ only
         if t > 4.0 {
@@ -246,7 +246,7 @@ fn tool_frame_subspace_uses_tool_axes() {
         DesiredIn::Full,
     );
     let stiffness = [K; 7];
-    let state = RobotState { q: &q, qdot: &[0.0; 7], q_v: &q, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+    let state = RobotState { q: &q, qdot: &[0.0; 7], q_v: &q, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
     let initial = s.current_value(&model, &state);
     let out = s.evaluate(&model, &state, 0.0, &initial);
     let pose = strata_core::kinematics::pose(&model, &q, model.tip);
@@ -287,7 +287,7 @@ fn measured_feedback_replaces_the_model_wrench_and_torque() {
     let offset = [1.5, -2.0, 0.5, 0.1, 0.0, -0.2];
     let measured: [f64; 6] = std::array::from_fn(|i| h_model[i] + offset[i]);
     let tau_measured = [3.0, -1.0, 2.0, 0.5, 0.0, -0.5, 0.25];
-    let state = RobotState { q: &q, qdot: &[0.0; 7], q_v: &q_v, stiffness: &stiffness, measured_wrench: Some(measured), measured_torque: Some(&tau_measured) };
+    let state = RobotState { q: &q, qdot: &[0.0; 7], q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: Some(measured), measured_torque: Some(&tau_measured) };
     let wrench = |feedback| spec(TaskKind::Wrench { frame: model.tip, feedback }, Subspace::full(6), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(6)), DesiredIn::Full);
     let zero = DVector::zeros(6);
     let by_model = wrench(Feedback::Model).evaluate(&model, &state, 0.0, &zero);
@@ -297,4 +297,37 @@ fn measured_feedback_replaces_the_model_wrench_and_torque() {
     let torque = spec(TaskKind::JointTorque { feedback: Feedback::Measured }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(7)), DesiredIn::Full);
     let out = torque.evaluate(&model, &state, 0.0, &DVector::zeros(7));
     assert!((out.error + DVector::from_column_slice(&tau_measured)).norm() < 1e-12);
+}
+
+#[test]
+fn damped_model_feedback_takes_the_ifc_damping_torque_out_of_the_model_wrench_and_torque() {
+    // σ of `model_damped` is J^{T+}(K (q_v − q) − D q̇) (and K (q_v − q) − D q̇ for a torque
+    // task): it differs from identity (15) by exactly J^{T+} D q̇, built here by hand, and
+    // not at all when the robot stands still. A and η do not depend on the feedback.
+    let model = lwr();
+    let q = [0.2, 0.7, -0.1, -1.4, 0.2, 0.8, 0.1];
+    let q_v = [0.2, 0.72, -0.1, -1.38, 0.2, 0.8, 0.1];
+    let qdot = [0.3, -0.2, 0.1, 0.4, -0.5, 0.2, 0.6];
+    let stiffness = [K; 7];
+    let damping = [22.0, 25.0, 12.0, 14.0, 3.0, 4.0, 1.5];
+    let j = jacobian(&model, &forward_kinematics(&model, &q), model.tip);
+    let damping_torque = DVector::from_iterator(7, damping.iter().zip(qdot).map(|(d, v)| d * v));
+    let damping_wrench = strata_core::linalg::pinv(&j.transpose()) * &damping_torque;
+    assert!(damping_wrench.norm() > 1.0, "the case must move the wrench: {damping_wrench}");
+    let wrench = |feedback| spec(TaskKind::Wrench { frame: model.tip, feedback }, Subspace::full(6), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(6)), DesiredIn::Full);
+    let torque = |feedback| spec(TaskKind::JointTorque { feedback }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(7)), DesiredIn::Full);
+    for (qdot, expected_wrench, expected_torque) in
+        [(qdot, damping_wrench.clone(), damping_torque.clone()), ([0.0; 7], DVector::zeros(6), DVector::zeros(7))]
+    {
+        let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, damping: &damping, measured_wrench: None, measured_torque: None };
+        let (static_w, damped_w) = (wrench(Feedback::Model).evaluate(&model, &state, 0.0, &DVector::zeros(6)), wrench(Feedback::ModelDamped).evaluate(&model, &state, 0.0, &DVector::zeros(6)));
+        // error = σ_d − σ with σ_d = 0: σ_damped = σ_static − J^{T+} D q̇.
+        assert!((&damped_w.error - &static_w.error - &expected_wrench).norm() < 1e-9, "{} vs {}", &damped_w.error - &static_w.error, expected_wrench);
+        assert_eq!(damped_w.a, static_w.a);
+        // λ = Λσ̃ − η with Λ = I: the same η under either feedback.
+        assert!(((&damped_w.lambda - &damped_w.error) - (&static_w.lambda - &static_w.error)).norm() < 1e-9);
+        let (static_t, damped_t) = (torque(Feedback::Model).evaluate(&model, &state, 0.0, &DVector::zeros(7)), torque(Feedback::ModelDamped).evaluate(&model, &state, 0.0, &DVector::zeros(7)));
+        assert!((&damped_t.error - &static_t.error - &expected_torque).norm() < 1e-9);
+        assert_eq!(damped_t.a, static_t.a);
+    }
 }

@@ -146,8 +146,9 @@ impl Accuracy {
         self.last_state_seq = Some(st.seq);
         if let Some(r) = &mut self.reference {
             if r.start.is_none() && st.q_v.len() == self.limits.len() {
-                let stiffness = vec![0.0; st.q.len()];
-                let robot = RobotState { q: &st.q, qdot: &st.qdot, q_v: &st.q_v, stiffness: &stiffness, measured_wrench: None, measured_torque: None };
+                // σ_init of a pose task (the only one with a reference) reads q_v alone.
+                let zeros = vec![0.0; st.q.len()];
+                let robot = RobotState { q: &st.q, qdot: &st.qdot, q_v: &st.q_v, stiffness: &zeros, damping: &zeros, measured_wrench: None, measured_torque: None };
                 r.recent.push_back((st.seq, r.spec.current_value(&self.model, &robot), st.time));
                 if r.recent.len() > 5000 {
                     r.recent.pop_front();

@@ -5,7 +5,7 @@
 use nalgebra::{DMatrix, DVector, Isometry3, UnitQuaternion, Vector3};
 use strata_core::kinematics::{forward_kinematics, jacobian, pose};
 use strata_core::linalg::pinv;
-use strata_core::tasks::{model_wrench, pose_error};
+use strata_core::tasks::{damped_model_torque, model_wrench, pose_error};
 use strata_lwr_sim::scene::{
     Door, Drawer, FlexibleSurface, Obstacle, Paper, PersonPush, Plane, Q0_FRONT, Q0_PEN,
 };
@@ -114,6 +114,39 @@ fn suggested_q0_puts_the_tool_in_front_pointing_along_x() {
     let sim = sim_with(SceneConfig::Paper(Paper::default()), 400.0);
     let p = sim.tool_pose();
     assert!((p.translation.vector - Vector3::new(0.45, 0.0, 0.6)).norm() < 1e-3);
+}
+
+/// In free space the true external wrench is 0. While the joints move steadily, identity
+/// (15) reads the IFC's damping torque D q̇ as a wrench; `model_damped` subtracts it, with
+/// D taken at the start as the hardware's Model gives it. What is left is the joints'
+/// friction and the arm's dynamics.
+#[test]
+fn while_the_arm_moves_in_free_space_the_damped_model_wrench_reads_far_less_than_identity_15() {
+    let mut sim = sim_with(SceneConfig::FreeSpace, 400.0);
+    let q0 = sim.q().to_vec();
+    let damping_at_start = sim.damping_gains(&q0);
+    let stiffness = sim.config().stiffness.clone();
+    let rate = sim.config().rate_hz;
+    let velocity = [0.15, 0.15, 0.15, -0.15, 0.15, 0.15, 0.15];
+    let (mut static_sum, mut damped_sum, mut samples) = (0.0, 0.0, 0);
+    for k in 1..=(2.0 * rate) as usize {
+        let t = k as f64 / rate;
+        let q_v: Vec<f64> = q0.iter().zip(velocity).map(|(q, v)| q + v * t).collect();
+        let s = sim.step(&q_v);
+        if t < 1.0 {
+            continue; // the start transient
+        }
+        let j_t_pinv = pinv(&jac(&sim, &s.q).transpose());
+        let h_static = model_wrench(&jac(&sim, &s.q), &stiffness, &q_v, &s.q);
+        let h_damped = &j_t_pinv * damped_model_torque(&stiffness, &damping_at_start, &q_v, &s.q, &s.qdot);
+        static_sum += h_static.rows(0, 3).norm();
+        damped_sum += h_damped.rows(0, 3).norm();
+        samples += 1;
+    }
+    let (static_mean, damped_mean) = (static_sum / samples as f64, damped_sum / samples as f64);
+    println!("free space, |q̇| = 0.4 rad/s: mean |force| read by identity (15) {static_mean:.2} N, by model_damped {damped_mean:.2} N (true 0)");
+    assert!(static_mean > 2.0, "identity (15) reads only {static_mean} N: the motion is too slow to show the damping torque");
+    assert!(damped_mean < 0.25 * static_mean, "model_damped reads {damped_mean} N against identity (15)'s {static_mean} N");
 }
 
 /// Presses into `scene` by commanding the tool `depth` beyond its start along +x, and

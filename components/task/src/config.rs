@@ -7,7 +7,8 @@
 //! frame = "lwr_tool_link"  # pose and wrench tasks; default the Model's tool link
 //! gain = 10.0              # Λ: a number (λI), a list (diagonal) or a list of rows (full)
 //! feedforward = false      # add Sᵀσ̇_d to λ
-//! feedback = "model"       # wrench/torque tasks: "model" (identity 15) or "measured"
+//! feedback = "model"       # wrench/torque tasks: "model" (identity 15), "model_damped"
+//!                          # (without the IFC's damping torque D q̇) or "measured"
 //!
 //! [subspace]               # S; default the whole space
 //! axes = [1, 2, 4, 5]      # 0-based columns of the identity ...
@@ -265,9 +266,14 @@ impl RawConfig {
             None => Feedback::Model,
             Some(f) => match f.get_ref() {
                 Value::String(s) if s == "model" => Feedback::Model,
+                Value::String(s) if s == "model_damped" => Feedback::ModelDamped,
                 Value::String(s) if s == "measured" => Feedback::Measured,
                 other => {
-                    return Err(self.error(Some(f.span()), "feedback", format!("expected \"model\" or \"measured\", found {}", show(other))))
+                    return Err(self.error(
+                        Some(f.span()),
+                        "feedback",
+                        format!("expected \"model\", \"model_damped\" or \"measured\", found {}", show(other)),
+                    ))
                 }
             },
         };

@@ -28,7 +28,7 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{stop_flag, BusArgs, Exit, Role};
-use strata_core::{Base, RobotModel, RobotState, Task};
+use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskKind, TaskSpec};
 use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 
 /// Options of `strata task`.
@@ -135,8 +135,36 @@ pub fn robot_model(model: &Model) -> Result<RobotModel, Exit> {
     Ok(m)
 }
 
+/// The joint impedance of the hardware's Model: K and D of eq. 4, one entry per joint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Impedance {
+    pub stiffness: Vec<f64>,
+    pub damping: Vec<f64>,
+}
+
+impl Impedance {
+    /// K and D of `model`; D must cover every joint when `spec` reads it.
+    pub fn of(model: &Model, spec: &TaskSpec) -> Result<Impedance, Exit> {
+        let n = model.stiffness.len();
+        let reads_damping = matches!(
+            spec.kind,
+            TaskKind::Wrench { feedback: Feedback::ModelDamped, .. } | TaskKind::JointTorque { feedback: Feedback::ModelDamped }
+        );
+        if reads_damping && (model.damping.len() != n || model.damping.iter().any(|d| !(d.is_finite() && *d >= 0.0))) {
+            return Err(Exit::Failure(format!(
+                "feedback = \"model_damped\" needs the IFC damping D of all {n} joints, and the hardware's Model gives {:?}",
+                model.damping
+            )));
+        }
+        Ok(Impedance { stiffness: model.stiffness.clone(), damping: model.damping.clone() })
+    }
+}
+
 /// A task's answer to one State, or why it cannot give one.
-pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, stiffness: &[f64], state: &State, t: f64) -> Result<Contribution, String> {
+///
+/// `stiffness` and `damping` are the IFC's K and D from the hardware's Model (D only read
+/// by `feedback = "model_damped"`).
+pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, ifc: &Impedance, state: &State, t: f64) -> Result<Contribution, String> {
     let n = model.dof();
     if state.q.len() != n || state.qdot.len() != n || state.q_v.len() != n {
         return Err(format!("State {}: joint vectors of length {}/{}/{}, the robot has {n} joints", state.seq, state.q.len(), state.qdot.len(), state.q_v.len()));
@@ -150,7 +178,8 @@ pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, stiffness: &[
         q: &state.q,
         qdot: &state.qdot,
         q_v: &state.q_v,
-        stiffness,
+        stiffness: &ifc.stiffness,
+        damping: &ifc.damping,
         measured_wrench: Some(state.wrench),
         measured_torque: torque_ok.then_some(&state.tau_measured[..]),
     };
@@ -180,7 +209,7 @@ pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, stiffness: &[
 struct Responder {
     id: String,
     model: RobotModel,
-    stiffness: Vec<f64>,
+    ifc: Impedance,
     task: Task,
     publisher: strata_bus::Publisher<Contribution>,
     constraints: Option<Constraints>,
@@ -266,7 +295,7 @@ impl Responder {
         // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
         // which lets a combiner that started late find it.
         let start = *self.t0.get_or_insert(state.time);
-        match contribution(&mut self.task, &self.id, &self.model, &self.stiffness, &state, state.time - start) {
+        match contribution(&mut self.task, &self.id, &self.model, &self.ifc, &state, state.time - start) {
             Ok(c) => {
                 self.last_error = None;
                 if let Err(e) = self.publisher.put(&c) {
@@ -296,6 +325,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let TaskConfig { id, spec, from_constraint } =
         raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref()).map_err(|e| Exit::Input(e.to_string()))?;
 
+    let ifc = Impedance::of(&model_msg, &spec)?;
     let to_base = model_msg.base_pose.rotation().inverse();
     let constraints = from_constraint.clone().map(|from| Constraints {
         from,
@@ -309,7 +339,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let responder = Arc::new(Mutex::new(Responder {
         id: id.clone(),
         model,
-        stiffness: model_msg.stiffness.clone(),
+        ifc,
         task: Task::new(spec),
         publisher: bus.publisher_for::<Contribution>(&bus.keys().task(&id), args.lockstep)?,
         constraints,
@@ -418,6 +448,37 @@ mod tests {
         c.alive = Some(true);
         c.insert(constraint(18, [-1.0, 0.0, 0.0]));
         assert_eq!(c.desired(18), (nalgebra::DVector::from_column_slice(&[-10.0, 0.0, 0.0, 0.0, 0.0, 0.0]), Source::Estimate(18)));
+    }
+
+    #[test]
+    fn model_damped_feedback_needs_the_damping_of_every_joint_and_the_others_do_not() {
+        let model = |damping: Vec<f64>| Model {
+            robot: "lwr".into(),
+            urdf: String::new(),
+            base_link: "base".into(),
+            tool_link: "tool".into(),
+            joint_names: (1..=7).map(|i| format!("j{i}")).collect(),
+            base_pose: strata_schemas::Pose { position: [0.0; 3], orientation: [0.0, 0.0, 0.0, 1.0] },
+            stiffness: vec![400.0; 7],
+            damping,
+            rate_hz: 500.0,
+        };
+        let spec = |feedback| strata_core::TaskSpec {
+            priority: 1,
+            kind: TaskKind::JointTorque { feedback },
+            subspace: strata_core::Subspace::full(7),
+            gain: strata_core::Gain::Scalar(1.0),
+            desired: strata_core::Trajectory::constant(nalgebra::DVector::zeros(7)),
+            desired_in: strata_core::DesiredIn::Full,
+            feedforward: false,
+        };
+        let full = Impedance::of(&model(vec![20.0; 7]), &spec(Feedback::ModelDamped)).unwrap();
+        assert_eq!((full.stiffness, full.damping), (vec![400.0; 7], vec![20.0; 7]));
+        for bad in [vec![], vec![20.0; 6], vec![20.0, 20.0, 20.0, f64::NAN, 20.0, 20.0, 20.0]] {
+            let e = Impedance::of(&model(bad.clone()), &spec(Feedback::ModelDamped)).unwrap_err();
+            assert!(e.to_string().contains("model_damped") && e.to_string().contains("all 7 joints"), "{bad:?}: {e}");
+            assert!(Impedance::of(&model(bad), &spec(Feedback::Model)).is_ok());
+        }
     }
 
     #[test]

@@ -124,6 +124,10 @@ fn bad_files_name_file_line_and_key() {
         "x.toml:5: from_constraint: only a wrench task can take σ_d from a constraint"
     );
     assert_eq!(
+        error_of("id = \"t\"\npriority = 1\ntype = \"wrench\"\ngain = 1\nfeedback = \"damped\"\n[desired]\nbase = 0.0\n"),
+        "x.toml:5: feedback: expected \"model\", \"model_damped\" or \"measured\", found \"damped\""
+    );
+    assert_eq!(
         error_of("id = \"a/b\"\npriority = 1\ntype = \"pose\"\ngain = 1\n[desired]\nbase = \"initial\"\n"),
         "x.toml:1: id: id 'a/b' contains '/', which key expressions reserve"
     );
@@ -155,4 +159,14 @@ terms = [{ wiping = { axes = [1, 2], radii = [0.1, 0.05], frequencies_hz = [0.2,
     assert!(c.spec.subspace.tool_frame && c.spec.feedforward);
     assert_eq!(c.spec.gain, Gain::Full(DMatrix::identity(5, 5) * 10.0));
     assert_eq!(c.spec.desired.terms.len(), 2);
+}
+
+#[test]
+fn feedback_names_its_source() {
+    let model = model();
+    for (text, expected) in [("", Feedback::Model), ("feedback = \"model\"\n", Feedback::Model), ("feedback = \"model_damped\"\n", Feedback::ModelDamped), ("feedback = \"measured\"\n", Feedback::Measured)] {
+        let file = format!("id = \"t\"\npriority = 1\ntype = \"joint_torque\"\ngain = 1\n{text}[desired]\nbase = 0.0\n");
+        let config = RawConfig::parse("x.toml", &file).unwrap().resolve(&model, None, None).unwrap();
+        assert_eq!(config.spec.kind, TaskKind::JointTorque { feedback: expected }, "{text}");
+    }
 }
