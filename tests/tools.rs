@@ -79,6 +79,11 @@ fn run_writes_an_mcap_recording_and_png_plots() {
             last_seq = Some(st.seq);
             last_time = st.time;
         }
+        if topic == "strata/lwr/model" {
+            let model = strata_schemas::decode::<strata_schemas::Model>(&msg.data).expect("raw Model decodes");
+            assert_eq!((model.joint_names.len(), model.stiffness.len(), model.damping.len()), (7, 7, 7), "{model:?}");
+            assert!(model.urdf.contains("<robot"), "the Model carries the URDF");
+        }
         if topic == "json/strata/lwr/state" {
             let v: serde_json::Value = serde_json::from_slice(&msg.data).expect("JSON State parses");
             json_seqs.push(v["seq"].as_u64().unwrap());
@@ -91,6 +96,8 @@ fn run_writes_an_mcap_recording_and_png_plots() {
         assert_eq!(per_topic.get(&json), per_topic.get(topic), "{json}: every message also as JSON");
         assert_eq!(encodings[&json], "json");
     }
+    // The Model once, though it is a queryable and not published.
+    assert_eq!((per_topic.get("strata/lwr/model"), per_topic.get("json/strata/lwr/model")), (Some(&1), Some(&1)), "{per_topic:?}");
     let states = per_topic["strata/lwr/state"];
     // One State per tick; the lockstep hardware may repeat a State while it waits, and
     // the recording goes on until the set is stopped.

@@ -591,6 +591,7 @@ fn drive(
     };
     eprintln!("strata run: change the running set with `strata add-task FILE.toml --run {}` / `strata remove-task ID --run {}`", out.display(), out.display());
     let mut estimator_reported = false;
+    let mut model_recorded = recorder.is_none();
     // Children stopped on request (remove-task): their exit is no failure.
     let mut retired: BTreeSet<usize> = BTreeSet::new();
     let (outcome, code) = loop {
@@ -629,6 +630,10 @@ fn drive(
             }
             break (format!("failed: {} exited on its own ({status})", c.name), ExitCode::from(1));
         }
+        if !model_recorded && monitor.lock().unwrap().states > 0 {
+            model_recorded = true;
+            record_model(&bus, recorder.as_ref().expect("a recorder"));
+        }
         {
             let m = monitor.lock().unwrap();
             if m.states == 0 && wall0.elapsed() > START_TIMEOUT {
@@ -653,6 +658,18 @@ fn drive(
     let mut m = std::mem::take(&mut *monitor.lock().unwrap());
     m.recording = recording;
     (outcome, code, Some(m))
+}
+
+/// Asks the hardware for its Model (a queryable, so the recording's subscription does not
+/// see it) and records the answer on its key; a missing answer is reported, not fatal.
+fn record_model(bus: &Bus, recorder: &record::Recorder) {
+    let key = bus.keys().model();
+    match bus.query::<strata_schemas::Model>(&key, Duration::from_secs(2)) {
+        Ok(Some(Ok(model))) => recorder.record(&key, strata_schemas::encode(&model)),
+        Ok(Some(Err(e))) => eprintln!("strata run: the Model on {key} does not decode ({e}); it is not in the recording"),
+        Ok(None) => eprintln!("strata run: no answer on {key} within 2 s; the Model is not in the recording"),
+        Err(e) => eprintln!("strata run: cannot query {key} ({e}); the Model is not in the recording"),
+    }
 }
 
 /// One `strata add-task` / `strata remove-task` request, in the main loop (which owns

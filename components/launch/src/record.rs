@@ -11,6 +11,10 @@
 //!   encoding `json`, a `jsonschema` schema), which Foxglove plots without any plugin —
 //!   e.g. `json/strata/lwr/truth.contacts[0].force[0]`.
 //!
+//! The hardware's Model (URDF, tool link, K, D) is served by a queryable, not published:
+//! the launcher asks for it once the first State has come and records the answer on
+//! `strata/{robot}/model` like any sample, so a recording says which robot it is of.
+//!
 //! Log time is the launcher's receive time (ns since the Unix epoch); the simulated time
 //! is in every message's `time` field. Samples reach the writer thread through a bounded
 //! queue: when it is full the sample is dropped and counted (never blocking the bus
@@ -89,6 +93,13 @@ impl Recorder {
                 dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
+    }
+
+    /// Records one sample that did not come through [`Recorder::sink`] (the Model's
+    /// answer), logged now.
+    pub fn record(&self, key: &str, payload: Vec<u8>) {
+        let log_time = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
+        (self.sink())(key, payload, log_time);
     }
 
     /// Writes what is queued, the summary section and closes the file.
