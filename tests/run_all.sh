@@ -7,11 +7,14 @@ cd "$(dirname "$0")/.."
 
 step() { printf '\n== %s\n' "$*"; }
 
-# A cold build writes about 2.6 GB into target/ (measured: `du -sm target` after this
-# script on a fresh clone); warn early instead of failing with ENOSPC half way through.
+# No incremental caches (0.8 GB of a cold target/, of no use to a one-off build; a later
+# plain `cargo test` rebuilds Strata's own crates once). A cold build then writes about
+# 1.8 GB into target/ (`du -sm target` after this script on a fresh clone); warn early
+# instead of failing with ENOSPC half way through.
+export CARGO_INCREMENTAL=0
 avail_mb=$(df -Pm . | awk 'NR == 2 { print $4 }')
 if [ "${avail_mb:-0}" -lt 4096 ]; then
-  echo "warning: only ${avail_mb} MB free on $(df -P . | awk 'NR == 2 { print $6 }'); a cold build needs about 2600 MB in target/" >&2
+  echo "warning: only ${avail_mb} MB free on $(df -P . | awk 'NR == 2 { print $6 }'); a cold build needs about 1800 MB in target/" >&2
 fi
 
 step "python venv (.venv)"
