@@ -9,7 +9,7 @@ step() { printf '\n== %s\n' "$*"; }
 
 # No incremental caches (0.8 GB of a cold target/, of no use to a one-off build; a later
 # plain `cargo test` rebuilds Strata's own crates once). A cold build then writes about
-# 1.8 GB into target/ (`du -sm target` after this script on a fresh clone); warn early
+# 1.7 GB into target/ (`du -sm target` after this script on a fresh clone); warn early
 # instead of failing with ENOSPC half way through.
 export CARGO_INCREMENTAL=0
 avail_mb=$(df -Pm . | awk 'NR == 2 { print $4 }')
