@@ -287,8 +287,7 @@ impl Bus {
             .session
             .declare_subscriber(key.to_owned())
             .callback(move |sample| {
-                let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0);
-                handler(sample.key_expr().as_str(), sample.payload().to_bytes().into_owned(), now);
+                handler(sample.key_expr().as_str(), sample.payload().to_bytes().into_owned(), unix_time_ns());
             })
             .wait()
             .map_err(zenoh_error)?;
@@ -453,6 +452,11 @@ pub enum Exit {
     Input(String),
     /// The bus or the component failed while running.
     Failure(String),
+}
+
+/// Now, in ns since the Unix epoch: the receive time [`Bus::subscribe_raw`] hands out.
+pub fn unix_time_ns() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
 }
 
 impl fmt::Display for Exit {

@@ -177,6 +177,16 @@ pub enum TaskKind {
     JointTorque { feedback: Feedback },
 }
 
+impl TaskKind {
+    /// Where a force task gets its σ from; `None` for pose and joint-position tasks.
+    pub fn feedback(&self) -> Option<Feedback> {
+        match *self {
+            TaskKind::Wrench { feedback, .. } | TaskKind::JointTorque { feedback } => Some(feedback),
+            TaskKind::Pose { .. } | TaskKind::JointPosition => None,
+        }
+    }
+}
+
 /// A subtask as the paper's tables write it: type, σ_d, Λ, S, plus its priority.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskSpec {
@@ -444,7 +454,7 @@ pub fn model_torque(stiffness: &[f64], q_v: &[f64], q: &[f64]) -> DVector<f64> {
 /// When `damping` and `qdot` are not as long as `q`.
 pub fn damped_model_torque(stiffness: &[f64], damping: &[f64], q_v: &[f64], q: &[f64], qdot: &[f64]) -> DVector<f64> {
     assert!(damping.len() == q.len() && qdot.len() == q.len(), "damping ({}) and q̇ ({}) must have the {} entries of q", damping.len(), qdot.len(), q.len());
-    model_torque(stiffness, q_v, q) - DVector::from_iterator(q.len(), damping.iter().zip(qdot).map(|(d, v)| d * v))
+    DVector::from_fn(q.len(), |i, _| stiffness[i] * (q_v[i] - q[i]) - damping[i] * qdot[i])
 }
 
 /// σ of a wrench task: the measured wrench, or the model wrench of `feedback` with the

@@ -591,7 +591,8 @@ fn drive(
     };
     eprintln!("strata run: change the running set with `strata add-task FILE.toml --run {}` / `strata remove-task ID --run {}`", out.display(), out.display());
     let mut estimator_reported = false;
-    let mut model_recorded = recorder.is_none();
+    // The recorder that still waits for the Model (None once recorded, or not recording).
+    let mut model_recorder = recorder.as_ref();
     // Children stopped on request (remove-task): their exit is no failure.
     let mut retired: BTreeSet<usize> = BTreeSet::new();
     let (outcome, code) = loop {
@@ -630,9 +631,9 @@ fn drive(
             }
             break (format!("failed: {} exited on its own ({status})", c.name), ExitCode::from(1));
         }
-        if !model_recorded && monitor.lock().unwrap().states > 0 {
-            model_recorded = true;
-            record_model(&bus, recorder.as_ref().expect("a recorder"));
+        if let Some(r) = model_recorder.filter(|_| monitor.lock().unwrap().states > 0) {
+            model_recorder = None;
+            record_model(&bus, r);
         }
         {
             let m = monitor.lock().unwrap();

@@ -98,8 +98,7 @@ impl Recorder {
     /// Records one sample that did not come through [`Recorder::sink`] (the Model's
     /// answer), logged now.
     pub fn record(&self, key: &str, payload: Vec<u8>) {
-        let log_time = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64);
-        (self.sink())(key, payload, log_time);
+        (self.sink())(key, payload, strata_bus::unix_time_ns());
     }
 
     /// Writes what is queued, the summary section and closes the file.

@@ -136,8 +136,9 @@ fn while_the_arm_moves_in_free_space_the_damped_model_wrench_reads_far_less_than
         if t < 1.0 {
             continue; // the start transient
         }
-        let j_t_pinv = pinv(&jac(&sim, &s.q).transpose());
-        let h_static = model_wrench(&jac(&sim, &s.q), &stiffness, &q_v, &s.q);
+        let j = jac(&sim, &s.q);
+        let j_t_pinv = pinv(&j.transpose());
+        let h_static = model_wrench(&j, &stiffness, &q_v, &s.q);
         let h_damped = &j_t_pinv * damped_model_torque(&stiffness, &damping_at_start, &q_v, &s.q, &s.qdot);
         static_sum += h_static.rows(0, 3).norm();
         damped_sum += h_damped.rows(0, 3).norm();

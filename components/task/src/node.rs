@@ -28,7 +28,7 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{stop_flag, BusArgs, Exit, Role};
-use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskKind, TaskSpec};
+use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskSpec};
 use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 
 /// Options of `strata task`.
@@ -146,11 +146,7 @@ impl Impedance {
     /// K and D of `model`; D must cover every joint when `spec` reads it.
     pub fn of(model: &Model, spec: &TaskSpec) -> Result<Impedance, Exit> {
         let n = model.stiffness.len();
-        let reads_damping = matches!(
-            spec.kind,
-            TaskKind::Wrench { feedback: Feedback::ModelDamped, .. } | TaskKind::JointTorque { feedback: Feedback::ModelDamped }
-        );
-        if reads_damping && (model.damping.len() != n || model.damping.iter().any(|d| !(d.is_finite() && *d >= 0.0))) {
+        if spec.kind.feedback() == Some(Feedback::ModelDamped) && (model.damping.len() != n || model.damping.iter().any(|d| !(d.is_finite() && *d >= 0.0))) {
             return Err(Exit::Failure(format!(
                 "feedback = \"model_damped\" needs the IFC damping D of all {n} joints, and the hardware's Model gives {:?}",
                 model.damping
@@ -161,9 +157,7 @@ impl Impedance {
 }
 
 /// A task's answer to one State, or why it cannot give one.
-///
-/// `stiffness` and `damping` are the IFC's K and D from the hardware's Model (D only read
-/// by `feedback = "model_damped"`).
+/// `ifc` holds K and D from the hardware's Model (D is read by `feedback = "model_damped"` only).
 pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, ifc: &Impedance, state: &State, t: f64) -> Result<Contribution, String> {
     let n = model.dof();
     if state.q.len() != n || state.qdot.len() != n || state.q_v.len() != n {
@@ -458,14 +452,14 @@ mod tests {
             base_link: "base".into(),
             tool_link: "tool".into(),
             joint_names: (1..=7).map(|i| format!("j{i}")).collect(),
-            base_pose: strata_schemas::Pose { position: [0.0; 3], orientation: [0.0, 0.0, 0.0, 1.0] },
+            base_pose: strata_schemas::Pose::IDENTITY,
             stiffness: vec![400.0; 7],
             damping,
             rate_hz: 500.0,
         };
         let spec = |feedback| strata_core::TaskSpec {
             priority: 1,
-            kind: TaskKind::JointTorque { feedback },
+            kind: strata_core::TaskKind::JointTorque { feedback },
             subspace: strata_core::Subspace::full(7),
             gain: strata_core::Gain::Scalar(1.0),
             desired: strata_core::Trajectory::constant(nalgebra::DVector::zeros(7)),
