@@ -6,6 +6,7 @@
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 fn set_file(name: &str) -> String {
@@ -19,8 +20,10 @@ fn run(name: &str, duration: Option<f64>) -> serde_json::Value {
 
 /// [`run`] with `--set KEY=VALUE` overrides.
 fn run_with(name: &str, duration: Option<f64>, overrides: &[&str]) -> serde_json::Value {
-    let tag: String = overrides.iter().flat_map(|o| o.chars().filter(|c| c.is_ascii_alphanumeric())).collect();
-    let dir: PathBuf = std::env::temp_dir().join(format!("strata-sets-{}-{name}{tag}", std::process::id()));
+    // Tests run in parallel and several run the same set: every run gets its own directory.
+    static RUNS: AtomicUsize = AtomicUsize::new(0);
+    let run = RUNS.fetch_add(1, Ordering::Relaxed);
+    let dir: PathBuf = std::env::temp_dir().join(format!("strata-sets-{}-{run}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("out");
