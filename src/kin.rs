@@ -69,7 +69,10 @@ fn parse_q(text: &str, n: usize) -> Result<Vec<f64>, InputError> {
         .split(',')
         .enumerate()
         .map(|(i, s)| {
-            let v: f64 = s.trim().parse().map_err(|_| InputError(format!("--q: entry {} ('{}') is not a number", i + 1, s.trim())))?;
+            let v: f64 = s
+                .trim()
+                .parse()
+                .map_err(|_| InputError(format!("--q: entry {} ('{}') is not a number", i + 1, s.trim())))?;
             if v.is_finite() {
                 Ok(v)
             } else {

@@ -127,7 +127,9 @@ fn peers_linked_directly_get_every_sample_once_in_order_and_keep_going_without_t
     let (otx, orx) = mpsc::channel();
     let key = hardware.keys().command();
     let _t = task.subscribe::<CommandMsg, _>(&key, move |r| ttx.send(r.message.unwrap().seq).unwrap()).unwrap();
-    let _o = observer.subscribe::<CommandMsg, _>(&key, move |r| otx.send(r.message.unwrap().seq).unwrap()).unwrap();
+    let _o = observer
+        .subscribe::<CommandMsg, _>(&key, move |r| otx.send(r.message.unwrap().seq).unwrap())
+        .unwrap();
     let publisher = hardware.publisher::<CommandMsg>(&key).unwrap();
     let command = |seq| CommandMsg { seq, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7] };
     // Both subscriptions reached the publisher once a sample gets to each.
@@ -166,18 +168,13 @@ fn a_component_whose_listen_port_is_taken_goes_on_through_the_router() {
     let set = Set::start("bus-taken");
     let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let busy = format!("tcp/127.0.0.1:{}", taken.local_addr().unwrap().port());
-    let args = strata_bus::BusArgs {
-        robot: "lwr".into(),
-        zenoh: None,
-        connect: vec![set.endpoint.clone()],
-        listen: vec![busy],
-        rt_priority: None,
-        cpus: None,
-    };
+    let args = strata_bus::BusArgs { robot: "lwr".into(), zenoh: None, connect: vec![set.endpoint.clone()], listen: vec![busy], rt_priority: None, cpus: None };
     let component = args.open().expect("opens without the direct link");
     let other = set.client();
     let (tx, rx) = mpsc::channel();
-    let _sub = other.subscribe::<CommandMsg, _>(&other.keys().command(), move |r| tx.send(r.message.unwrap().seq).unwrap()).unwrap();
+    let _sub = other
+        .subscribe::<CommandMsg, _>(&other.keys().command(), move |r| tx.send(r.message.unwrap().seq).unwrap())
+        .unwrap();
     let publisher = component.publisher::<CommandMsg>(&component.keys().command()).unwrap();
     let got = put_until_received(|| publisher.put(&CommandMsg { seq: 5, q_v: vec![0.0], qdot_v: vec![0.0] }).unwrap(), &rx, "a sample through the router");
     assert_eq!(got, 5);

@@ -222,7 +222,8 @@ fn contribution(id: &str, seq: u64, rows: u32, cols: u32) -> Contribution {
 
 #[test]
 fn malformed_payloads_nans_and_wrong_dimensions_are_refused_and_counted() {
-    let joints = format!("id = \"joints\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = {}\n", list(&[0.1, 0.5, 0.1, -1.0, 0.1, 0.7, 0.1]));
+    let joints =
+        format!("id = \"joints\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = {}\n", list(&[0.1, 0.5, 0.1, -1.0, 0.1, 0.7, 0.1]));
     let (mut set, rec, bus, _) = start("malformed", &[("joints", joints)], &["--status-hz", "100"]);
     let evil = bus.publisher::<Contribution>(&bus.keys().task("evil")).unwrap();
     let twin = bus.publisher::<Contribution>(&bus.keys().task("joints")).unwrap();
@@ -248,7 +249,9 @@ fn malformed_payloads_nans_and_wrong_dimensions_are_refused_and_counted() {
                 twin.put(&copy).unwrap();
             }
             Ev::Status(s) => {
-                let all = expected.iter().all(|(task, cat)| s.rejected.iter().any(|r| r.task_id == *task && r.reason.starts_with(cat)));
+                let all = expected
+                    .iter()
+                    .all(|(task, cat)| s.rejected.iter().any(|r| r.task_id == *task && r.reason.starts_with(cat)));
                 if all && s.cycles > 10 {
                     return Some(s.clone());
                 }

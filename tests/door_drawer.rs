@@ -117,7 +117,9 @@ fn two_lockstep_runs_give_identical_figures() {
     // Every column but the estimate error (6th), row by row.
     let csv = |o: &Path| -> Vec<String> {
         let text = std::fs::read_to_string(o.join("mechanism.csv")).unwrap();
-        text.lines().map(|l| l.split(',').enumerate().filter(|(i, _)| *i != 5).map(|(_, x)| x).collect::<Vec<_>>().join(",")).collect()
+        text.lines()
+            .map(|l| l.split(',').enumerate().filter(|(i, _)| *i != 5).map(|(_, x)| x).collect::<Vec<_>>().join(","))
+            .collect()
     };
     let (c1, c2) = (csv(&out1), csv(&out2));
     assert!(c1.len() > 1000, "{} rows", c1.len());
@@ -139,7 +141,12 @@ fn endpoint(out: &Path) -> String {
 
 fn child_pid(out: &Path, name: &str) -> u32 {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("children.json")).unwrap()).unwrap();
-    let c = v.as_array().unwrap().iter().find(|c| c["name"] == name).unwrap_or_else(|| panic!("no {name} in children.json: {v}"));
+    let c = v
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .unwrap_or_else(|| panic!("no {name} in children.json: {v}"));
     c["pid"].as_u64().unwrap() as u32
 }
 
@@ -166,7 +173,9 @@ fn killing_the_estimator_holds_the_robot_and_the_opening_resumes_after_a_restart
     let until = |what: &str, f: &mut dyn FnMut(f64, f64) -> bool| -> f64 {
         let deadline = Instant::now() + Duration::from_secs(200);
         loop {
-            let (t, x) = rx.recv_timeout(deadline.saturating_duration_since(Instant::now())).unwrap_or_else(|_| panic!("{what}: timed out"));
+            let (t, x) = rx
+                .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+                .unwrap_or_else(|_| panic!("{what}: timed out"));
             if f(t, x) {
                 return t;
             }
@@ -206,7 +215,11 @@ fn killing_the_estimator_holds_the_robot_and_the_opening_resumes_after_a_restart
     let goal_at = goal_at.expect("the drawer never reached 0.25 m after the restart");
     assert!(goal_at > t_restart, "reached 0.25 m before the restart ({goal_at} s)");
     assert!(goal_at <= 30.0);
-    let spike = rows.iter().filter(|r| r[0] >= t_kill && r[0] <= goal_at).map(|r| r[3].hypot(r[4])).fold(0.0, f64::max);
+    let spike = rows
+        .iter()
+        .filter(|r| r[0] >= t_kill && r[0] <= goal_at)
+        .map(|r| r[3].hypot(r[4]))
+        .fold(0.0, f64::max);
     println!("largest grasp force from the kill to 0.25 m: {spike:.2} N");
     assert!(spike <= 12.0, "grasp force reached {spike} N around the fault");
     let task_log = std::fs::read_to_string(out.join("logs/task-drawer_force.log")).unwrap();

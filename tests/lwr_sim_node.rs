@@ -52,7 +52,13 @@ fn drive_lockstep(bus: &Bus, rx: &mpsc::Receiver<State>, ticks: u64, f: impl Fn(
 }
 
 fn bits(s: &State) -> Vec<u64> {
-    s.q.iter().chain(&s.qdot).chain(&s.q_v).chain(&s.tau_measured).chain(&s.jacobian.data).map(|v| v.to_bits()).collect()
+    s.q.iter()
+        .chain(&s.qdot)
+        .chain(&s.q_v)
+        .chain(&s.tau_measured)
+        .chain(&s.jacobian.data)
+        .map(|v| v.to_bits())
+        .collect()
 }
 
 #[test]
@@ -277,12 +283,7 @@ fn pressing_on_the_flexible_surface_the_state_wrench_matches_truth_and_the_model
         }
     };
     let surface = truth.contacts.iter().find(|c| c.object == "surface").expect("the surface reports its contact");
-    let model_wrench = strata_core::tasks::model_wrench(
-        &jacobian(&model, &forward_kinematics(&model, &last.q), model.tip),
-        &[400.0; 7],
-        &last.q_v,
-        &last.q,
-    );
+    let model_wrench = strata_core::tasks::model_wrench(&jacobian(&model, &forward_kinematics(&model, &last.q), model.tip), &[400.0; 7], &last.q_v, &last.q);
     assert!(surface.force[0] > 5.0, "pressing gives a real force ({} N)", surface.force[0]);
     let rel = |a: f64, b: f64| (a - b).abs() / b.abs();
     assert!(rel(last.wrench[0], surface.force[0]) < 0.05, "F/T {} vs truth {}", last.wrench[0], surface.force[0]);
@@ -315,7 +316,10 @@ fn a_realtime_hardware_stalled_for_200_ms_resumes_on_its_period_instead_of_catch
             seen.push(s);
         }
     }
-    let gap = seen.windows(2).position(|w| w[1].0 - w[0].0 > Duration::from_millis(100)).expect("the stop shows as a gap in the States");
+    let gap = seen
+        .windows(2)
+        .position(|w| w[1].0 - w[0].0 > Duration::from_millis(100))
+        .expect("the stop shows as a gap in the States");
     let resumed = seen[gap + 1].0;
     // Catching up would publish the ≈ 100 missed ticks back to back; restarting the schedule
     // publishes one per 2 ms period: ≈ 10 in the first 20 ms.

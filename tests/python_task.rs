@@ -80,7 +80,14 @@ fn the_python_weak_joint_task_unloads_joint_6_and_leaves_the_pose_task_alone() {
     let mut worst_hold = 0.0_f64;
     let after = rec.until("12 s after the join", LONG, |_, ev| match ev {
         Ev::State(s) => {
-            let d: f64 = s.tool_pose_virtual.position.iter().zip(&hold_before).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+            let d: f64 = s
+                .tool_pose_virtual
+                .position
+                .iter()
+                .zip(&hold_before)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+                .sqrt();
             worst_hold = worst_hold.max(d);
             (s.seq >= joined_at + 6000).then(|| s.clone())
         }

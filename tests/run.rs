@@ -21,7 +21,6 @@ fn surface_tracking() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/surface_tracking.toml").display().to_string()
 }
 
-
 fn assert_no_orphans(out: &Path) {
     let kids = children(out);
     assert!(kids.len() >= 2, "children.json lists {kids:?}");

@@ -10,7 +10,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 fn set_file(name: &str) -> String {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy").join(format!("{name}.toml")).display().to_string()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("deploy")
+        .join(format!("{name}.toml"))
+        .display()
+        .to_string()
 }
 
 /// `strata run deploy/<name>.toml --lockstep [--duration S]`; the parsed metrics.json.
@@ -35,7 +39,13 @@ fn run_with(name: &str, duration: Option<f64>, overrides: &[&str]) -> serde_json
         args.extend(["--set".into(), o.to_string()]);
     }
     let err = std::fs::File::create(dir.join("run.err")).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_strata")).arg("run").args(&args).stdout(Stdio::null()).stderr(err).spawn().expect("strata run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .arg("run")
+        .args(&args)
+        .stdout(Stdio::null())
+        .stderr(err)
+        .spawn()
+        .expect("strata run");
     let deadline = Instant::now() + Duration::from_secs(600);
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {

@@ -114,7 +114,11 @@ fn priority_one_holds_while_priority_two_acts_in_its_nullspace() {
     });
     let moved = max_diff(&s.q_v, &Q0);
     let err = norm_diff(&s.q_v, &target);
-    println!("after {:.1} s: tool position (at q_v) drifted at most {worst:.2e} m; joints moved {moved:.3} rad; priority-2 error {:.3} → {err:.3}", s.time, first_error.unwrap());
+    println!(
+        "after {:.1} s: tool position (at q_v) drifted at most {worst:.2e} m; joints moved {moved:.3} rad; priority-2 error {:.3} → {err:.3}",
+        s.time,
+        first_error.unwrap()
+    );
     assert!(reference.is_some(), "State 0 not seen");
     assert!(worst < 1e-3, "priority 1 did not hold: {worst}");
     assert!(moved > 0.1, "priority 2 did not act: {moved}");

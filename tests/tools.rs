@@ -26,7 +26,6 @@ fn strata() -> Command {
     Command::new(env!("CARGO_BIN_EXE_strata"))
 }
 
-
 fn stderr_of(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("run.err")).unwrap_or_default()
 }
@@ -89,7 +88,15 @@ fn run_writes_an_mcap_recording_and_png_plots() {
             json_seqs.push(v["seq"].as_u64().unwrap());
         }
     }
-    for topic in ["strata/lwr/state", "strata/lwr/command", "strata/lwr/truth", "strata/lwr/status", "strata/lwr/tasks/wrench_x", "strata/lwr/tasks/circle", "strata/lwr/tasks/joints_zero"] {
+    for topic in [
+        "strata/lwr/state",
+        "strata/lwr/command",
+        "strata/lwr/truth",
+        "strata/lwr/status",
+        "strata/lwr/tasks/wrench_x",
+        "strata/lwr/tasks/circle",
+        "strata/lwr/tasks/joints_zero",
+    ] {
         assert!(per_topic.get(topic).is_some_and(|n| *n > 0), "{topic} missing: {per_topic:?}");
         assert_eq!(encodings[topic], "strata-bincode");
         let json = format!("json/{topic}");
@@ -199,7 +206,10 @@ fn free_endpoint() -> String {
 
 fn script_pids(logs: &Path) -> Vec<(String, u32)> {
     let text = std::fs::read_to_string(logs.join("pids")).unwrap_or_default();
-    text.lines().filter_map(|l| l.split_once(' ')).map(|(n, p)| (n.to_owned(), p.trim().parse().unwrap())).collect()
+    text.lines()
+        .filter_map(|l| l.split_once(' '))
+        .map(|(n, p)| (n.to_owned(), p.trim().parse().unwrap()))
+        .collect()
 }
 
 fn script(logs: &Path, args: &[&str]) -> Child {
@@ -229,7 +239,12 @@ fn shell_script_runs_the_set_by_hand_and_cleans_up() {
     assert_eq!(names, ["router", "lwr-sim", "task-wrench_x", "task-circle", "task-joints_zero", "combiner"]);
     assert_gone(&pids);
     let combiner = std::fs::read_to_string(logs.join("combiner.log")).unwrap();
-    let cycles: u64 = combiner.split("stopped after ").nth(1).and_then(|s| s.split(' ').next()).and_then(|n| n.parse().ok()).unwrap_or_else(|| panic!("{combiner}"));
+    let cycles: u64 = combiner
+        .split("stopped after ")
+        .nth(1)
+        .and_then(|s| s.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{combiner}"));
     assert!(cycles >= 990, "{cycles} cycles in 2 s at 500 Hz");
 
     // SIGTERM to the script mid-run: the trap stops every child.
@@ -251,12 +266,20 @@ fn shell_script_runs_the_set_by_hand_and_cleans_up() {
 /// `strata experiment FIG --values … --duration S` and its JSON table (x, metric).
 fn experiment(fig: &str, values: &str, duration: &str, key: &str) -> Vec<(f64, f64)> {
     let d = dir(fig);
-    let o = strata().args(["experiment", fig, "--values", values, "--duration", duration, "--out", d.to_str().unwrap()]).output().unwrap();
+    let o = strata()
+        .args(["experiment", fig, "--values", values, "--duration", duration, "--out", d.to_str().unwrap()])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(0), "{err}");
     let rows: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d.join(format!("{fig}.json"))).unwrap()).unwrap();
     let x_key = if fig == "fig3" { "stiffness_nm_per_rad" } else { "circle_frequency_hz" };
-    let table: Vec<(f64, f64)> = rows.as_array().unwrap().iter().map(|r| (r[x_key].as_f64().unwrap(), r[key].as_f64().unwrap_or_else(|| panic!("{key}: {r}")))).collect();
+    let table: Vec<(f64, f64)> = rows
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r[x_key].as_f64().unwrap(), r[key].as_f64().unwrap_or_else(|| panic!("{key}: {r}"))))
+        .collect();
     // The CSV says the same, and the figure exists.
     let csv = std::fs::read_to_string(d.join(format!("{fig}.csv"))).unwrap();
     assert_eq!(csv.lines().count(), table.len() + 1, "{csv}");
@@ -292,7 +315,18 @@ fn set_overrides_reach_the_run_and_bad_ones_name_the_key() {
     let d = dir("set");
     let out = d.join("out");
     let o = strata()
-        .args(["run", &repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "0.5", "--record", "off", "--no-plots", "--out", out.to_str().unwrap()])
+        .args([
+            "run",
+            &repo("deploy/surface_tracking.toml"),
+            "--lockstep",
+            "--duration",
+            "0.5",
+            "--record",
+            "off",
+            "--no-plots",
+            "--out",
+            out.to_str().unwrap(),
+        ])
         .args(["--set", "hardware.controller.stiffness=[800, 800, 800, 800, 800, 800, 800]", "--set", "task.circle.gain=5.0"])
         .output()
         .unwrap();
@@ -303,11 +337,17 @@ fn set_overrides_reach_the_run_and_bad_ones_name_the_key() {
     assert!(circle.contains("gain = 5.0"), "{circle}");
     assert_eq!(metrics(&out)["overrides"].as_array().unwrap().len(), 2);
     assert_gone(&children(&out));
-    let o = strata().args(["run", &repo("deploy/surface_tracking.toml"), "--out", d.join("bad").to_str().unwrap(), "--set", "task.circle.gain=\"fast\""]).output().unwrap();
+    let o = strata()
+        .args(["run", &repo("deploy/surface_tracking.toml"), "--out", d.join("bad").to_str().unwrap(), "--set", "task.circle.gain=\"fast\""])
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("surface_tracking.toml: --set task.circle.gain=\"fast\": gain:"), "{err}");
-    let o = strata().args(["run", &repo("deploy/surface_tracking.toml"), "--out", d.join("bad").to_str().unwrap(), "--set", "task.nosuch.gain=1"]).output().unwrap();
+    let o = strata()
+        .args(["run", &repo("deploy/surface_tracking.toml"), "--out", d.join("bad").to_str().unwrap(), "--set", "task.nosuch.gain=1"])
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("task.nosuch"));
     assert!(!d.join("bad").exists());
@@ -324,7 +364,11 @@ fn the_recording_opens_with_the_python_mcap_reader() {
     let mut run = start_run(&d, &[&repo("deploy/surface_tracking.toml"), "--lockstep", "--duration", "1", "--no-plots", "--out", out.to_str().unwrap()]);
     let status = wait_or_kill(&mut run, Duration::from_secs(90)).expect("strata run did not finish");
     assert_eq!(status.code(), Some(0), "{}", stderr_of(&d));
-    let o = Command::new("python3").arg(repo("tests/tools/read_mcap.py")).arg(out.join("recording.mcap")).output().expect("python3");
+    let o = Command::new("python3")
+        .arg(repo("tests/tools/read_mcap.py"))
+        .arg(out.join("recording.mcap"))
+        .output()
+        .expect("python3");
     assert!(o.status.success(), "python3 with the mcap package (pip install -r tests/tools/requirements.txt): {}", String::from_utf8_lossy(&o.stderr));
     let py: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let m = metrics(&out);

@@ -74,7 +74,20 @@ struct Opts {
 }
 
 fn parse_opts() -> Opts {
-    let mut o = Opts { seconds: 10.0, settle: 2.0, tasks: vec![1, 4, 16, 64], rates: vec![500.0, 1000.0], lockstep: true, arms: vec![None], cpus: None, topologies: vec![false, true], probe: true, trace_misses: 0, platform_only: None, goals: false };
+    let mut o = Opts {
+        seconds: 10.0,
+        settle: 2.0,
+        tasks: vec![1, 4, 16, 64],
+        rates: vec![500.0, 1000.0],
+        lockstep: true,
+        arms: vec![None],
+        cpus: None,
+        topologies: vec![false, true],
+        probe: true,
+        trace_misses: 0,
+        platform_only: None,
+        goals: false,
+    };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
     let mut seconds_given = false;
@@ -304,7 +317,19 @@ struct RunResult {
 /// One mode of one set: starts lwr-sim and the combiner, waits for commands, settles,
 /// measures for `seconds`, then kills both (guards).
 #[allow(clippy::too_many_arguments)]
-fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate: f64, lockstep: bool, opts: &Opts, ids: &[String], alive: &mpsc::Receiver<(String, bool)>, rt: &[&str], mesh: Option<&(String, String)>) -> RunResult {
+fn run_mode(
+    set: &Set,
+    obs: &Observer,
+    probe: &StallProbe,
+    n_tasks: usize,
+    rate: f64,
+    lockstep: bool,
+    opts: &Opts,
+    ids: &[String],
+    alive: &mpsc::Receiver<(String, bool)>,
+    rt: &[&str],
+    mesh: Option<&(String, String)>,
+) -> RunResult {
     let tag = format!("{}-{}{}{}", n_tasks, rate as u64, if lockstep { "-ls" } else { "" }, if rt.is_empty() { "" } else { "-rt" });
     let sim_file = set.file(&format!("lwr-sim-{tag}.toml"), &format!("q0 = {}\n[controller]\nrate_hz = {rate:?}\n", list(&Q0)));
     let mut sim_args = vec!["lwr-sim", "--connect", &set.endpoint, "--config", &sim_file];
@@ -363,7 +388,10 @@ fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate:
     std::thread::sleep(Duration::from_secs_f64(opts.settle));
     obs.drain();
 
-    let pids: Vec<u32> = [set.router.pid(), _sim.pid(), _combiner.pid()].into_iter().chain(set.procs.iter().map(|p| p.pid())).collect();
+    let pids: Vec<u32> = [set.router.pid(), _sim.pid(), _combiner.pid()]
+        .into_iter()
+        .chain(set.procs.iter().map(|p| p.pid()))
+        .collect();
     let cpu_before: Vec<Option<CpuUse>> = pids.iter().map(|&p| CpuUse::of(p)).collect();
     let steal_before = platform::steal_ms();
     let start = Instant::now();
@@ -435,8 +463,11 @@ fn run_mode(set: &Set, obs: &Observer, probe: &StallProbe, n_tasks: usize, rate:
             missed += 1;
             missed_in_stall += stalled as usize;
             if missed <= opts.trace_misses {
-                let us = |t: Instant| format!("{:+.0}", (t.saturating_duration_since(s_at).as_secs_f64() - s_at.saturating_duration_since(t).as_secs_f64()) * 1e6);
-                let tasks: Vec<String> = contributions.get(k).map_or(Vec::new(), |c| c.iter().map(|(id, at)| format!("{id} {}", us(*at))).collect());
+                let us =
+                    |t: Instant| format!("{:+.0}", (t.saturating_duration_since(s_at).as_secs_f64() - s_at.saturating_duration_since(t).as_secs_f64()) * 1e6);
+                let tasks: Vec<String> = contributions
+                    .get(k)
+                    .map_or(Vec::new(), |c| c.iter().map(|(id, at)| format!("{id} {}", us(*at))).collect());
                 let near: Vec<String> = stalls
                     .iter()
                     .filter(|st| st.from + st.length + Duration::from_millis(3) >= s_at && st.from <= s_at + Duration::from_millis(3))
@@ -881,7 +912,9 @@ fn main() {
                 r.status_miss_n
             );
         }
-        println!("goal cost no worse than linear in the task count: see `--seconds 10` over 1, 4, 16, 64 tasks (CPU per cycle per task process, compute ×1 column)");
+        println!(
+            "goal cost no worse than linear in the task count: see `--seconds 10` over 1, 4, 16, 64 tasks (CPU per cycle per task process, compute ×1 column)"
+        );
     }
     println!("total {:.0} s", t0.elapsed().as_secs_f64());
 }

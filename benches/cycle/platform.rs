@@ -148,7 +148,10 @@ impl CpuUse {
         for task in std::fs::read_dir(format!("/proc/{pid}/task")).ok()?.flatten() {
             let Ok(status) = std::fs::read_to_string(task.path().join("status")) else { continue };
             for line in status.lines() {
-                if let Some(v) = line.strip_prefix("voluntary_ctxt_switches:").or_else(|| line.strip_prefix("nonvoluntary_ctxt_switches:")) {
+                if let Some(v) = line
+                    .strip_prefix("voluntary_ctxt_switches:")
+                    .or_else(|| line.strip_prefix("nonvoluntary_ctxt_switches:"))
+                {
                     switches += v.trim().parse::<u64>().unwrap_or(0);
                 }
             }

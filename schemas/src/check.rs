@@ -59,24 +59,12 @@ impl fmt::Display for Invalid {
         match self {
             Invalid::EmptyTaskId => write!(f, "task_id is empty"),
             Invalid::ZeroPriority => write!(f, "priority 0 (must be ≥ 1)"),
-            Invalid::Shape {
-                field,
-                found,
-                rows,
-                cols,
-            } => {
+            Invalid::Shape { field, found, rows, cols } => {
                 // u64 so that the product of two u32 cannot overflow.
                 let want = u64::from(*rows) * u64::from(*cols);
-                write!(
-                    f,
-                    "{field} has {found} numbers, expected {rows}×{cols} = {want}"
-                )
+                write!(f, "{field} has {found} numbers, expected {rows}×{cols} = {want}")
             }
-            Invalid::Length {
-                field,
-                found,
-                expected,
-            } => {
+            Invalid::Length { field, found, expected } => {
                 write!(f, "{field} has {found} numbers, expected {expected}")
             }
             Invalid::NonFinite { field, value } => write!(f, "{field} is {value}"),
@@ -93,12 +81,7 @@ impl std::error::Error for Invalid {}
 pub(crate) fn shape(field: &str, m: &Matrix) -> Result<(), Invalid> {
     let want = u64::from(m.rows) * u64::from(m.cols);
     if m.data.len() as u64 != want {
-        return Err(Invalid::Shape {
-            field: field.to_owned(),
-            found: m.data.len(),
-            rows: m.rows,
-            cols: m.cols,
-        });
+        return Err(Invalid::Shape { field: field.to_owned(), found: m.data.len(), rows: m.rows, cols: m.cols });
     }
     Ok(())
 }
@@ -109,10 +92,7 @@ fn matrix(field: &str, m: &Matrix) -> Result<(), Invalid> {
     let cols = m.cols as usize;
     match m.data.iter().position(|x| !x.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(Invalid::NonFinite {
-            field: format!("{field}[{},{}]", i / cols, i % cols),
-            value: m.data[i],
-        }),
+        Some(i) => Err(Invalid::NonFinite { field: format!("{field}[{},{}]", i / cols, i % cols), value: m.data[i] }),
     }
 }
 
@@ -120,10 +100,7 @@ fn matrix(field: &str, m: &Matrix) -> Result<(), Invalid> {
 fn finite_vec(field: &str, v: &[f64]) -> Result<(), Invalid> {
     match v.iter().position(|x| !x.is_finite()) {
         None => Ok(()),
-        Some(i) => Err(Invalid::NonFinite {
-            field: format!("{field}[{i}]"),
-            value: v[i],
-        }),
+        Some(i) => Err(Invalid::NonFinite { field: format!("{field}[{i}]"), value: v[i] }),
     }
 }
 
@@ -131,20 +108,13 @@ fn finite(field: &str, x: f64) -> Result<(), Invalid> {
     if x.is_finite() {
         Ok(())
     } else {
-        Err(Invalid::NonFinite {
-            field: field.to_owned(),
-            value: x,
-        })
+        Err(Invalid::NonFinite { field: field.to_owned(), value: x })
     }
 }
 
 fn length(field: &str, v: &[f64], expected: usize) -> Result<(), Invalid> {
     if v.len() != expected {
-        return Err(Invalid::Length {
-            field: field.to_owned(),
-            found: v.len(),
-            expected,
-        });
+        return Err(Invalid::Length { field: field.to_owned(), found: v.len(), expected });
     }
     Ok(())
 }
@@ -191,14 +161,7 @@ mod tests {
     use super::*;
 
     fn contribution() -> Contribution {
-        Contribution {
-            task_id: "pose".into(),
-            priority: 1,
-            state_seq: 3,
-            a: Matrix::zeros(2, 7),
-            lambda: vec![0.5, -0.5],
-            error_norm: 0.1,
-        }
+        Contribution { task_id: "pose".into(), priority: 1, state_seq: 3, a: Matrix::zeros(2, 7), lambda: vec![0.5, -0.5], error_norm: 0.1 }
     }
 
     #[test]
@@ -210,10 +173,7 @@ mod tests {
     fn contribution_errors_name_field_and_value() {
         let mut c = contribution();
         c.priority = 0;
-        assert_eq!(
-            c.check().unwrap_err().to_string(),
-            "priority 0 (must be ≥ 1)"
-        );
+        assert_eq!(c.check().unwrap_err().to_string(), "priority 0 (must be ≥ 1)");
 
         let mut c = contribution();
         c.task_id.clear();
@@ -221,17 +181,11 @@ mod tests {
 
         let mut c = contribution();
         c.a.data.pop();
-        assert_eq!(
-            c.check().unwrap_err().to_string(),
-            "a has 13 numbers, expected 2×7 = 14"
-        );
+        assert_eq!(c.check().unwrap_err().to_string(), "a has 13 numbers, expected 2×7 = 14");
 
         let mut c = contribution();
         c.lambda.push(1.0);
-        assert_eq!(
-            c.check().unwrap_err().to_string(),
-            "lambda has 3 numbers, expected 2"
-        );
+        assert_eq!(c.check().unwrap_err().to_string(), "lambda has 3 numbers, expected 2");
 
         let mut c = contribution();
         c.a.rows = 4;
@@ -250,38 +204,21 @@ mod tests {
 
     #[test]
     fn shape_error_does_not_overflow() {
-        let m = Matrix {
-            rows: u32::MAX,
-            cols: u32::MAX,
-            data: vec![],
-        };
-        assert_eq!(
-            m.check().unwrap_err().to_string(),
-            "matrix has 0 numbers, expected 4294967295×4294967295 = 18446744065119617025"
-        );
+        let m = Matrix { rows: u32::MAX, cols: u32::MAX, data: vec![] };
+        assert_eq!(m.check().unwrap_err().to_string(), "matrix has 0 numbers, expected 4294967295×4294967295 = 18446744065119617025");
     }
 
     #[test]
     fn command_check() {
-        let c = Command {
-            seq: 1,
-            q_v: vec![0.0; 7],
-            qdot_v: vec![0.0; 7],
-        };
+        let c = Command { seq: 1, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7] };
         assert_eq!(c.check(7), Ok(()));
-        assert_eq!(
-            c.check(6).unwrap_err().to_string(),
-            "q_v has 7 numbers, expected 6"
-        );
+        assert_eq!(c.check(6).unwrap_err().to_string(), "q_v has 7 numbers, expected 6");
         let mut bad = c.clone();
         bad.qdot_v[5] = f64::NAN;
         assert_eq!(bad.check(7).unwrap_err().to_string(), "qdot_v[5] is NaN");
         let mut short = c;
         short.qdot_v.pop();
-        assert_eq!(
-            short.check(7).unwrap_err().to_string(),
-            "qdot_v has 6 numbers, expected 7"
-        );
+        assert_eq!(short.check(7).unwrap_err().to_string(), "qdot_v has 6 numbers, expected 7");
     }
 
     #[test]

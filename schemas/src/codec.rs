@@ -101,47 +101,29 @@ impl fmt::Display for DecodeError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             DecodeError::MissingHeader { len } => {
-                write!(
-                    f,
-                    "payload of {len} bytes is shorter than the {HEADER_LEN}-byte header"
-                )
+                write!(f, "payload of {len} bytes is shorter than the {HEADER_LEN}-byte header")
             }
             DecodeError::WrongVersion { found, expected } => {
                 write!(f, "schema version {found}, expected {expected}")
             }
             DecodeError::WrongKind { found, expected } => match Kind::from_byte(*found) {
                 Some(k) => write!(f, "payload is a {k}, expected a {expected}"),
-                None => write!(
-                    f,
-                    "kind byte {found} is not a known kind, expected {expected}"
-                ),
+                None => write!(f, "kind byte {found} is not a known kind, expected {expected}"),
             },
             DecodeError::Truncated { needed } => {
-                write!(
-                    f,
-                    "truncated: body ended with at least {needed} more bytes needed"
-                )
+                write!(f, "truncated: body ended with at least {needed} more bytes needed")
             }
             DecodeError::TrailingBytes { count } => {
                 write!(f, "{count} trailing bytes after a complete message")
             }
             DecodeError::TooLong { declared: Some(n) } => {
-                write!(
-                    f,
-                    "length prefix {n} exceeds the {MAX_BODY_BYTES}-byte decode limit"
-                )
+                write!(f, "length prefix {n} exceeds the {MAX_BODY_BYTES}-byte decode limit")
             }
             DecodeError::TooLong { declared: None } => {
-                write!(
-                    f,
-                    "a string length or the body exceeds the {MAX_BODY_BYTES}-byte decode limit"
-                )
+                write!(f, "a string length or the body exceeds the {MAX_BODY_BYTES}-byte decode limit")
             }
             DecodeError::InvalidUtf8 { valid_up_to } => {
-                write!(
-                    f,
-                    "string is not valid UTF-8 (bad byte after {valid_up_to} valid bytes)"
-                )
+                write!(f, "string is not valid UTF-8 (bad byte after {valid_up_to} valid bytes)")
             }
             DecodeError::Malformed { detail } => write!(f, "malformed body: {detail}"),
         }
@@ -159,8 +141,7 @@ pub fn encode<M: Message>(msg: &M) -> Vec<u8> {
     let mut out = Vec::with_capacity(128);
     out.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
     out.push(M::KIND as u8);
-    bincode::serde::encode_into_std_write(msg, &mut out, encode_config())
-        .expect("bincode cannot fail on these types writing into a Vec");
+    bincode::serde::encode_into_std_write(msg, &mut out, encode_config()).expect("bincode cannot fail on these types writing into a Vec");
     out
 }
 
@@ -177,23 +158,14 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
     };
     let version = u16::from_le_bytes([header[0], header[1]]);
     if version != SCHEMA_VERSION {
-        return Err(DecodeError::WrongVersion {
-            found: version,
-            expected: SCHEMA_VERSION,
-        });
+        return Err(DecodeError::WrongVersion { found: version, expected: SCHEMA_VERSION });
     }
     if header[2] != M::KIND as u8 {
-        return Err(DecodeError::WrongKind {
-            found: header[2],
-            expected: M::KIND,
-        });
+        return Err(DecodeError::WrongKind { found: header[2], expected: M::KIND });
     }
-    let (msg, used) =
-        bincode::serde::decode_from_slice::<M, _>(body, decode_config()).map_err(from_bincode)?;
+    let (msg, used) = bincode::serde::decode_from_slice::<M, _>(body, decode_config()).map_err(from_bincode)?;
     if used != body.len() {
-        return Err(DecodeError::TrailingBytes {
-            count: body.len() - used,
-        });
+        return Err(DecodeError::TrailingBytes { count: body.len() - used });
     }
     Ok(msg)
 }
@@ -206,16 +178,12 @@ fn from_bincode(e: bincode::error::DecodeError) -> DecodeError {
         B::UnexpectedEnd { additional } => DecodeError::Truncated { needed: additional },
         B::LimitExceeded => DecodeError::TooLong { declared: None },
         B::OutsideUsizeRange(n) => DecodeError::TooLong { declared: Some(n) },
-        B::Utf8 { inner } => DecodeError::InvalidUtf8 {
-            valid_up_to: inner.valid_up_to(),
-        },
+        B::Utf8 { inner } => DecodeError::InvalidUtf8 { valid_up_to: inner.valid_up_to() },
         B::OtherString(s) => match s.strip_prefix(SEQ_TOO_LONG).and_then(|n| n.parse().ok()) {
             Some(n) => DecodeError::TooLong { declared: Some(n) },
             None => DecodeError::Malformed { detail: s },
         },
-        other => DecodeError::Malformed {
-            detail: other.to_string(),
-        },
+        other => DecodeError::Malformed { detail: other.to_string() },
     }
 }
 
@@ -241,9 +209,7 @@ where
         fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<T>, A::Error> {
             let hint = seq.size_hint().unwrap_or(0);
             if hint > MAX_SEQ_LEN {
-                return Err(serde::de::Error::custom(format_args!(
-                    "{SEQ_TOO_LONG}{hint}"
-                )));
+                return Err(serde::de::Error::custom(format_args!("{SEQ_TOO_LONG}{hint}")));
             }
             let cap = hint.min(MAX_PREALLOC_BYTES / std::mem::size_of::<T>().max(1));
             let mut out = Vec::with_capacity(cap);
@@ -263,11 +229,7 @@ mod tests {
     use crate::{Command, Constraint, ConstraintKind, Contribution, Matrix, Model, Pose};
 
     fn command() -> Command {
-        Command {
-            seq: 0x0102,
-            q_v: vec![1.0, -2.0],
-            qdot_v: vec![0.5, 0.0],
-        }
+        Command { seq: 0x0102, q_v: vec![1.0, -2.0], qdot_v: vec![0.5, 0.0] }
     }
 
     fn hex(bytes: &[u8]) -> String {
@@ -294,19 +256,9 @@ mod tests {
 
     #[test]
     fn legacy_equals_standard_with_fixed_ints() {
-        let c = Contribution {
-            task_id: "ä".into(),
-            priority: 3,
-            state_seq: u64::MAX,
-            a: Matrix::zeros(1, 2),
-            lambda: vec![1.5],
-            error_norm: -0.0,
-        };
+        let c = Contribution { task_id: "ä".into(), priority: 3, state_seq: u64::MAX, a: Matrix::zeros(1, 2), lambda: vec![1.5], error_norm: -0.0 };
         let std_fixed = bincode::config::standard().with_fixed_int_encoding();
-        assert_eq!(
-            bincode::serde::encode_to_vec(&c, encode_config()).unwrap(),
-            bincode::serde::encode_to_vec(&c, std_fixed).unwrap()
-        );
+        assert_eq!(bincode::serde::encode_to_vec(&c, encode_config()).unwrap(), bincode::serde::encode_to_vec(&c, std_fixed).unwrap());
     }
 
     #[test]
@@ -331,11 +283,7 @@ mod tests {
         // [f64; 3] ×3 and two f64, with no length prefixes.
         assert_eq!(b.len(), 25 + 8 * (3 + 1 + 3 + 3 + 1));
 
-        let m = Matrix {
-            rows: 7,
-            cols: 0x0100,
-            data: vec![],
-        };
+        let m = Matrix { rows: 7, cols: 0x0100, data: vec![] };
         let body = bincode::serde::encode_to_vec(&m, encode_config()).unwrap();
         assert_eq!(hex(&body), "07000000000100000000000000000000");
     }
@@ -343,64 +291,31 @@ mod tests {
     #[test]
     fn header_errors() {
         let good = encode(&command());
-        assert_eq!(
-            decode::<Command>(&[]),
-            Err(DecodeError::MissingHeader { len: 0 })
-        );
-        assert_eq!(
-            decode::<Command>(&good[..2]),
-            Err(DecodeError::MissingHeader { len: 2 })
-        );
+        assert_eq!(decode::<Command>(&[]), Err(DecodeError::MissingHeader { len: 0 }));
+        assert_eq!(decode::<Command>(&good[..2]), Err(DecodeError::MissingHeader { len: 2 }));
 
         let mut v2 = good.clone();
         v2[0] = 2;
-        assert_eq!(
-            decode::<Command>(&v2),
-            Err(DecodeError::WrongVersion {
-                found: 2,
-                expected: 1
-            })
-        );
+        assert_eq!(decode::<Command>(&v2), Err(DecodeError::WrongVersion { found: 2, expected: 1 }));
 
         let err = decode::<Contribution>(&good).unwrap_err();
-        assert_eq!(
-            err,
-            DecodeError::WrongKind {
-                found: 2,
-                expected: Kind::Contribution
-            }
-        );
-        assert_eq!(
-            err.to_string(),
-            "payload is a Command (2), expected a Contribution (3)"
-        );
+        assert_eq!(err, DecodeError::WrongKind { found: 2, expected: Kind::Contribution });
+        assert_eq!(err.to_string(), "payload is a Command (2), expected a Contribution (3)");
 
         let mut k9 = good;
         k9[2] = 9;
-        assert_eq!(
-            decode::<Command>(&k9).unwrap_err().to_string(),
-            "kind byte 9 is not a known kind, expected Command (2)"
-        );
+        assert_eq!(decode::<Command>(&k9).unwrap_err().to_string(), "kind byte 9 is not a known kind, expected Command (2)");
     }
 
     #[test]
     fn body_errors() {
         let good = encode(&command());
         for len in HEADER_LEN..good.len() {
-            assert!(
-                matches!(
-                    decode::<Command>(&good[..len]),
-                    Err(DecodeError::Truncated { .. })
-                ),
-                "cut at {len}"
-            );
+            assert!(matches!(decode::<Command>(&good[..len]), Err(DecodeError::Truncated { .. })), "cut at {len}");
         }
         let mut long = good.clone();
         long.extend_from_slice(&[0, 0]);
-        assert_eq!(
-            decode::<Command>(&long),
-            Err(DecodeError::TrailingBytes { count: 2 })
-        );
+        assert_eq!(decode::<Command>(&long), Err(DecodeError::TrailingBytes { count: 2 }));
     }
 
     /// Header + seq + a q_v prefix of `n`, nothing else.
@@ -413,17 +328,10 @@ mod tests {
     #[test]
     fn over_long_sequence_prefix_is_refused_up_front() {
         for n in [u64::MAX, 1 << 40, (MAX_SEQ_LEN + 1) as u64] {
-            assert_eq!(
-                decode::<Command>(&command_with_prefix(n)),
-                Err(DecodeError::TooLong { declared: Some(n) }),
-                "prefix {n}"
-            );
+            assert_eq!(decode::<Command>(&command_with_prefix(n)), Err(DecodeError::TooLong { declared: Some(n) }), "prefix {n}");
         }
         // Within the limit but past the end of the payload: truncated.
-        assert!(matches!(
-            decode::<Command>(&command_with_prefix(MAX_SEQ_LEN as u64)),
-            Err(DecodeError::Truncated { .. })
-        ));
+        assert!(matches!(decode::<Command>(&command_with_prefix(MAX_SEQ_LEN as u64)), Err(DecodeError::Truncated { .. })));
     }
 
     #[test]
@@ -434,10 +342,7 @@ mod tests {
         b.extend_from_slice(b"lwr");
         let err = decode::<Model>(&b).unwrap_err();
         assert_eq!(err, DecodeError::TooLong { declared: None });
-        assert_eq!(
-            err.to_string(),
-            "a string length or the body exceeds the 67108864-byte decode limit"
-        );
+        assert_eq!(err.to_string(), "a string length or the body exceeds the 67108864-byte decode limit");
     }
 
     #[test]
@@ -455,10 +360,7 @@ mod tests {
         };
         let mut b = encode(&model);
         b[HEADER_LEN + 8 + 1] = 0xff; // second byte of "lwr"
-        assert_eq!(
-            decode::<Model>(&b),
-            Err(DecodeError::InvalidUtf8 { valid_up_to: 1 })
-        );
+        assert_eq!(decode::<Model>(&b), Err(DecodeError::InvalidUtf8 { valid_up_to: 1 }));
 
         let c = Constraint {
             seq: 1,
@@ -475,9 +377,6 @@ mod tests {
         b[at] = 3;
         let err = decode::<Constraint>(&b).unwrap_err();
         assert!(matches!(err, DecodeError::Malformed { .. }), "{err:?}");
-        assert_eq!(
-            err.to_string(),
-            "malformed body: invalid value: integer `3`, expected variant index 0 <= i < 3"
-        );
+        assert_eq!(err.to_string(), "malformed body: invalid value: integer `3`, expected variant index 0 <= i < 3");
     }
 }

@@ -29,8 +29,7 @@ mod messages;
 pub use check::Invalid;
 pub use codec::{decode, encode, DecodeError, HEADER_LEN, MAX_BODY_BYTES};
 pub use messages::{
-    Command, Constraint, ConstraintKind, ContactTruth, Contribution, Matrix, Model,
-    ObjectJointTruth, Pose, Rejection, State, Status, TaskStatus, Truth,
+    Command, Constraint, ConstraintKind, ContactTruth, Contribution, Matrix, Model, ObjectJointTruth, Pose, Rejection, State, Status, TaskStatus, Truth,
 };
 
 use serde::de::DeserializeOwned;
@@ -69,15 +68,7 @@ pub enum Kind {
 
 impl Kind {
     /// Every kind, in discriminant order.
-    pub const ALL: [Kind; 7] = [
-        Kind::State,
-        Kind::Command,
-        Kind::Contribution,
-        Kind::Constraint,
-        Kind::Status,
-        Kind::Truth,
-        Kind::Model,
-    ];
+    pub const ALL: [Kind; 7] = [Kind::State, Kind::Command, Kind::Contribution, Kind::Constraint, Kind::Status, Kind::Truth, Kind::Model];
 
     /// The kind whose header byte is `byte`, if any.
     pub fn from_byte(byte: u8) -> Option<Kind> {

@@ -23,11 +23,7 @@ pub struct Matrix {
 impl Matrix {
     /// A `rows × cols` matrix of zeros.
     pub fn zeros(rows: u32, cols: u32) -> Matrix {
-        Matrix {
-            rows,
-            cols,
-            data: vec![0.0; rows as usize * cols as usize],
-        }
+        Matrix { rows, cols, data: vec![0.0; rows as usize * cols as usize] }
     }
 
     /// A matrix from row-major data; fails if `data.len() != rows * cols`.
@@ -46,26 +42,13 @@ impl Matrix {
         for (i, r) in rows.iter().enumerate() {
             let r = r.as_ref();
             if r.len() != cols {
-                return Err(crate::Invalid::Length {
-                    field: format!("row {i}"),
-                    found: r.len(),
-                    expected: cols,
-                });
+                return Err(crate::Invalid::Length { field: format!("row {i}"), found: r.len(), expected: cols });
             }
             data.extend_from_slice(r);
         }
-        let dim = |n: usize, what: &str| {
-            u32::try_from(n).map_err(|_| crate::Invalid::TooLarge {
-                field: format!("matrix {what}"),
-                found: n,
-                max: u32::MAX as usize,
-            })
-        };
-        Ok(Matrix {
-            rows: dim(rows.len(), "rows")?,
-            cols: dim(cols, "columns")?,
-            data,
-        })
+        let dim =
+            |n: usize, what: &str| u32::try_from(n).map_err(|_| crate::Invalid::TooLarge { field: format!("matrix {what}"), found: n, max: u32::MAX as usize });
+        Ok(Matrix { rows: dim(rows.len(), "rows")?, cols: dim(cols, "columns")?, data })
     }
 
     /// Element (r, c), or `None` when out of range or when `data` is too short.
@@ -97,10 +80,7 @@ pub struct Pose {
 
 impl Pose {
     /// The identity pose: at the origin, not rotated.
-    pub const IDENTITY: Pose = Pose {
-        position: [0.0; 3],
-        orientation: [0.0, 0.0, 0.0, 1.0],
-    };
+    pub const IDENTITY: Pose = Pose { position: [0.0; 3], orientation: [0.0, 0.0, 0.0, 1.0] };
 }
 
 #[cfg(feature = "nalgebra")]
@@ -401,17 +381,10 @@ mod tests {
         assert_eq!(m.row(1), Some(&[4.0, 5.0, 6.0][..]));
         assert_eq!(Matrix::zeros(6, 7).data.len(), 42);
         assert!(Matrix::from_rows(&[vec![1.0], vec![1.0, 2.0]]).is_err());
-        assert_eq!(
-            Matrix::from_rows::<[f64; 0]>(&[]).unwrap(),
-            Matrix::zeros(0, 0)
-        );
+        assert_eq!(Matrix::from_rows::<[f64; 0]>(&[]).unwrap(), Matrix::zeros(0, 0));
         assert!(Matrix::from_row_major(2, 2, vec![1.0; 3]).is_err());
         // A malformed matrix must not make get/row panic.
-        let short = Matrix {
-            rows: 2,
-            cols: 2,
-            data: vec![1.0],
-        };
+        let short = Matrix { rows: 2, cols: 2, data: vec![1.0] };
         assert_eq!(short.get(1, 1), None);
         assert_eq!(short.row(1), None);
     }

@@ -15,10 +15,7 @@ use std::process::Command;
 fn python_encoded_samples_decode_to_rust_samples() {
     let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let script = manifest.join("python").join("strata_schemas.py");
-    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!(
-        "strata-schemas-python-interop-{}",
-        std::process::id()
-    ));
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("strata-schemas-python-interop-{}", std::process::id()));
     let _ = fs::remove_dir_all(&out);
 
     let run = Command::new("python3")
@@ -26,12 +23,7 @@ fn python_encoded_samples_decode_to_rust_samples() {
         .arg("encode-samples")
         .arg(&out)
         .output()
-        .unwrap_or_else(|e| {
-            panic!(
-                "could not run `python3 {}`: {e}\nThis test needs Python 3.9+ on PATH as `python3`.",
-                script.display()
-            )
-        });
+        .unwrap_or_else(|e| panic!("could not run `python3 {}`: {e}\nThis test needs Python 3.9+ on PATH as `python3`.", script.display()));
     assert!(
         run.status.success(),
         "`python3 {} encode-samples {}` failed ({}):\n{}",
@@ -55,17 +47,9 @@ fn python_encoded_samples_decode_to_rust_samples() {
 
     for (name, sample) in &all {
         let bytes = fs::read(out.join(format!("{name}.bin"))).unwrap();
-        let decoded = samples::decode_as(sample.kind(), &bytes)
-            .unwrap_or_else(|e| panic!("{name}: Rust cannot decode the Python bytes: {e}"));
-        assert_eq!(
-            &decoded, sample,
-            "{name}: Python bytes decode to a different message"
-        );
-        assert_eq!(
-            bytes,
-            sample.encode(),
-            "{name}: Python and Rust bytes differ"
-        );
+        let decoded = samples::decode_as(sample.kind(), &bytes).unwrap_or_else(|e| panic!("{name}: Rust cannot decode the Python bytes: {e}"));
+        assert_eq!(&decoded, sample, "{name}: Python bytes decode to a different message");
+        assert_eq!(bytes, sample.encode(), "{name}: Python and Rust bytes differ");
     }
     let _ = fs::remove_dir_all(&out);
 }

@@ -55,8 +55,7 @@ fn every_truncation_is_refused() {
     for (name, sample) in samples::all() {
         let bytes = sample.encode();
         for len in 0..bytes.len() {
-            let err = samples::decode_as(sample.kind(), &bytes[..len])
-                .expect_err(&format!("{name} cut to {len} bytes decoded"));
+            let err = samples::decode_as(sample.kind(), &bytes[..len]).expect_err(&format!("{name} cut to {len} bytes decoded"));
             let ok = match len {
                 0..HEADER_LEN => matches!(err, DecodeError::MissingHeader { .. }),
                 _ => matches!(err, DecodeError::Truncated { .. }),
@@ -101,11 +100,7 @@ fn huge_prefixes_in_every_position_are_refused_quickly() {
                 }
                 // The layout is canonical: whatever decodes re-encodes to the same bytes.
                 if let Ok(s) = samples::decode_as(sample.kind(), &bytes) {
-                    assert_eq!(
-                        s.encode(),
-                        bytes,
-                        "{name}: corruption at {at} not canonical"
-                    );
+                    assert_eq!(s.encode(), bytes, "{name}: corruption at {at} not canonical");
                 }
             }
         }

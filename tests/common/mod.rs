@@ -22,7 +22,13 @@ pub fn strata_bin() -> String {
 /// `strata run ARGS…` with stderr to `dir/run.err`.
 pub fn start_run(dir: &std::path::Path, args: &[&str]) -> Child {
     let err = File::create(dir.join("run.err")).expect("run.err");
-    Command::new(strata_bin()).arg("run").args(args).stdout(Stdio::null()).stderr(err).spawn().expect("strata run")
+    Command::new(strata_bin())
+        .arg("run")
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(err)
+        .spawn()
+        .expect("strata run")
 }
 
 /// The exit status of `child` within `timeout`; after that it is killed and `None`.
@@ -296,7 +302,11 @@ pub fn max_diff(a: &[f64], b: &[f64]) -> f64 {
 pub fn children(out: &std::path::Path) -> Vec<(String, u32)> {
     let text = std::fs::read_to_string(out.join("children.json")).unwrap_or_else(|_| "[]".into());
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
-    v.as_array().unwrap().iter().map(|c| (c["name"].as_str().unwrap().to_owned(), c["pid"].as_u64().unwrap() as u32)).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|c| (c["name"].as_str().unwrap().to_owned(), c["pid"].as_u64().unwrap() as u32))
+        .collect()
 }
 
 /// A pid that still exists and is not a zombie.

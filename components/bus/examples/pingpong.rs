@@ -26,9 +26,21 @@ fn cfg(mode: &str, listen: &[&str], connect: &[&str], ll: bool) -> zenoh::Config
 fn zenoh_rtt(label: &str, a: zenoh::Session, b: zenoh::Session, n: usize) {
     let payload = vec![7u8; 1151];
     let pong = b.declare_publisher("x/pong").express(true).wait().unwrap();
-    let _bs = b.declare_subscriber("x/ping").callback(move |s| { pong.put(s.payload().clone()).wait().unwrap(); }).wait().unwrap();
+    let _bs = b
+        .declare_subscriber("x/ping")
+        .callback(move |s| {
+            pong.put(s.payload().clone()).wait().unwrap();
+        })
+        .wait()
+        .unwrap();
     let (tx, rx) = mpsc::channel();
-    let _as = a.declare_subscriber("x/pong").callback(move |_s| { let _ = tx.send(Instant::now()); }).wait().unwrap();
+    let _as = a
+        .declare_subscriber("x/pong")
+        .callback(move |_s| {
+            let _ = tx.send(Instant::now());
+        })
+        .wait()
+        .unwrap();
     let ping = a.declare_publisher("x/ping").express(true).wait().unwrap();
     std::thread::sleep(Duration::from_millis(500));
     let mut v = Vec::new();
@@ -36,7 +48,11 @@ fn zenoh_rtt(label: &str, a: zenoh::Session, b: zenoh::Session, n: usize) {
         std::thread::sleep(Duration::from_micros(1500));
         let t = Instant::now();
         ping.put(payload.clone()).wait().unwrap();
-        if let Ok(at) = rx.recv_timeout(Duration::from_millis(200)) { if i > 10 { v.push(at.duration_since(t).as_secs_f64() * 1e6); } }
+        if let Ok(at) = rx.recv_timeout(Duration::from_millis(200)) {
+            if i > 10 {
+                v.push(at.duration_since(t).as_secs_f64() * 1e6);
+            }
+        }
     }
     println!("{label:40} n {} p50 {:.0} p90 {:.0} p99 {:.0} µs", v.len(), pct(&mut v, 50.0), pct(&mut v, 90.0), pct(&mut v, 99.0));
 }
@@ -45,18 +61,39 @@ fn count_deliveries(ll: bool) {
     // Router R; peer A listens and connects to R; peer B connects to A and to R.
     let r = zenoh::open(cfg("router", &["tcp/127.0.0.1:17510"], &[], ll)).wait().unwrap();
     let a = zenoh::open(cfg("peer", &["tcp/127.0.0.1:17511"], &["tcp/127.0.0.1:17510"], ll)).wait().unwrap();
-    let b = zenoh::open(cfg("peer", &["tcp/127.0.0.1:17512"], &["tcp/127.0.0.1:17511", "tcp/127.0.0.1:17510"], ll)).wait().unwrap();
+    let b = zenoh::open(cfg("peer", &["tcp/127.0.0.1:17512"], &["tcp/127.0.0.1:17511", "tcp/127.0.0.1:17510"], ll))
+        .wait()
+        .unwrap();
     let c = zenoh::open(cfg("client", &[], &["tcp/127.0.0.1:17510"], ll)).wait().unwrap();
     let nb = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let nc = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let (nb2, nc2) = (nb.clone(), nc.clone());
-    let _sb = b.declare_subscriber("y/x").callback(move |_| { nb2.fetch_add(1, std::sync::atomic::Ordering::SeqCst); }).wait().unwrap();
-    let _sc = c.declare_subscriber("y/x").callback(move |_| { nc2.fetch_add(1, std::sync::atomic::Ordering::SeqCst); }).wait().unwrap();
+    let _sb = b
+        .declare_subscriber("y/x")
+        .callback(move |_| {
+            nb2.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        })
+        .wait()
+        .unwrap();
+    let _sc = c
+        .declare_subscriber("y/x")
+        .callback(move |_| {
+            nc2.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        })
+        .wait()
+        .unwrap();
     std::thread::sleep(Duration::from_millis(1000));
     let p = a.declare_publisher("y/x").express(true).wait().unwrap();
-    for _ in 0..100 { p.put(vec![1u8; 10]).wait().unwrap(); std::thread::sleep(Duration::from_millis(2)); }
+    for _ in 0..100 {
+        p.put(vec![1u8; 10]).wait().unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+    }
     std::thread::sleep(Duration::from_millis(500));
-    println!("mesh: 100 puts by peer A: peer B (linked to A and R) got {}, client C (on R) got {}", nb.load(std::sync::atomic::Ordering::SeqCst), nc.load(std::sync::atomic::Ordering::SeqCst));
+    println!(
+        "mesh: 100 puts by peer A: peer B (linked to A and R) got {}, client C (on R) got {}",
+        nb.load(std::sync::atomic::Ordering::SeqCst),
+        nc.load(std::sync::atomic::Ordering::SeqCst)
+    );
     drop((a, b, c, r));
 }
 
@@ -64,7 +101,9 @@ fn main() {
     if std::env::args().nth(1).as_deref() == Some("meshrtt") {
         let r = zenoh::open(cfg("router", &["tcp/127.0.0.1:17520"], &[], false)).wait().unwrap();
         let a = zenoh::open(cfg("peer", &["tcp/127.0.0.1:17521"], &["tcp/127.0.0.1:17520"], false)).wait().unwrap();
-        let b = zenoh::open(cfg("peer", &[], &["tcp/127.0.0.1:17521", "tcp/127.0.0.1:17520"], false)).wait().unwrap();
+        let b = zenoh::open(cfg("peer", &[], &["tcp/127.0.0.1:17521", "tcp/127.0.0.1:17520"], false))
+            .wait()
+            .unwrap();
         zenoh_rtt("peers linked directly + router", a, b, 2000);
         let a = zenoh::open(cfg("client", &[], &["tcp/127.0.0.1:17520"], false)).wait().unwrap();
         let b = zenoh::open(cfg("client", &[], &["tcp/127.0.0.1:17520"], false)).wait().unwrap();
@@ -85,7 +124,9 @@ fn main() {
             let (mut s, _) = l.accept().unwrap();
             s.set_nodelay(true).unwrap();
             let mut buf = vec![0u8; 1151];
-            while s.read_exact(&mut buf).is_ok() { s.write_all(&buf).unwrap(); }
+            while s.read_exact(&mut buf).is_ok() {
+                s.write_all(&buf).unwrap();
+            }
         });
         let mut c = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
         c.set_nodelay(true).unwrap();

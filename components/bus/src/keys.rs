@@ -27,7 +27,9 @@ impl Role {
     }
 
     fn parse(chunk: &str) -> Option<Role> {
-        [Role::Hardware, Role::Combiner, Role::Task, Role::Estimator].into_iter().find(|r| r.as_str() == chunk)
+        [Role::Hardware, Role::Combiner, Role::Task, Role::Estimator]
+            .into_iter()
+            .find(|r| r.as_str() == chunk)
     }
 }
 
@@ -124,7 +126,9 @@ impl Keys {
 
     /// The task id of a concrete `strata/{robot}/tasks/{id}` key.
     pub fn task_id_of<'k>(&self, key: &'k str) -> Option<&'k str> {
-        key.strip_prefix(&self.root)?.strip_prefix("/tasks/").filter(|id| !id.is_empty() && !id.contains('/'))
+        key.strip_prefix(&self.root)?
+            .strip_prefix("/tasks/")
+            .filter(|id| !id.is_empty() && !id.contains('/'))
     }
 }
 

@@ -88,17 +88,23 @@ impl BusOptions {
                 // cycles/s). Batching the contributions instead (not express) did better
                 // still for 64 tasks in lockstep (≈ 200 cycles/s) but cost every realtime
                 // set ≈ 70 µs of p50 latency and more at p99, so every sample stays express.
-                config.insert_json5("transport/link/tx/queue/size/real_time", "16").map_err(|e| setting("queue", e))?;
+                config
+                    .insert_json5("transport/link/tx/queue/size/real_time", "16")
+                    .map_err(|e| setting("queue", e))?;
                 config
             }
         };
         if !self.connect.is_empty() {
             let endpoints = json_list(&self.connect);
-            config.insert_json5("connect/endpoints", &endpoints).map_err(|e| setting(&format!("connect {endpoints}"), e))?;
+            config
+                .insert_json5("connect/endpoints", &endpoints)
+                .map_err(|e| setting(&format!("connect {endpoints}"), e))?;
         }
         if !self.listen.is_empty() {
             let endpoints = json_list(&self.listen);
-            config.insert_json5("listen/endpoints", &endpoints).map_err(|e| setting(&format!("listen {endpoints}"), e))?;
+            config
+                .insert_json5("listen/endpoints", &endpoints)
+                .map_err(|e| setting(&format!("listen {endpoints}"), e))?;
         }
         Ok(config)
     }
@@ -323,7 +329,13 @@ impl Bus {
     /// [`Bus::serve_text`] service (`Ok` reply or `Err` error reply); `None` if nobody
     /// answers within `timeout`.
     pub fn query_text(&self, key: &str, payload: &str, timeout: Duration) -> Result<Option<Result<String, String>>, BusError> {
-        let replies = self.session.get(key.to_owned()).payload(payload.to_owned()).timeout(timeout).wait().map_err(zenoh_error)?;
+        let replies = self
+            .session
+            .get(key.to_owned())
+            .payload(payload.to_owned())
+            .timeout(timeout)
+            .wait()
+            .map_err(zenoh_error)?;
         Ok(replies.recv().ok().map(|reply| match reply.result() {
             Ok(sample) => Ok(String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned()),
             Err(e) => Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
@@ -456,7 +468,9 @@ pub enum Exit {
 
 /// Now, in ns since the Unix epoch: the receive time [`Bus::subscribe_raw`] hands out.
 pub fn unix_time_ns() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 impl fmt::Display for Exit {

@@ -267,10 +267,7 @@ impl Combiner {
                 return Ok(()); // the same answer again (the lockstep hardware repeats States)
             }
             if c.state_seq <= prev.state_seq {
-                let detail = format!(
-                    "a second publisher of this id: a contribution for State {} after one for State {}",
-                    c.state_seq, prev.state_seq
-                );
+                let detail = format!("a second publisher of this id: a contribution for State {} after one for State {}", c.state_seq, prev.state_seq);
                 return Err(self.refuse(key_id, "duplicate id", detail));
             }
         }

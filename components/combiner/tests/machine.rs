@@ -348,7 +348,8 @@ fn a_hardware_restart_starts_over_from_its_q() {
     let out = c.cycle(&state(0, &q2)).unwrap();
     assert_eq!(out.command.q_v, q2, "q_v restarts from q");
     assert!(out.live.is_empty());
-    c.contribution("t", Ok(joint_task("t", 1, 1, &q2, &ALL, &[0.0; 7], 1.0))).expect("not a duplicate after the restart");
+    c.contribution("t", Ok(joint_task("t", 1, 1, &q2, &ALL, &[0.0; 7], 1.0)))
+        .expect("not a duplicate after the restart");
     assert_eq!(c.cycle(&state(1, &q2)).unwrap().live, ["t"]);
 }
 

@@ -20,12 +20,7 @@ fn main() {
             let initial = spec.current_value(&model, &state);
             let out = spec.evaluate(&model, &state, 1.0, &initial);
             let rows: Vec<String> = out.a.row_iter().map(|r| format!("[{}]", join(r.iter()))).collect();
-            format!(
-                "    {{\"id\": \"{id}\", \"priority\": {}, \"A\": [{}], \"lambda\": [{}]}}",
-                spec.priority,
-                rows.join(", "),
-                join(out.lambda.iter())
-            )
+            format!("    {{\"id\": \"{id}\", \"priority\": {}, \"A\": [{}], \"lambda\": [{}]}}", spec.priority, rows.join(", "), join(out.lambda.iter()))
         })
         .collect();
     println!("{{\n  \"n\": 7,\n  \"method\": \"eq26\",\n  \"locked_joints\": [],\n  \"damping\": 0.0,\n  \"tasks\": [\n{}\n  ]\n}}", tasks.join(",\n"));

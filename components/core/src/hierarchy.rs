@@ -288,8 +288,7 @@ pub fn solve(
                     continue;
                 }
                 let lim = state.limits[j];
-                let outward = (state.q_v[j] >= lim.upper - state.margin && qdot_v[j] > 0.0)
-                    || (state.q_v[j] <= lim.lower + state.margin && qdot_v[j] < 0.0);
+                let outward = (state.q_v[j] >= lim.upper - state.margin && qdot_v[j] > 0.0) || (state.q_v[j] <= lim.lower + state.margin && qdot_v[j] < 0.0);
                 if outward {
                     mask[j] = true;
                     changed = true;
@@ -313,12 +312,7 @@ pub fn solve(
     let levels = levels
         .iter()
         .zip(ranks)
-        .map(|(level, rank)| LevelReport {
-            priority: level.priority,
-            rows: level.a.nrows(),
-            rank,
-            residual: (&level.a * &qdot_v - &level.lambda).norm(),
-        })
+        .map(|(level, rank)| LevelReport { priority: level.priority, rows: level.a.nrows(), rank, residual: (&level.a * &qdot_v - &level.lambda).norm() })
         .collect();
     Solution { qdot_v, levels, velocity_scale, locked: mask }
 }

@@ -132,10 +132,7 @@ fn isometry_of(pose: &urdf_rs::Pose) -> Isometry3<f64> {
     let [x, y, z] = pose.xyz.0;
     let [roll, pitch, yaw] = pose.rpy.0;
     // URDF rpy is fixed-axis roll, then pitch, then yaw: R = Rz(yaw) Ry(pitch) Rx(roll).
-    Isometry3::from_parts(
-        Translation3::new(x, y, z),
-        UnitQuaternion::from_euler_angles(roll, pitch, yaw),
-    )
+    Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::from_euler_angles(roll, pitch, yaw))
 }
 
 fn finite_pose(pose: &urdf_rs::Pose) -> bool {
@@ -176,10 +173,7 @@ impl RobotModel {
         let mut path = Vec::new();
         let mut link = tip.clone();
         while link != root {
-            let joint = parent_joint(&link).ok_or_else(|| ModelError::NotAChain {
-                root: root.clone(),
-                tip: tip.clone(),
-            })?;
+            let joint = parent_joint(&link).ok_or_else(|| ModelError::NotAChain { root: root.clone(), tip: tip.clone() })?;
             path.push(joint);
             link = joint.parent.link.clone();
         }
@@ -198,32 +192,26 @@ impl RobotModel {
                 urdf_rs::JointType::Fixed => None,
                 urdf_rs::JointType::Revolute | urdf_rs::JointType::Continuous => Some(JointKind::Revolute),
                 urdf_rs::JointType::Prismatic => Some(JointKind::Prismatic),
-                ref other => {
-                    return Err(ModelError::UnsupportedJoint {
-                        joint: j.name.clone(),
-                        kind: format!("{other:?}").to_lowercase(),
-                    })
-                }
+                ref other => return Err(ModelError::UnsupportedJoint { joint: j.name.clone(), kind: format!("{other:?}").to_lowercase() }),
             };
             match moving {
                 None => offset = origin,
                 Some(kind) => {
                     let axis = Vector3::from(j.axis.xyz.0);
                     if !(axis.norm() > 1e-12) || !axis.iter().all(|v| v.is_finite()) {
-                        return Err(ModelError::BadJoint {
-                            joint: j.name.clone(),
-                            reason: format!("axis {:?} has no direction", j.axis.xyz.0),
-                        });
+                        return Err(ModelError::BadJoint { joint: j.name.clone(), reason: format!("axis {:?} has no direction", j.axis.xyz.0) });
                     }
                     let limits = if j.joint_type == urdf_rs::JointType::Continuous {
-                        JointLimits { lower: f64::NEG_INFINITY, upper: f64::INFINITY, velocity: positive_or_inf(j.limit.velocity), effort: positive_or_inf(j.limit.effort) }
+                        JointLimits {
+                            lower: f64::NEG_INFINITY,
+                            upper: f64::INFINITY,
+                            velocity: positive_or_inf(j.limit.velocity),
+                            effort: positive_or_inf(j.limit.effort),
+                        }
                     } else {
                         let (lower, upper) = (j.limit.lower, j.limit.upper);
                         if !(lower <= upper) {
-                            return Err(ModelError::BadJoint {
-                                joint: j.name.clone(),
-                                reason: format!("lower limit {lower} is above upper limit {upper}"),
-                            });
+                            return Err(ModelError::BadJoint { joint: j.name.clone(), reason: format!("lower limit {lower} is above upper limit {upper}") });
                         }
                         JointLimits { lower, upper, velocity: positive_or_inf(j.limit.velocity), effort: positive_or_inf(j.limit.effort) }
                     };

@@ -49,9 +49,7 @@ impl Gain {
                 Some(i) => Err(format!("gain[{i}] = {} is not a positive number", d[i])),
                 None => Ok(()),
             },
-            Gain::Full(g) if g.nrows() != m || g.ncols() != m => {
-                Err(format!("gain is {}×{}, the task needs {m}×{m}", g.nrows(), g.ncols()))
-            }
+            Gain::Full(g) if g.nrows() != m || g.ncols() != m => Err(format!("gain is {}×{}, the task needs {m}×{m}", g.nrows(), g.ncols())),
             Gain::Full(g) => {
                 if !g.iter().all(|v| v.is_finite()) {
                     return Err("gain holds a non-finite number".into());
@@ -266,9 +264,7 @@ impl TaskSpec {
         let m = self.subspace.rows();
         self.gain.check(m).map_err(|e| format!("gain: {e}"))?;
         let desired_dim = match (&self.kind, self.desired_in) {
-            (TaskKind::Pose { .. }, DesiredIn::Subspace) => {
-                return Err("desired: a pose task's σ_d is a full pose; write it in full coordinates".into())
-            }
+            (TaskKind::Pose { .. }, DesiredIn::Subspace) => return Err("desired: a pose task's σ_d is a full pose; write it in full coordinates".into()),
             (_, DesiredIn::Full) => dim,
             (_, DesiredIn::Subspace) => m,
         };
@@ -366,15 +362,7 @@ impl TaskSpec {
 
     /// The common tail of the joint and force tasks (eq. 8 with eq. 24):
     /// σ̃ = σ_d − σ in subspace coordinates, λ = Λσ̃ − η (+ Sᵀσ̇_d with feed-forward).
-    fn vector_task(
-        &self,
-        a: DMatrix<f64>,
-        st: &DMatrix<f64>,
-        sigma: DVector<f64>,
-        eta: Option<DVector<f64>>,
-        t: f64,
-        initial: &DVector<f64>,
-    ) -> TaskOutput {
+    fn vector_task(&self, a: DMatrix<f64>, st: &DMatrix<f64>, sigma: DVector<f64>, eta: Option<DVector<f64>>, t: f64, initial: &DVector<f64>) -> TaskOutput {
         let sample = self.desired.sample(t, initial);
         let (sigma_d, rate_d) = self.in_subspace(st, sample.value, sample.rate);
         let error = sigma_d - sigma;
@@ -405,10 +393,7 @@ impl TaskSpec {
         let offsets = Trajectory { base: Base::Constant(DVector::zeros(6)), terms: self.desired.terms.clone() }.sample(t, &base);
         let base_pose = pose_from_vector(&base);
         let offset_rotation = UnitQuaternion::from_scaled_axis(Vector3::new(offsets.value[3], offsets.value[4], offsets.value[5]));
-        let pose = Isometry3::from_parts(
-            (base_pose.translation.vector + offsets.value.fixed_rows::<3>(0)).into(),
-            offset_rotation * base_pose.rotation,
-        );
+        let pose = Isometry3::from_parts((base_pose.translation.vector + offsets.value.fixed_rows::<3>(0)).into(), offset_rotation * base_pose.rotation);
         (pose, offsets.rate)
     }
 }
@@ -429,10 +414,7 @@ pub fn pose_vector(pose: &Isometry3<f64>) -> DVector<f64> {
 
 /// The pose whose [`pose_vector`] is `v`.
 pub fn pose_from_vector(v: &DVector<f64>) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Vector3::new(v[0], v[1], v[2]).into(),
-        UnitQuaternion::from_scaled_axis(Vector3::new(v[3], v[4], v[5])),
-    )
+    Isometry3::from_parts(Vector3::new(v[0], v[1], v[2]).into(), UnitQuaternion::from_scaled_axis(Vector3::new(v[3], v[4], v[5])))
 }
 
 /// The static wrench that the IFC's deflection commands, h = J^{T+} K (q_v − q) (eq. 3 with
@@ -517,4 +499,3 @@ impl Task {
         self.spec.evaluate(model, state, t, initial)
     }
 }
-

@@ -124,9 +124,7 @@ impl Trajectory {
         for (i, term) in self.terms.iter().enumerate() {
             let (kind, axes, numbers): (&str, Vec<usize>, Vec<f64>) = match term {
                 Term::Circle { axes, radius, frequency_hz } => ("circle", axes.to_vec(), vec![*radius, *frequency_hz]),
-                Term::Wiping { axes, radii, frequencies_hz } => {
-                    ("wiping", axes.to_vec(), vec![radii[0], radii[1], frequencies_hz[0], frequencies_hz[1]])
-                }
+                Term::Wiping { axes, radii, frequencies_hz } => ("wiping", axes.to_vec(), vec![radii[0], radii[1], frequencies_hz[0], frequencies_hz[1]]),
                 Term::Ramp { delta, start_s, duration_s } => {
                     if delta.len() != dim {
                         return Err(format!("term {i} (ramp): delta has {} entries, the task space {dim}", delta.len()));

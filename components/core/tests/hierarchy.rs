@@ -188,7 +188,7 @@ fn a_joint_at_its_limit_moving_outward_is_locked_and_the_others_take_over() {
     let limits = model.limits();
     let mut q_v = vec![0.3, 0.5, -0.2, -1.2, 0.4, 0.7, 0.1];
     q_v[3] = limits[3].lower; // joint 4 at its lower limit
-    // A joint-position task pulling every joint down: joint 4 would go further out.
+                              // A joint-position task pulling every joint down: joint 4 would go further out.
     let level = Level { priority: 1, a: DMatrix::identity(7, 7), lambda: DVector::from_element(7, -0.5) };
     let state = LimitState { q_v: &q_v, limits: &limits, margin: 1e-6 };
     let solution = solve(std::slice::from_ref(&level), 7, &[], Some(state), None, &HierarchyOptions::default());

@@ -5,7 +5,7 @@ mod common;
 
 use common::{lwr, Rng};
 use nalgebra::{DMatrix, Isometry3, Matrix4, Vector3};
-use strata_core::kinematics::{forward_kinematics, frame_pose, gravity_torques, jacobian, jacobian_derivative, potential_energy, pose, GRAVITY};
+use strata_core::kinematics::{forward_kinematics, frame_pose, gravity_torques, jacobian, jacobian_derivative, pose, potential_energy, GRAVITY};
 use strata_core::RobotModel;
 
 const H: f64 = 1e-6;
@@ -151,7 +151,15 @@ fn model_reads_the_lwr_chain_and_limits() {
     assert_eq!(model.joint_names(), (1..=7).map(|i| format!("lwr_joint_{i}")).collect::<Vec<_>>());
     let deg = std::f64::consts::PI / 180.0;
     let limits = model.limits();
-    for (l, (p, v, e)) in limits.iter().zip([(170., 110., 176.), (120., 110., 176.), (170., 128., 100.), (120., 128., 100.), (170., 204., 100.), (120., 184., 38.), (170., 184., 38.)]) {
+    for (l, (p, v, e)) in limits.iter().zip([
+        (170., 110., 176.),
+        (120., 110., 176.),
+        (170., 128., 100.),
+        (120., 128., 100.),
+        (170., 204., 100.),
+        (120., 184., 38.),
+        (170., 184., 38.),
+    ]) {
         assert!((l.upper - p * deg).abs() < 1e-9 && (l.lower + p * deg).abs() < 1e-9);
         assert!((l.velocity - v * deg).abs() < 1e-9 && (l.effort - e).abs() < 1e-9);
     }

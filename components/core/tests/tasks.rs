@@ -8,9 +8,7 @@ use nalgebra::{DMatrix, DVector, Vector3};
 use strata_core::hierarchy::combine;
 use strata_core::kinematics::{forward_kinematics, jacobian};
 use strata_core::tasks::{model_wrench, pinv_derivative, pose_vector};
-use strata_core::{
-    DesiredIn, Feedback, Gain, HierarchyOptions, Level, RobotModel, RobotState, Subspace, Task, TaskKind, TaskSpec, Term, Trajectory,
-};
+use strata_core::{DesiredIn, Feedback, Gain, HierarchyOptions, Level, RobotModel, RobotState, Subspace, Task, TaskKind, TaskSpec, Term, Trajectory};
 
 const K: f64 = 400.0;
 
@@ -164,7 +162,9 @@ fn without_the_eta_compensation_the_wrench_task_lags_a_moving_robot() {
     let mut task = Task::new(s);
     for k in 0..50000 {
         let t = k as f64 * dt;
-        let q: Vec<f64> = (0..7).map(|j| [0.2, 0.7, -0.1, -1.4, 0.2, 0.8, 0.1][j] + 0.1 * (0.7 * t + j as f64).sin()).collect();
+        let q: Vec<f64> = (0..7)
+            .map(|j| [0.2, 0.7, -0.1, -1.4, 0.2, 0.8, 0.1][j] + 0.1 * (0.7 * t + j as f64).sin())
+            .collect();
         let qdot: Vec<f64> = (0..7).map(|j| 0.07 * (0.7 * t + j as f64).cos()).collect();
         let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
         let out = task.evaluate(&model, &state, t);
@@ -184,11 +184,18 @@ fn without_the_eta_compensation_the_wrench_task_lags_a_moving_robot() {
 fn a_joint_torque_task_reaches_its_static_torque_while_the_robot_moves() {
     let model = lwr();
     let target = DVector::from_column_slice(&[2.0, -5.0, 1.0, 3.0, 0.0, 0.5, -0.2]);
-    let s = spec(TaskKind::JointTorque { feedback: Feedback::Model }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(target.clone()), DesiredIn::Full);
+    let s =
+        spec(TaskKind::JointTorque { feedback: Feedback::Model }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(target.clone()), DesiredIn::Full);
     let (_, late) = ifc_run(&model, s, 8.0);
     assert!(late < target.norm() * 2e-3, "torque error over the last second {late} Nm");
     // Table VI's weak joint: only joint 6, σ_d = 0.
-    let weak = spec(TaskKind::JointTorque { feedback: Feedback::Model }, Subspace::axes(7, &[5]), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(1)), DesiredIn::Subspace);
+    let weak = spec(
+        TaskKind::JointTorque { feedback: Feedback::Model },
+        Subspace::axes(7, &[5]),
+        Gain::Scalar(1.0),
+        Trajectory::constant(DVector::zeros(1)),
+        DesiredIn::Subspace,
+    );
     let (error, _) = ifc_run(&model, weak, 8.0);
     assert!(error[0].abs() < 1e-3, "joint 6 torque {}", error[0]);
 }
@@ -238,13 +245,7 @@ fn tool_frame_subspace_uses_tool_axes() {
     let model = lwr();
     let q = [0.4, 0.6, -0.3, -1.2, 0.5, 0.9, 0.7];
     let basis = DMatrix::from_fn(6, 4, |r, c| if (r, c) == (1, 0) || (r, c) == (2, 1) || (r, c) == (3, 2) || (r, c) == (5, 3) { 1.0 } else { 0.0 });
-    let s = spec(
-        TaskKind::Pose { frame: model.tip },
-        Subspace { basis, tool_frame: true },
-        Gain::Scalar(10.0),
-        Trajectory::hold_initial(),
-        DesiredIn::Full,
-    );
+    let s = spec(TaskKind::Pose { frame: model.tip }, Subspace { basis, tool_frame: true }, Gain::Scalar(10.0), Trajectory::hold_initial(), DesiredIn::Full);
     let stiffness = [K; 7];
     let state = RobotState { q: &q, qdot: &[0.0; 7], q_v: &q, stiffness: &stiffness, damping: &[], measured_wrench: None, measured_torque: None };
     let initial = s.current_value(&model, &state);
@@ -287,14 +288,30 @@ fn measured_feedback_replaces_the_model_wrench_and_torque() {
     let offset = [1.5, -2.0, 0.5, 0.1, 0.0, -0.2];
     let measured: [f64; 6] = std::array::from_fn(|i| h_model[i] + offset[i]);
     let tau_measured = [3.0, -1.0, 2.0, 0.5, 0.0, -0.5, 0.25];
-    let state = RobotState { q: &q, qdot: &[0.0; 7], q_v: &q_v, stiffness: &stiffness, damping: &[], measured_wrench: Some(measured), measured_torque: Some(&tau_measured) };
-    let wrench = |feedback| spec(TaskKind::Wrench { frame: model.tip, feedback }, Subspace::full(6), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(6)), DesiredIn::Full);
+    let state = RobotState {
+        q: &q,
+        qdot: &[0.0; 7],
+        q_v: &q_v,
+        stiffness: &stiffness,
+        damping: &[],
+        measured_wrench: Some(measured),
+        measured_torque: Some(&tau_measured),
+    };
+    let wrench = |feedback| {
+        spec(TaskKind::Wrench { frame: model.tip, feedback }, Subspace::full(6), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(6)), DesiredIn::Full)
+    };
     let zero = DVector::zeros(6);
     let by_model = wrench(Feedback::Model).evaluate(&model, &state, 0.0, &zero);
     let by_sensor = wrench(Feedback::Measured).evaluate(&model, &state, 0.0, &zero);
     assert!((&by_model.error + &h_model).norm() < 1e-9);
     assert!((&by_model.error - &by_sensor.error - DVector::from_column_slice(&offset)).norm() < 1e-9);
-    let torque = spec(TaskKind::JointTorque { feedback: Feedback::Measured }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(7)), DesiredIn::Full);
+    let torque = spec(
+        TaskKind::JointTorque { feedback: Feedback::Measured },
+        Subspace::full(7),
+        Gain::Scalar(1.0),
+        Trajectory::constant(DVector::zeros(7)),
+        DesiredIn::Full,
+    );
     let out = torque.evaluate(&model, &state, 0.0, &DVector::zeros(7));
     assert!((out.error + DVector::from_column_slice(&tau_measured)).norm() < 1e-12);
 }
@@ -314,19 +331,26 @@ fn damped_model_feedback_takes_the_ifc_damping_torque_out_of_the_model_wrench_an
     let damping_torque = DVector::from_iterator(7, damping.iter().zip(qdot).map(|(d, v)| d * v));
     let damping_wrench = strata_core::linalg::pinv(&j.transpose()) * &damping_torque;
     assert!(damping_wrench.norm() > 1.0, "the case must move the wrench: {damping_wrench}");
-    let wrench = |feedback| spec(TaskKind::Wrench { frame: model.tip, feedback }, Subspace::full(6), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(6)), DesiredIn::Full);
-    let torque = |feedback| spec(TaskKind::JointTorque { feedback }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(7)), DesiredIn::Full);
-    for (qdot, expected_wrench, expected_torque) in
-        [(qdot, damping_wrench.clone(), damping_torque.clone()), ([0.0; 7], DVector::zeros(6), DVector::zeros(7))]
-    {
+    let wrench = |feedback| {
+        spec(TaskKind::Wrench { frame: model.tip, feedback }, Subspace::full(6), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(6)), DesiredIn::Full)
+    };
+    let torque =
+        |feedback| spec(TaskKind::JointTorque { feedback }, Subspace::full(7), Gain::Scalar(1.0), Trajectory::constant(DVector::zeros(7)), DesiredIn::Full);
+    for (qdot, expected_wrench, expected_torque) in [(qdot, damping_wrench.clone(), damping_torque.clone()), ([0.0; 7], DVector::zeros(6), DVector::zeros(7))] {
         let state = RobotState { q: &q, qdot: &qdot, q_v: &q_v, stiffness: &stiffness, damping: &damping, measured_wrench: None, measured_torque: None };
-        let (static_w, damped_w) = (wrench(Feedback::Model).evaluate(&model, &state, 0.0, &DVector::zeros(6)), wrench(Feedback::ModelDamped).evaluate(&model, &state, 0.0, &DVector::zeros(6)));
+        let (static_w, damped_w) = (
+            wrench(Feedback::Model).evaluate(&model, &state, 0.0, &DVector::zeros(6)),
+            wrench(Feedback::ModelDamped).evaluate(&model, &state, 0.0, &DVector::zeros(6)),
+        );
         // error = σ_d − σ with σ_d = 0: σ_damped = σ_static − J^{T+} D q̇.
         assert!((&damped_w.error - &static_w.error - &expected_wrench).norm() < 1e-9, "{} vs {}", &damped_w.error - &static_w.error, expected_wrench);
         assert_eq!(damped_w.a, static_w.a);
         // λ = Λσ̃ − η with Λ = I: the same η under either feedback.
         assert!(((&damped_w.lambda - &damped_w.error) - (&static_w.lambda - &static_w.error)).norm() < 1e-9);
-        let (static_t, damped_t) = (torque(Feedback::Model).evaluate(&model, &state, 0.0, &DVector::zeros(7)), torque(Feedback::ModelDamped).evaluate(&model, &state, 0.0, &DVector::zeros(7)));
+        let (static_t, damped_t) = (
+            torque(Feedback::Model).evaluate(&model, &state, 0.0, &DVector::zeros(7)),
+            torque(Feedback::ModelDamped).evaluate(&model, &state, 0.0, &DVector::zeros(7)),
+        );
         assert!((&damped_t.error - &static_t.error - &expected_torque).norm() < 1e-9);
         assert_eq!(damped_t.a, static_t.a);
     }

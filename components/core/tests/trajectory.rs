@@ -207,7 +207,9 @@ fn check_accepts_terms_that_fit_the_space() {
 
 #[test]
 fn check_refuses_an_axis_outside_the_space_naming_the_term() {
-    let traj = Trajectory::hold_initial().with(ramp()).with(Term::Circle { axes: [2, 6], radius: 0.1, frequency_hz: 1.0 });
+    let traj = Trajectory::hold_initial()
+        .with(ramp())
+        .with(Term::Circle { axes: [2, 6], radius: 0.1, frequency_hz: 1.0 });
     let err = traj.check(6).unwrap_err();
     assert!(err.contains("term 1") && err.contains("axis 6") && err.contains("dimension 6"), "{err}");
     let traj = Trajectory::hold_initial().with(Term::Wiping { axes: [3, 0], radii: [0.1, 0.1], frequencies_hz: [1.0, 1.0] });
@@ -219,7 +221,9 @@ fn check_refuses_an_axis_outside_the_space_naming_the_term() {
 
 #[test]
 fn check_refuses_a_ramp_of_the_wrong_length_naming_the_term() {
-    let traj = Trajectory::hold_initial().with(circle()).with(Term::Ramp { delta: DVector::zeros(3), start_s: 0.0, duration_s: 1.0 });
+    let traj = Trajectory::hold_initial()
+        .with(circle())
+        .with(Term::Ramp { delta: DVector::zeros(3), start_s: 0.0, duration_s: 1.0 });
     let err = traj.check(6).unwrap_err();
     assert!(err.contains("term 1") && err.contains("ramp") && err.contains("3 entries") && err.contains("6"), "{err}");
     assert_eq!(traj.check(3), Ok(()), "in a 3-D space the same terms fit");

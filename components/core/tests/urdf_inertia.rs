@@ -7,10 +7,7 @@ use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use std::f64::consts::FRAC_PI_2;
 use urdf_rs::{Geometry, JointType, Robot};
 
-const URDF_PATH: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../deploy/robots/kuka_lwr4.urdf"
-);
+const URDF_PATH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/robots/kuka_lwr4.urdf");
 
 fn robot() -> Robot {
     let text = std::fs::read_to_string(URDF_PATH).expect("read kuka_lwr4.urdf");
@@ -23,35 +20,10 @@ fn deg(x: f64) -> f64 {
 
 // ---- expected figures (DESIGN.md §7) --------------------------------------
 
-const JOINTS: [&str; 7] = [
-    "lwr_joint_1",
-    "lwr_joint_2",
-    "lwr_joint_3",
-    "lwr_joint_4",
-    "lwr_joint_5",
-    "lwr_joint_6",
-    "lwr_joint_7",
-];
-const LINKS: [&str; 8] = [
-    "lwr_base_link",
-    "lwr_link_1",
-    "lwr_link_2",
-    "lwr_link_3",
-    "lwr_link_4",
-    "lwr_link_5",
-    "lwr_link_6",
-    "lwr_link_7",
-];
+const JOINTS: [&str; 7] = ["lwr_joint_1", "lwr_joint_2", "lwr_joint_3", "lwr_joint_4", "lwr_joint_5", "lwr_joint_6", "lwr_joint_7"];
+const LINKS: [&str; 8] = ["lwr_base_link", "lwr_link_1", "lwr_link_2", "lwr_link_3", "lwr_link_4", "lwr_link_5", "lwr_link_6", "lwr_link_7"];
 const OFFSETS_Z: [f64; 7] = [0.11, 0.2005, 0.2, 0.2, 0.2, 0.19, 0.078];
-const AXES: [[f64; 3]; 7] = [
-    [0.0, 0.0, 1.0],
-    [0.0, -1.0, 0.0],
-    [0.0, 0.0, 1.0],
-    [0.0, 1.0, 0.0],
-    [0.0, 0.0, 1.0],
-    [0.0, -1.0, 0.0],
-    [0.0, 0.0, 1.0],
-];
+const AXES: [[f64; 3]; 7] = [[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]];
 const POS_LIMIT_DEG: [f64; 7] = [170.0, 120.0, 170.0, 120.0, 170.0, 120.0, 170.0];
 const VEL_LIMIT_DEG: [f64; 7] = [110.0, 110.0, 128.0, 128.0, 204.0, 184.0, 184.0];
 const EFFORT_NM: [f64; 7] = [176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0];
@@ -90,18 +62,11 @@ const OFFSETS_ISIR: [f64; 7] = [0.102, 0.2085, 0.1915, 0.2085, 0.1915, 0.1985, 0
 // ---- helpers ----------------------------------------------------------------
 
 fn pose_of(xyz: &[f64; 3], rpy: &[f64; 3]) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(xyz[0], xyz[1], xyz[2]),
-        UnitQuaternion::from_euler_angles(rpy[0], rpy[1], rpy[2]),
-    )
+    Isometry3::from_parts(Translation3::new(xyz[0], xyz[1], xyz[2]), UnitQuaternion::from_euler_angles(rpy[0], rpy[1], rpy[2]))
 }
 
 fn link_index(robot: &Robot, name: &str) -> usize {
-    robot
-        .links
-        .iter()
-        .position(|l| l.name == name)
-        .unwrap_or_else(|| panic!("link {name} missing"))
+    robot.links.iter().position(|l| l.name == name).unwrap_or_else(|| panic!("link {name} missing"))
 }
 
 /// The revolute joints in chain order, starting from the root link.
@@ -139,14 +104,10 @@ fn fk_urdf(robot: &Robot, q: &[f64; 7]) -> Isometry3<f64> {
 /// Standard DH: T_i = Rz(θ) Tz(d) Tx(a) Rx(α).
 fn fk_dh(q: &[f64; 7]) -> Isometry3<f64> {
     let d = [0.3105, 0.0, 0.4, 0.0, 0.39, 0.0, 0.078];
-    let alpha = [
-        FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, 0.0,
-    ];
+    let alpha = [FRAC_PI_2, -FRAC_PI_2, -FRAC_PI_2, FRAC_PI_2, FRAC_PI_2, -FRAC_PI_2, 0.0];
     let mut t = Isometry3::identity();
     for i in 0..7 {
-        t *= Isometry3::rotation(Vector3::z() * q[i])
-            * Isometry3::translation(0.0, 0.0, d[i])
-            * Isometry3::rotation(Vector3::x() * alpha[i]);
+        t *= Isometry3::rotation(Vector3::z() * q[i]) * Isometry3::translation(0.0, 0.0, d[i]) * Isometry3::rotation(Vector3::x() * alpha[i]);
     }
     t
 }
@@ -163,10 +124,7 @@ fn inertia_matrix(i: &urdf_rs::Inertia) -> Matrix3<f64> {
 struct Lcg(u64);
 impl Lcg {
     fn unit(&mut self) -> f64 {
-        self.0 = self
-            .0
-            .wrapping_mul(6364136223846793005)
-            .wrapping_add(1442695040888963407);
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
         (self.0 >> 11) as f64 / (1u64 << 53) as f64
     }
 }
@@ -200,34 +158,15 @@ fn seven_revolute_joints_with_offsets_axes_and_limits() {
 
         let lim = &j.limit;
         let p = deg(POS_LIMIT_DEG[i]);
-        assert!(
-            (lim.lower + p).abs() < 1e-12,
-            "{} lower {}",
-            j.name,
-            lim.lower
-        );
-        assert!(
-            (lim.upper - p).abs() < 1e-12,
-            "{} upper {}",
-            j.name,
-            lim.upper
-        );
-        assert!(
-            (lim.velocity - deg(VEL_LIMIT_DEG[i])).abs() < 1e-12,
-            "{} velocity {}",
-            j.name,
-            lim.velocity
-        );
+        assert!((lim.lower + p).abs() < 1e-12, "{} lower {}", j.name, lim.lower);
+        assert!((lim.upper - p).abs() < 1e-12, "{} upper {}", j.name, lim.upper);
+        assert!((lim.velocity - deg(VEL_LIMIT_DEG[i])).abs() < 1e-12, "{} velocity {}", j.name, lim.velocity);
         assert!((lim.effort - EFFORT_NM[i]).abs() < 1e-12, "{}", j.name);
 
         let dynamics = j.dynamics.as_ref().expect("dynamics element");
         assert_eq!((dynamics.damping, dynamics.friction), (0.0, 0.0));
     }
-    let tool = r
-        .joints
-        .iter()
-        .find(|j| j.name == "lwr_tool_joint")
-        .expect("tool joint");
+    let tool = r.joints.iter().find(|j| j.name == "lwr_tool_joint").expect("tool joint");
     assert_eq!(tool.joint_type, JointType::Fixed);
     assert_eq!(tool.parent.link, "lwr_link_7");
     assert_eq!(tool.child.link, "lwr_tool_link");
@@ -289,20 +228,14 @@ fn inertias_are_physical() {
         let (a, b, c) = (eig[0], eig[1], eig[2]);
         assert!(a > 0.0 && b > 0.0 && c > 0.0, "{name} not PD: {eig:?}");
         assert!(m.cholesky().is_some(), "{name} Cholesky");
-        assert!(
-            a + b >= c && b + c >= a && a + c >= b,
-            "{name} triangle: {eig:?}"
-        );
+        assert!(a + b >= c && b + c >= a && a + c >= b, "{name} triangle: {eig:?}");
 
         // Sanity of size: radius of gyration below 0.15 m on every axis,
         // and not absurdly small either (> 5 mm).
         let mass = inertial.mass.value;
         for k in [a, b, c] {
             let rg = (k / mass).sqrt();
-            assert!(
-                (0.005..0.15).contains(&rg),
-                "{name}: radius of gyration {rg}"
-            );
+            assert!((0.005..0.15).contains(&rg), "{name}: radius of gyration {rg}");
         }
     }
     // The wrist: link 7 about its own axis, 1e-4 .. 2e-4 kg m².
@@ -318,16 +251,8 @@ fn coms_are_inside_their_segments() {
         let c = Vector3::new(c[0], c[1], c[2]);
         assert!(c.norm() < 0.3, "{name}: COM {c:?} too far from frame");
         let (z0, z1, rad) = SEGMENTS[k];
-        assert!(
-            c.z >= z0 && c.z <= z1,
-            "{name}: COM z {} outside [{z0}, {z1}]",
-            c.z
-        );
-        assert!(
-            c.xy().norm() <= rad,
-            "{name}: COM off axis by {}",
-            c.xy().norm()
-        );
+        assert!(c.z >= z0 && c.z <= z1, "{name}: COM z {} outside [{z0}, {z1}]", c.z);
+        assert!(c.xy().norm() <= rad, "{name}: COM off axis by {}", c.xy().norm());
     }
 }
 
@@ -345,11 +270,7 @@ fn coms_are_the_kuka_isir_points() {
         let world_ours = Vector3::new(c[0], c[1], c[2] + z_ours);
         let s = COM_ISIR[i];
         let world_isir = Vector3::new(s[0], s[1], s[2] + z_isir);
-        assert!(
-            (world_ours - world_isir).norm() < 1e-9,
-            "{}: {world_ours:?} vs {world_isir:?}",
-            LINKS[i + 1]
-        );
+        assert!((world_ours - world_isir).norm() < 1e-9, "{}: {world_ours:?} vs {world_isir:?}", LINKS[i + 1]);
     }
     assert!((z_ours - z_isir).abs() < 1e-12);
 }
@@ -393,12 +314,7 @@ fn collision_shapes_of_non_adjacent_links_are_apart_at_home() {
         for b in a + 2..names.len() {
             let (lo_a, hi_a) = spans[a];
             let (lo_b, hi_b) = spans[b];
-            assert!(
-                hi_a < lo_b || hi_b < lo_a,
-                "{} [{lo_a}, {hi_a}] overlaps {} [{lo_b}, {hi_b}]",
-                names[a],
-                names[b]
-            );
+            assert!(hi_a < lo_b || hi_b < lo_a, "{} [{lo_a}, {hi_a}] overlaps {} [{lo_b}, {hi_b}]", names[a], names[b]);
         }
     }
 }

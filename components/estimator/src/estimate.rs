@@ -320,11 +320,7 @@ impl Estimator {
             if let Some(c) = fit_circle(&pts) {
                 let radial = p - c.centre;
                 let tangent = c.axis.cross(&radial);
-                if c.radius >= self.cfg.min_radius_m
-                    && c.radius <= self.cfg.max_radius_m
-                    && c.rms < line.rms / 3.0
-                    && tangent.norm() > 1e-9
-                {
+                if c.radius >= self.cfg.min_radius_m && c.radius <= self.cfg.max_radius_m && c.rms < line.rms / 3.0 && tangent.norm() > 1e-9 {
                     next.kind = Kind::Revolute;
                     next.direction = tangent.normalize();
                     next.axis_point = c.centre;
@@ -397,7 +393,9 @@ mod tests {
         let hinge = Vector3::new(0.7, 0.4, 0.6);
         // A 15° arc (10 cm of a 0.4 m door), σ = 0.1 mm.
         let mut noise = Noise(7);
-        let pts: Vec<_> = (0..=50).map(|i| door_point(hinge, 0.4, -90.0 * DEG, i as f64 * 0.3 * DEG) + noise.vec(1e-4)).collect();
+        let pts: Vec<_> = (0..=50)
+            .map(|i| door_point(hinge, 0.4, -90.0 * DEG, i as f64 * 0.3 * DEG) + noise.vec(1e-4))
+            .collect();
         let c = fit_circle(&pts).unwrap();
         assert!((c.radius - 0.4).abs() < 0.01, "radius {}", c.radius);
         let off = (c.centre - hinge).xy().norm();
@@ -516,7 +514,9 @@ mod tests {
         let run = || {
             let mut e = Estimator::new(EstimatorConfig::default());
             let mut noise = Noise(5);
-            (0..3000).map(|k| *e.update(door_point(Vector3::new(0.7, 0.4, 0.6), 0.4, -1.5, -(k as f64) * 2e-4) + noise.vec(5e-5))).collect::<Vec<_>>()
+            (0..3000)
+                .map(|k| *e.update(door_point(Vector3::new(0.7, 0.4, 0.6), 0.4, -1.5, -(k as f64) * 2e-4) + noise.vec(5e-5)))
+                .collect::<Vec<_>>()
         };
         assert_eq!(run(), run());
     }

@@ -148,7 +148,8 @@ impl Accuracy {
             if r.start.is_none() && st.q_v.len() == self.limits.len() {
                 // σ_init of a pose task (the only one with a reference) reads q_v alone.
                 let zeros = vec![0.0; st.q.len()];
-                let robot = RobotState { q: &st.q, qdot: &st.qdot, q_v: &st.q_v, stiffness: &zeros, damping: &zeros, measured_wrench: None, measured_torque: None };
+                let robot =
+                    RobotState { q: &st.q, qdot: &st.qdot, q_v: &st.q_v, stiffness: &zeros, damping: &zeros, measured_wrench: None, measured_torque: None };
                 r.recent.push_back((st.seq, r.spec.current_value(&self.model, &robot), st.time));
                 if r.recent.len() > 5000 {
                     r.recent.pop_front();
@@ -343,7 +344,21 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
     fn state(seq: u64, time: f64, q: [f64; 7]) -> State {
         let m = Matrix { rows: 0, cols: 0, data: vec![] };
         let p = Pose::from_isometry(&Isometry3::identity());
-        State { seq, time, command_seq: 0, q: q.to_vec(), qdot: vec![0.0; 7], q_v: q.to_vec(), tau_measured: vec![0.0; 7], wrench: [0.0; 6], tool_pose: p.clone(), tool_pose_virtual: p, jacobian: m.clone(), jacobian_virtual: m, flags: 0 }
+        State {
+            seq,
+            time,
+            command_seq: 0,
+            q: q.to_vec(),
+            qdot: vec![0.0; 7],
+            q_v: q.to_vec(),
+            tau_measured: vec![0.0; 7],
+            wrench: [0.0; 6],
+            tool_pose: p.clone(),
+            tool_pose_virtual: p,
+            jacobian: m.clone(),
+            jacobian_virtual: m,
+            flags: 0,
+        }
     }
 
     fn answer(task: &str, state_seq: u64) -> Contribution {
@@ -380,7 +395,9 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         a.on_state(&state(0, 0.002, Q0));
         a.on_contribution(&answer("circle", 0));
         let mut seq = 0;
-        for (t, dx, dy, dz, rz, rx) in [(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)] {
+        for (t, dx, dy, dz, rz, rx) in
+            [(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)]
+        {
             seq += 1;
             // σ_d(t) by hand: the circle from the start, t counted from the first State.
             let w = std::f64::consts::TAU * 0.1 * (t - 0.002);
@@ -389,7 +406,13 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
             p.z += 0.05 * w.sin() + dz;
             p.x += dx;
             let r = nalgebra::UnitQuaternion::from_euler_angles(rx, 0.0, rz) * start.rotation;
-            let truth = Truth { seq, time: t, tool_pose: Pose::from_isometry(&Isometry3::from_parts(p.into(), r)), contacts: vec![ContactTruth { object: "x".into(), force: [1.0, 0.0, 0.0], torque: [0.0; 3] }], objects: vec![] };
+            let truth = Truth {
+                seq,
+                time: t,
+                tool_pose: Pose::from_isometry(&Isometry3::from_parts(p.into(), r)),
+                contacts: vec![ContactTruth { object: "x".into(), force: [1.0, 0.0, 0.0], torque: [0.0; 3] }],
+                objects: vec![],
+            };
             a.on_truth(&truth);
         }
         let m = a.json();

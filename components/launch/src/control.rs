@@ -82,13 +82,21 @@ pub fn serve(bus: &Bus, tx: Sender<Request>) -> Result<Vec<Service>, strata_bus:
         let (file, text) = (v["file"].as_str().unwrap_or("task"), v["text"].as_str().unwrap_or(""));
         let id = check_task(file, text, v["id"].as_str())?;
         let (reply, answer) = channel();
-        add_tx.lock().unwrap().send(Request::Add { id, text: text.to_owned(), reply }).map_err(|_| "the run is ending".to_owned())?;
+        add_tx
+            .lock()
+            .unwrap()
+            .send(Request::Add { id, text: text.to_owned(), reply })
+            .map_err(|_| "the run is ending".to_owned())?;
         answer.recv_timeout(ANSWER).map_err(|_| "the run did not answer".to_owned())?
     })?;
     let remove_tx = std::sync::Mutex::new(tx);
     let remove = bus.serve_text(&keys.launch("remove-task"), move |id| {
         let (reply, answer) = channel();
-        remove_tx.lock().unwrap().send(Request::Remove { id: id.trim().to_owned(), reply }).map_err(|_| "the run is ending".to_owned())?;
+        remove_tx
+            .lock()
+            .unwrap()
+            .send(Request::Remove { id: id.trim().to_owned(), reply })
+            .map_err(|_| "the run is ending".to_owned())?;
         answer.recv_timeout(ANSWER).map_err(|_| "the run did not answer".to_owned())?
     })?;
     Ok(vec![add, remove])

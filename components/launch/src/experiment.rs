@@ -104,13 +104,21 @@ fn run_points(points: &[Point], duration: Option<f64>, jobs: usize, fig: &str) -
                 let (k, _) = running.remove(i);
                 let p = &points[k];
                 let r = if status.success() {
-                    std::fs::read_to_string(p.out.join("metrics.json")).map_err(|e| e.to_string()).and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
+                    std::fs::read_to_string(p.out.join("metrics.json"))
+                        .map_err(|e| e.to_string())
+                        .and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
                 } else {
                     let err = std::fs::read_to_string(p.out.join("run.err")).unwrap_or_default();
                     Err(format!("strata run exited with {status}: {}", err.lines().rev().take(3).collect::<Vec<_>>().join(" | ")))
                 };
                 let done = results.iter().filter(|r| r.is_some()).count() + 1;
-                eprintln!("strata experiment {fig}: {} {} ({done}/{}, {:.0} s)", p.label, if r.is_ok() { "done" } else { "FAILED" }, points.len(), t0.elapsed().as_secs_f64());
+                eprintln!(
+                    "strata experiment {fig}: {} {} ({done}/{}, {:.0} s)",
+                    p.label,
+                    if r.is_ok() { "done" } else { "FAILED" },
+                    points.len(),
+                    t0.elapsed().as_secs_f64()
+                );
                 results[k] = Some(r);
             } else {
                 i += 1;
@@ -149,14 +157,21 @@ fn table(points: &[Point], results: &[Result<serde_json::Value, String>], x_name
 /// `key` (× `scale`) against the swept value; `labels` = [title, x label, y label].
 fn sweep_chart(points: &[Point], results: &[Result<serde_json::Value, String>], key: &str, scale: f64, labels: [&str; 3], log_x: bool) -> Chart {
     let [title, x_label, y_label] = labels;
-    let pts: Vec<(f64, f64)> = points.iter().zip(results).filter_map(|(p, r)| Some((p.x, num(r.as_ref().ok()?, key)? * scale))).collect();
+    let pts: Vec<(f64, f64)> = points
+        .iter()
+        .zip(results)
+        .filter_map(|(p, r)| Some((p.x, num(r.as_ref().ok()?, key)? * scale)))
+        .collect();
     Chart { log_x, ..Chart::new(title, x_label, y_label, vec![Line::markers(key, pts)]) }
 }
 
 /// `strata experiment`.
 pub fn run(args: Args) -> ExitCode {
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("out/experiments"));
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)).max(1);
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1))
+        .max(1);
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
             eprintln!("strata experiment: --duration: expected a positive number of seconds, found {d}");
@@ -237,17 +252,35 @@ pub fn run(args: Args) -> ExitCode {
     let charts = match fig {
         "fig3" => vec![
             sweep_chart(&points, &results, "force_rms_error_n", 1.0, ["Fig. 3: force RMS error vs joint stiffness", "K (Nm/rad)", "force RMS error (N)"], true),
-            sweep_chart(&points, &results, "position_rms_error_m", 1e3, ["Fig. 3: position RMS error vs joint stiffness", "K (Nm/rad)", "position RMS error (mm)"], true),
+            sweep_chart(
+                &points,
+                &results,
+                "position_rms_error_m",
+                1e3,
+                ["Fig. 3: position RMS error vs joint stiffness", "K (Nm/rad)", "position RMS error (mm)"],
+                true,
+            ),
         ],
         "fig4" => vec![
-            sweep_chart(&points, &results, "force_rms_error_n", 1.0, ["Fig. 4: force RMS error vs execution speed", "circle frequency (Hz)", "force RMS error (N)"], false),
-            sweep_chart(&points, &results, "position_rms_error_m", 1e3, ["Fig. 4: position RMS error vs execution speed", "circle frequency (Hz)", "position RMS error (mm)"], false),
+            sweep_chart(
+                &points,
+                &results,
+                "force_rms_error_n",
+                1.0,
+                ["Fig. 4: force RMS error vs execution speed", "circle frequency (Hz)", "force RMS error (N)"],
+                false,
+            ),
+            sweep_chart(
+                &points,
+                &results,
+                "position_rms_error_m",
+                1e3,
+                ["Fig. 4: position RMS error vs execution speed", "circle frequency (Hz)", "position RMS error (mm)"],
+                false,
+            ),
         ],
         _ => {
-            let lines = points
-                .iter()
-                .map(|p| Line::new(&p.label, read_series(&p.out.join("qdot_v.csv"))))
-                .collect();
+            let lines = points.iter().map(|p| Line::new(&p.label, read_series(&p.out.join("qdot_v.csv")))).collect();
             vec![Chart::new("Fig. 5: ‖q̇_v‖, constrained vs relaxed circle drawing", "time (s)", "‖q̇_v‖ (rad/s)", lines)]
         }
     };
@@ -275,5 +308,9 @@ pub fn run(args: Args) -> ExitCode {
 /// `time,value` lines of a CSV with a header.
 fn read_series(path: &Path) -> Vec<(f64, f64)> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
-    text.lines().skip(1).filter_map(|l| l.split_once(',')).filter_map(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?))).collect()
+    text.lines()
+        .skip(1)
+        .filter_map(|l| l.split_once(','))
+        .filter_map(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)))
+        .collect()
 }

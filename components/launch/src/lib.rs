@@ -695,7 +695,8 @@ fn control_request(
                 Err(format!("add-task: a task '{id}' is already running; give another --id"))
             } else {
                 let path = out.join("config").join(format!("{id}.toml"));
-                let mut a = vec!["task".to_owned(), "--connect".into(), endpoint.into(), "--config".into(), path.display().to_string(), "--id".into(), id.clone()];
+                let mut a =
+                    vec!["task".to_owned(), "--connect".into(), endpoint.into(), "--config".into(), path.display().to_string(), "--id".into(), id.clone()];
                 if args.lockstep {
                     a.push("--lockstep".into());
                 }
@@ -743,7 +744,10 @@ fn extra_outputs(set: &Deploy, out: &Path, m: &Monitor, metrics: &mut serde_json
             if r.dropped > 0 {
                 eprintln!("strata run: the recording dropped {} of {} messages (the writer fell behind)", r.dropped, r.dropped + r.messages);
             }
-            obj.insert("recording".into(), serde_json::json!({"file": r.path.display().to_string(), "messages": r.messages, "dropped": r.dropped, "topics": r.per_topic}));
+            obj.insert(
+                "recording".into(),
+                serde_json::json!({"file": r.path.display().to_string(), "messages": r.messages, "dropped": r.dropped, "topics": r.per_topic}),
+            );
         }
         Some(Err(e)) => eprintln!("strata run: recording: {e}"),
         None => {}

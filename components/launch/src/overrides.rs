@@ -125,7 +125,13 @@ pub fn apply(text: &str, sets: &[String]) -> Result<Edited, String> {
                 origins.insert(at, Origin::Set(kv.clone()));
             }
             None if path[0] == "task" => {
-                let ids: Vec<String> = tables.iter().filter_map(|t| t.strip_prefix("task.")).map(|t| t.split('.').next().unwrap().to_owned()).collect::<std::collections::BTreeSet<_>>().into_iter().collect();
+                let ids: Vec<String> = tables
+                    .iter()
+                    .filter_map(|t| t.strip_prefix("task."))
+                    .map(|t| t.split('.').next().unwrap().to_owned())
+                    .collect::<std::collections::BTreeSet<_>>()
+                    .into_iter()
+                    .collect();
                 return Err(format!("--set {kv}: no table [{table}] in the file (tasks: {})", ids.join(", ")));
             }
             None => {
@@ -144,8 +150,7 @@ pub fn apply(text: &str, sets: &[String]) -> Result<Edited, String> {
 /// `value` as TOML text: itself, or quoted when it is a bare word that TOML would refuse
 /// (`model_damped` → `"model_damped"`; `true`, `400`, `[1, 2]` and `inf` stay as they are).
 fn toml_value(value: &str) -> String {
-    let bare_word = value.starts_with(|c: char| c.is_ascii_alphabetic())
-        && value.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    let bare_word = value.starts_with(|c: char| c.is_ascii_alphabetic()) && value.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
     if bare_word && toml::from_str::<toml::Table>(&format!("v = {value}")).is_err() {
         format!("\"{value}\"")
     } else {
@@ -170,9 +175,15 @@ mod tests {
 
     #[test]
     fn replaces_inserts_and_appends_by_dotted_key() {
-        let sets: Vec<String> = ["task.j.gain=0.9", "task.w.desired.base=[4.0]", "hardware.controller.stiffness=[800, 800, 800, 800, 800, 800, 800]", "duration_s=3", "hardware.watchdog=7"]
-            .map(String::from)
-            .into();
+        let sets: Vec<String> = [
+            "task.j.gain=0.9",
+            "task.w.desired.base=[4.0]",
+            "hardware.controller.stiffness=[800, 800, 800, 800, 800, 800, 800]",
+            "duration_s=3",
+            "hardware.watchdog=7",
+        ]
+        .map(String::from)
+        .into();
         let e = apply(SET, &sets).unwrap();
         let d = crate::deploy::Deploy::parse("s.toml", &e.text).unwrap();
         assert_eq!(d.duration_s, 3.0);

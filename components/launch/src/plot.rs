@@ -132,25 +132,47 @@ fn draw(chart: &Chart, area: &Area) -> Result<(), Box<dyn std::error::Error>> {
     let decimals = ((-((y1 - y0) / 10.0).log10()).ceil().max(0.0) as usize).min(8);
     let y_fmt = move |v: &f64| format!("{v:.decimals$}");
     let mut builder = ChartBuilder::on(area);
-    builder.caption(&chart.title, ("sans-serif", 20)).margin(10).x_label_area_size(40).y_label_area_size(70);
+    builder
+        .caption(&chart.title, ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(40)
+        .y_label_area_size(70);
     if chart.log_x {
         let mut c = builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)?;
         // Label only 1, 2 and 5 × 10^k: log ticks are dense.
         let x_fmt = |v: &f64| {
             let m = v / 10f64.powf(v.log10().floor());
-            if [1.0, 2.0, 5.0].iter().any(|d| (m - d).abs() < 1e-6) { format!("{v}") } else { String::new() }
+            if [1.0, 2.0, 5.0].iter().any(|d| (m - d).abs() < 1e-6) {
+                format!("{v}")
+            } else {
+                String::new()
+            }
         };
-        c.configure_mesh().x_desc(&chart.x_label).y_desc(&chart.y_label).x_label_formatter(&x_fmt).y_label_formatter(&y_fmt).label_style(("sans-serif", 14)).draw()?;
+        c.configure_mesh()
+            .x_desc(&chart.x_label)
+            .y_desc(&chart.y_label)
+            .x_label_formatter(&x_fmt)
+            .y_label_formatter(&y_fmt)
+            .label_style(("sans-serif", 14))
+            .draw()?;
         series(&mut c, chart)?;
     } else {
         let mut c = builder.build_cartesian_2d(x0..x1, y0..y1)?;
-        c.configure_mesh().x_desc(&chart.x_label).y_desc(&chart.y_label).y_label_formatter(&y_fmt).label_style(("sans-serif", 14)).draw()?;
+        c.configure_mesh()
+            .x_desc(&chart.x_label)
+            .y_desc(&chart.y_label)
+            .y_label_formatter(&y_fmt)
+            .label_style(("sans-serif", 14))
+            .draw()?;
         series(&mut c, chart)?;
     }
     Ok(())
 }
 
-fn series<'a, X>(c: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, plotters::coord::types::RangedCoordf64>>, chart: &Chart) -> Result<(), Box<dyn std::error::Error>>
+fn series<'a, X>(
+    c: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, plotters::coord::types::RangedCoordf64>>,
+    chart: &Chart,
+) -> Result<(), Box<dyn std::error::Error>>
 where
     X: Ranged<ValueType = f64>,
 {
@@ -158,20 +180,22 @@ where
         let colour = COLOURS[i % COLOURS.len()];
         let pts: Vec<(f64, f64)> = thin(&l.points, 4000).into_iter().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
         let style = ShapeStyle::from(&colour).stroke_width(2);
-        let anno = if l.dashed {
-            c.draw_series(DashedLineSeries::new(pts.clone(), 8, 6, style))?
-        } else {
-            c.draw_series(LineSeries::new(pts.clone(), style))?
-        };
+        let anno = if l.dashed { c.draw_series(DashedLineSeries::new(pts.clone(), 8, 6, style))? } else { c.draw_series(LineSeries::new(pts.clone(), style))? };
         if !l.label.is_empty() {
-            anno.label(l.label.as_str()).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            anno.label(l.label.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
         }
         if l.markers {
             c.draw_series(pts.iter().map(|p| Circle::new(*p, 4, colour.filled())))?;
         }
     }
     if chart.lines.iter().any(|l| !l.label.is_empty()) {
-        c.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 14)).position(SeriesLabelPosition::UpperRight).draw()?;
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()?;
     }
     Ok(())
 }

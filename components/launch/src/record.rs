@@ -74,7 +74,9 @@ impl Recorder {
             .profile("strata")
             .create(BufWriter::new(file))
             .map_err(|e| format!("{}: {e}", path.display()))?;
-        writer.write_metadata(&mcap::records::Metadata { name: "strata".into(), metadata }).map_err(|e| format!("{}: {e}", path.display()))?;
+        writer
+            .write_metadata(&mcap::records::Metadata { name: "strata".into(), metadata })
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         let (tx, rx) = sync_channel(QUEUE);
         let p = path.to_owned();
         let thread = std::thread::Builder::new()
@@ -153,7 +155,8 @@ impl Channels {
             return Ok(*id);
         }
         let id = if json {
-            let schema = serde_json::json!({"title": name, "type": "object", "description": "a strata message decoded from strata-bincode (schemas/README.md)"});
+            let schema =
+                serde_json::json!({"title": name, "type": "object", "description": "a strata message decoded from strata-bincode (schemas/README.md)"});
             w.add_schema(&name, "jsonschema", schema.to_string().as_bytes())?
         } else {
             let note = format!("strata wire format v{SCHEMA_VERSION}: 3-byte header (u16 LE version, u8 kind) + bincode 2 legacy body; see schemas/README.md");

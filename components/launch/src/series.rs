@@ -78,14 +78,27 @@ impl RunSeries {
         let errors = self.task_errors();
         let charts: Vec<Chart> = errors
             .iter()
-            .map(|(id, (p, e))| Chart::new(&format!("task {id} (priority {p}): error norm ‖σ_d − σ‖ in its subspace"), "time (s)", "error norm (task units)", vec![Line::new(id, e.clone())]))
+            .map(|(id, (p, e))| {
+                Chart::new(
+                    &format!("task {id} (priority {p}): error norm ‖σ_d − σ‖ in its subspace"),
+                    "time (s)",
+                    "error norm (task units)",
+                    vec![Line::new(id, e.clone())],
+                )
+            })
             .collect();
         if !charts.is_empty() {
             let h = (260 * charts.len() as u32).max(SIZE.1 / 2);
             put("task_errors.png", charts, (SIZE.0, h))?;
         }
-        put("qdot_v.png", vec![Chart::new("Virtual joint velocity ‖q̇_v‖ (Command)", "time (s)", "‖q̇_v‖ (rad/s)", vec![Line::new("‖q̇_v‖", self.qdot_v_norm())])], SIZE)?;
-        let limits = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL)).map(|m| m.limits()).unwrap_or_default();
+        put(
+            "qdot_v.png",
+            vec![Chart::new("Virtual joint velocity ‖q̇_v‖ (Command)", "time (s)", "‖q̇_v‖ (rad/s)", vec![Line::new("‖q̇_v‖", self.qdot_v_norm())])],
+            SIZE,
+        )?;
+        let limits = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL))
+            .map(|m| m.limits())
+            .unwrap_or_default();
         let n = self.q.first().map(|(_, q)| q.len()).unwrap_or(0);
         let charts: Vec<Chart> = (0..n)
             .map(|j| {

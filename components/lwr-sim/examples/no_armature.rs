@@ -4,19 +4,8 @@
 use strata_lwr_sim::*;
 fn main() {
     let q0 = [0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0];
-    for (k, arm) in [
-        (400.0, 0.0),
-        (400.0, 0.005),
-        (400.0, 0.05),
-        (2000.0, 0.005),
-        (2000.0, 0.02),
-        (2000.0, 0.05),
-    ] {
-        let cfg = SimConfig {
-            armature: vec![arm; 7],
-            stiffness: vec![k; 7],
-            ..SimConfig::default()
-        };
+    for (k, arm) in [(400.0, 0.0), (400.0, 0.005), (400.0, 0.05), (2000.0, 0.005), (2000.0, 0.02), (2000.0, 0.05)] {
+        let cfg = SimConfig { armature: vec![arm; 7], stiffness: vec![k; 7], ..SimConfig::default() };
         let mut sim = LwrSim::new(cfg, &q0).unwrap();
         let q_v: Vec<f64> = q0.iter().map(|q| q + 0.05).collect();
         let mut maxv: f64 = 0.0;
@@ -29,12 +18,7 @@ fn main() {
             }
             maxv = maxv.max(s.qdot.iter().fold(0.0, |m, v| m.max(v.abs())));
         }
-        let err = sim
-            .q()
-            .iter()
-            .zip(&q_v)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let err = sim.q().iter().zip(&q_v).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         println!("K {k}, armature {arm}: finite {fin}, max |qdot| {maxv:.3e}, final err {err:.3e}");
     }
 }

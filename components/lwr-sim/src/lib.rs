@@ -69,10 +69,7 @@ pub struct MountPose {
 
 impl Default for MountPose {
     fn default() -> Self {
-        MountPose {
-            xyz: [0.0; 3],
-            rpy: [0.0; 3],
-        }
+        MountPose { xyz: [0.0; 3], rpy: [0.0; 3] }
     }
 }
 
@@ -81,10 +78,7 @@ impl MountPose {
     pub fn isometry(&self) -> Isometry3<f64> {
         let [x, y, z] = self.xyz;
         let [r, p, w] = self.rpy;
-        Isometry3::from_parts(
-            Translation3::new(x, y, z),
-            UnitQuaternion::from_euler_angles(r, p, w),
-        )
+        Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::from_euler_angles(r, p, w))
     }
 }
 
@@ -174,11 +168,7 @@ impl SimConfig {
         if self.substeps == 0 {
             return err("substeps must be at least 1".into());
         }
-        let mut vectors: Vec<(&str, &[f64])> = vec![
-            ("stiffness", &self.stiffness),
-            ("damping_ratio", &self.damping_ratio),
-            ("armature", &self.armature),
-        ];
+        let mut vectors: Vec<(&str, &[f64])> = vec![("stiffness", &self.stiffness), ("damping_ratio", &self.damping_ratio), ("armature", &self.armature)];
         if let Some(d) = &self.damping {
             vectors.push(("damping", d));
         }
@@ -188,34 +178,19 @@ impl SimConfig {
         }
         for (name, v) in vectors {
             if v.len() != n {
-                return err(format!(
-                    "{name} has {} entries, the robot {n} joints",
-                    v.len()
-                ));
+                return err(format!("{name} has {} entries, the robot {n} joints", v.len()));
             }
             if v.iter().any(|x| !x.is_finite() || *x < 0.0) {
                 return err(format!("{name} must be finite and non-negative: {v:?}"));
             }
         }
         if !(self.gravity_model_error.is_finite() && self.gravity_model_error > -1.0) {
-            return err(format!(
-                "gravity_model_error must be finite and above -1, got {}",
-                self.gravity_model_error
-            ));
+            return err(format!("gravity_model_error must be finite and above -1, got {}", self.gravity_model_error));
         }
         if !(self.tool_mass_kg.is_finite() && self.tool_mass_kg >= 0.0) {
-            return err(format!(
-                "tool_mass_kg must be finite and non-negative, got {}",
-                self.tool_mass_kg
-            ));
+            return err(format!("tool_mass_kg must be finite and non-negative, got {}", self.tool_mass_kg));
         }
-        if self
-            .gravity
-            .iter()
-            .chain(&self.base_pose.xyz)
-            .chain(&self.base_pose.rpy)
-            .any(|x| !x.is_finite())
-        {
+        if self.gravity.iter().chain(&self.base_pose.xyz).chain(&self.base_pose.rpy).any(|x| !x.is_finite()) {
             return err("gravity and base_pose must be finite".into());
         }
         Ok(())
@@ -299,29 +274,16 @@ fn from_pose(pose: &Pose) -> Isometry3<f64> {
 impl LwrSim {
     /// The LWR-IV of deploy/robots/kuka_lwr4.urdf at configuration `q0`, at rest.
     pub fn new(config: SimConfig, q0: &[f64]) -> Result<Self, SimError> {
-        Self::from_urdf(
-            strata_core::KUKA_LWR4_URDF,
-            strata_core::KUKA_LWR4_TOOL,
-            config,
-            q0,
-        )
+        Self::from_urdf(strata_core::KUKA_LWR4_URDF, strata_core::KUKA_LWR4_TOOL, config, q0)
     }
 
     /// Any serial revolute arm from a URDF string; `tool` names the tool link.
-    pub fn from_urdf(
-        urdf: &str,
-        tool: &str,
-        config: SimConfig,
-        q0: &[f64],
-    ) -> Result<Self, SimError> {
-        let model = RobotModel::from_urdf_str(urdf, None, Some(tool))
-            .map_err(|e| SimError(e.to_string()))?;
+    pub fn from_urdf(urdf: &str, tool: &str, config: SimConfig, q0: &[f64]) -> Result<Self, SimError> {
+        let model = RobotModel::from_urdf_str(urdf, None, Some(tool)).map_err(|e| SimError(e.to_string()))?;
         let n = model.dof();
         config.check(n)?;
         if q0.len() != n || q0.iter().any(|x| !x.is_finite()) {
-            return Err(SimError(format!(
-                "q0 must hold {n} finite values, got {q0:?}"
-            )));
+            return Err(SimError(format!("q0 must hold {n} finite values, got {q0:?}")));
         }
         if model.joints.iter().any(|j| j.kind != JointKind::Revolute) {
             return Err(SimError("only revolute joints are simulated".into()));
@@ -338,27 +300,14 @@ impl LwrSim {
             rigid_body_blueprint: RigidBodyBuilder::dynamic().can_sleep(false),
             ..UrdfLoaderOptions::default()
         };
-        let (robot, urdf_robot) = UrdfRobot::from_str(urdf, options, std::path::Path::new("."))
-            .map_err(|e| SimError(e.to_string()))?;
+        let (robot, urdf_robot) = UrdfRobot::from_str(urdf, options, std::path::Path::new(".")).map_err(|e| SimError(e.to_string()))?;
         // Names of the rapier joints and links, before `insert` consumes them.
-        let joint_names: Vec<String> = robot
-            .joints
-            .iter()
-            .map(|j| urdf_robot.joints[j.source_urdf_joint_index()].name.clone())
-            .collect();
-        let link_names: Vec<String> = robot
-            .links
-            .iter()
-            .map(|l| urdf_robot.links[l.urdf_link_index].name.clone())
-            .collect();
+        let joint_names: Vec<String> = robot.joints.iter().map(|j| urdf_robot.joints[j.source_urdf_joint_index()].name.clone()).collect();
+        let link_names: Vec<String> = robot.links.iter().map(|l| urdf_robot.links[l.urdf_link_index].name.clone()).collect();
         let local_frames: Vec<Pose> = robot.joints.iter().map(|j| j.joint.local_frame2).collect();
 
         let mut world = PhysicsWorld::new();
-        world.gravity = Vector::new(
-            config.gravity[0] as Real,
-            config.gravity[1] as Real,
-            config.gravity[2] as Real,
-        );
+        world.gravity = Vector::new(config.gravity[0] as Real, config.gravity[1] as Real, config.gravity[2] as Real);
         world.integration_parameters.dt = (config.period() / config.substeps as f64) as Real;
         world.integration_parameters.num_solver_iterations = config.solver_iterations.max(1);
         // rapier recycles a contact pair's points until the pair has moved 5 cm: a tool
@@ -366,12 +315,7 @@ impl LwrSim {
         // the contact for a step (a force drop-out and a re-impact spike were measured).
         // With a handful of contacts the full update costs nothing.
         world.integration_parameters.contact_recycling = false;
-        let handles = robot.insert_using_multibody_joints(
-            &mut world.bodies,
-            &mut world.colliders,
-            &mut world.multibody_joints,
-            UrdfMultibodyOptions::empty(),
-        );
+        let handles = robot.insert_using_multibody_joints(&mut world.bodies, &mut world.colliders, &mut world.multibody_joints, UrdfMultibodyOptions::empty());
 
         let mut joints = Vec::with_capacity(n);
         let mut child = Vec::with_capacity(n);
@@ -383,10 +327,7 @@ impl LwrSim {
                 .position(|name| *name == cj.name)
                 .ok_or_else(|| SimError(format!("rapier has no joint named {}", cj.name)))?;
             let h = &handles.joints[k];
-            joints.push(
-                h.joint
-                    .ok_or_else(|| SimError(format!("joint {} was not inserted", cj.name)))?,
-            );
+            joints.push(h.joint.ok_or_else(|| SimError(format!("joint {} was not inserted", cj.name)))?);
             child.push(h.link2);
             parent.push(h.link1);
             // The revolute joint turns about the x axis of its frame on the child body.
@@ -404,10 +345,7 @@ impl LwrSim {
             // give it that of a 1 cm solid sphere (2/5 m r²), negligible about any joint.
             let m = config.tool_mass_kg as Real;
             let i = 0.4 * m * 0.01 * 0.01;
-            world.bodies[tool_body].set_additional_mass_properties(
-                MassProperties::new(Vector::ZERO, m, Vector::splat(i)),
-                true,
-            );
+            world.bodies[tool_body].set_additional_mass_properties(MassProperties::new(Vector::ZERO, m, Vector::splat(i)), true);
         }
 
         let effort = model.limits().iter().map(|l| l.effort).collect();
@@ -431,24 +369,13 @@ impl LwrSim {
         sim.read_state();
         // Objects go in once the arm stands at q0 (handles are grasped where the tool is).
         let links = sim.child.clone();
-        sim.scene = scene::Scene::build(
-            &sim.config.scene,
-            &mut sim.world,
-            &mount,
-            robot_bodies,
-            tool_body,
-            &links,
-        )?;
+        sim.scene = scene::Scene::build(&sim.config.scene, &mut sim.world, &mount, robot_bodies, tool_body, &links)?;
         Ok(sim)
     }
 
     /// Sets armature, damping, friction and the initial pose of the rapier multibody.
     fn setup_multibody(&mut self, q0: &[f64]) {
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get_mut(self.joints[0])
-            .expect("multibody");
+        let (mb, _) = self.world.multibody_joints.get_mut(self.joints[0]).expect("multibody");
         // rapier gives every multibody joint a damping of 0.1 by default: the real joint
         // has none beyond what `joint_friction` adds (the IFC's D is applied as torque).
         mb.damping_mut().fill(0.0);
@@ -463,16 +390,9 @@ impl LwrSim {
                 mb.damping_mut()[dof] = f.viscous[i] as Real;
             }
             // Links start at coordinate 0 (rapier-urdf resets them): displace to q0.
-            mb.link_mut(link_id)
-                .expect("link")
-                .joint
-                .apply_displacement(&[q0[i] as Real]);
+            mb.link_mut(link_id).expect("link").joint.apply_displacement(&[q0[i] as Real]);
         }
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get_mut(self.joints[0])
-            .expect("multibody");
+        let (mb, _) = self.world.multibody_joints.get_mut(self.joints[0]).expect("multibody");
         mb.forward_kinematics(&self.world.bodies, true);
         mb.update_rigid_bodies(&mut self.world.bodies, true);
         // One zero-length step lets rapier refresh world mass properties and contacts at
@@ -481,11 +401,7 @@ impl LwrSim {
         self.world.integration_parameters.dt = 0.0;
         self.world.step();
         self.world.integration_parameters.dt = dt;
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get_mut(self.joints[0])
-            .expect("multibody");
+        let (mb, _) = self.world.multibody_joints.get_mut(self.joints[0]).expect("multibody");
         mb.generalized_velocity_mut().fill(0.0);
     }
 
@@ -553,11 +469,7 @@ impl LwrSim {
     /// The controller's gravity torques ĝ(q) (strata-core model, gravity in base frame),
     /// as the IFC compensates them: times (1 + `gravity_model_error`).
     pub fn gravity_model(&self, q: &[f64]) -> DVector<f64> {
-        gravity_torques(
-            &self.model,
-            &forward_kinematics(&self.model, q),
-            &self.gravity_base,
-        ) * (1.0 + self.config.gravity_model_error)
+        gravity_torques(&self.model, &forward_kinematics(&self.model, q), &self.gravity_base) * (1.0 + self.config.gravity_model_error)
     }
 
     /// Diagonal of the controller's joint-space inertia M̂(q), kg m² (link inertia only,
@@ -576,11 +488,7 @@ impl LwrSim {
     /// at the current configuration (for checking the controller's model against the
     /// plant; re-runs rapier's forward kinematics, so not for every tick).
     pub fn plant_inverse_inertia_diagonal(&mut self) -> Vec<f64> {
-        let (mb, _) = self
-            .world
-            .multibody_joints
-            .get_mut(self.joints[0])
-            .expect("multibody");
+        let (mb, _) = self.world.multibody_joints.get_mut(self.joints[0]).expect("multibody");
         let inv = mb.dof_inverse_inertia(&self.world.bodies);
         self.joints
             .iter()
@@ -625,16 +533,12 @@ impl LwrSim {
     /// node's job, never the physics'.
     pub fn step(&mut self, q_v: &[f64]) -> Step {
         let n = self.dof();
-        assert!(
-            q_v.len() == n && q_v.iter().all(|x| x.is_finite()),
-            "q_v must hold {n} finite values"
-        );
+        assert!(q_v.len() == n && q_v.iter().all(|x| x.is_finite()), "q_v must hold {n} finite values");
         let q = self.q.clone();
         let qdot = self.qdot.clone();
 
         let placements = forward_kinematics(&self.model, &q);
-        let g_hat = gravity_torques(&self.model, &placements, &self.gravity_base)
-            * (1.0 + self.config.gravity_model_error);
+        let g_hat = gravity_torques(&self.model, &placements, &self.gravity_base) * (1.0 + self.config.gravity_model_error);
         let d = self.damping_at(&placements);
         let mut tau = vec![0.0; n];
         let mut saturated = vec![false; n];
@@ -658,12 +562,7 @@ impl LwrSim {
         self.read_state();
 
         let dt = self.config.period();
-        let viscous = self
-            .config
-            .joint_friction
-            .as_ref()
-            .map(|f| f.viscous.clone())
-            .unwrap_or_else(|| vec![0.0; n]);
+        let viscous = self.config.joint_friction.as_ref().map(|f| f.viscous.clone()).unwrap_or_else(|| vec![0.0; n]);
         let tau_measured = (0..n)
             .map(|i| {
                 let qddot = (self.qdot[i] - qdot[i]) / dt;

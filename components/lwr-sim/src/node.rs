@@ -76,7 +76,13 @@ fn default_max_step() -> f64 {
 
 impl Default for NodeConfig {
     fn default() -> Self {
-        NodeConfig { q0: None, watchdog: default_watchdog(), max_step_rad: default_max_step(), controller: SimConfig::default(), scene: crate::SceneConfig::default() }
+        NodeConfig {
+            q0: None,
+            watchdog: default_watchdog(),
+            max_step_rad: default_max_step(),
+            controller: SimConfig::default(),
+            scene: crate::SceneConfig::default(),
+        }
     }
 }
 
@@ -170,8 +176,16 @@ fn truth_message(sim: &LwrSim, seq: u64) -> Truth {
         seq,
         time: truth.time,
         tool_pose: Pose::from_isometry(&truth.tool_pose),
-        contacts: truth.contacts.into_iter().map(|c| ContactTruth { object: c.object, force: c.force, torque: c.torque }).collect(),
-        objects: truth.objects.into_iter().map(|o| ObjectJointTruth { object: o.object, position: o.position, velocity: o.velocity }).collect(),
+        contacts: truth
+            .contacts
+            .into_iter()
+            .map(|c| ContactTruth { object: c.object, force: c.force, torque: c.torque })
+            .collect(),
+        objects: truth
+            .objects
+            .into_iter()
+            .map(|o| ObjectJointTruth { object: o.object, position: o.position, velocity: o.velocity })
+            .collect(),
     }
 }
 

@@ -148,14 +148,7 @@ pub struct Plane {
 
 impl Default for Plane {
     fn default() -> Self {
-        Plane {
-            name: "table".into(),
-            position: [0.6, 0.0, 0.6],
-            normal: [-1.0, 0.0, 0.0],
-            size: [0.8, 0.8],
-            thickness: 0.04,
-            friction: default_friction(),
-        }
+        Plane { name: "table".into(), position: [0.6, 0.0, 0.6], normal: [-1.0, 0.0, 0.0], size: [0.8, 0.8], thickness: 0.04, friction: default_friction() }
     }
 }
 
@@ -174,15 +167,7 @@ pub struct Paper {
 
 impl Default for Paper {
     fn default() -> Self {
-        Paper {
-            plane: Plane {
-                name: "paper".into(),
-                position: [0.57, 0.0, 0.6],
-                ..Plane::default()
-            },
-            pen_length: 0.1,
-            pen_radius: 0.005,
-        }
+        Paper { plane: Plane { name: "paper".into(), position: [0.57, 0.0, 0.6], ..Plane::default() }, pen_length: 0.1, pen_radius: 0.005 }
     }
 }
 
@@ -244,13 +229,7 @@ pub struct Grasp {
 
 impl Default for Grasp {
     fn default() -> Self {
-        Grasp {
-            linear_stiffness: 2.0e4,
-            linear_damping: 100.0,
-            angular_stiffness: 200.0,
-            angular_damping: 2.0,
-            free_about_tool_y: false,
-        }
+        Grasp { linear_stiffness: 2.0e4, linear_damping: 100.0, angular_stiffness: 200.0, angular_damping: 2.0, free_about_tool_y: false }
     }
 }
 
@@ -301,11 +280,7 @@ impl Door {
     /// The hinge for a handle at `handle` (world) and a base rotation `rot`: a point on
     /// the axis, the axis oriented so that opening (the handle towards base −x) is a
     /// positive rotation, and the unit vector from the hinge towards the handle.
-    pub fn hinge(
-        &self,
-        rot: &UnitQuaternion<f64>,
-        handle: &Vector3<f64>,
-    ) -> Result<(Vector3<f64>, Vector3<f64>, Vector3<f64>), SimError> {
+    pub fn hinge(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<(Vector3<f64>, Vector3<f64>, Vector3<f64>), SimError> {
         let axis = rot * unit(self.hinge_axis, "hinge_axis")?;
         let y = rot * Vector3::y();
         let side = match self.hinge_side {
@@ -331,16 +306,9 @@ impl Door {
 pub enum Mechanism {
     /// A hinge through `hinge` about the unit `axis` (positive = opening); the handle at
     /// rest at `handle`.
-    Revolute {
-        hinge: Vector3<f64>,
-        axis: Vector3<f64>,
-        handle: Vector3<f64>,
-    },
+    Revolute { hinge: Vector3<f64>, axis: Vector3<f64>, handle: Vector3<f64> },
     /// A slide along the unit `axis` (positive = opening) from `handle`.
-    Prismatic {
-        axis: Vector3<f64>,
-        handle: Vector3<f64>,
-    },
+    Prismatic { axis: Vector3<f64>, handle: Vector3<f64> },
 }
 
 impl Mechanism {
@@ -358,9 +326,7 @@ impl Mechanism {
     /// Unit direction in which the handle can move (opening) at `position`.
     pub fn direction(&self, position: f64) -> Vector3<f64> {
         match *self {
-            Mechanism::Revolute { hinge, axis, .. } => {
-                axis.cross(&(self.handle(position) - hinge)).normalize()
-            }
+            Mechanism::Revolute { hinge, axis, .. } => axis.cross(&(self.handle(position) - hinge)).normalize(),
             Mechanism::Prismatic { axis, .. } => axis,
         }
     }
@@ -377,20 +343,13 @@ impl Mechanism {
 impl SceneConfig {
     /// The door's or drawer's [`Mechanism`] for a base pose `mount` and the tool position
     /// at q0 in the world (where the scene puts the handle); `None` for other scenes.
-    pub fn mechanism(
-        &self,
-        mount: &Isometry3<f64>,
-        tool_at_q0: &Vector3<f64>,
-    ) -> Result<Option<Mechanism>, SimError> {
+    pub fn mechanism(&self, mount: &Isometry3<f64>, tool_at_q0: &Vector3<f64>) -> Result<Option<Mechanism>, SimError> {
         Ok(match self {
             SceneConfig::Door(d) => {
                 let (hinge, axis, _) = d.hinge(&mount.rotation, tool_at_q0)?;
                 Some(Mechanism::Revolute { hinge, axis, handle: *tool_at_q0 })
             }
-            SceneConfig::Drawer(d) => Some(Mechanism::Prismatic {
-                axis: mount.rotation * unit(d.axis, "axis")?,
-                handle: *tool_at_q0,
-            }),
+            SceneConfig::Drawer(d) => Some(Mechanism::Prismatic { axis: mount.rotation * unit(d.axis, "axis")?, handle: *tool_at_q0 }),
             _ => None,
         })
     }
@@ -503,9 +462,7 @@ impl PersonPush {
         if self.ramp_s <= 0.0 {
             return 1.0;
         }
-        (tau / self.ramp_s)
-            .min((self.duration_s - tau) / self.ramp_s)
-            .clamp(0.0, 1.0)
+        (tau / self.ramp_s).min((self.duration_s - tau) / self.ramp_s).clamp(0.0, 1.0)
     }
 }
 
@@ -614,9 +571,7 @@ fn unit(a: [f64; 3], what: &str) -> Result<Vector3<f64>, SimError> {
     let v = v3(a);
     let n = v.norm();
     if !(n.is_finite() && n > 1e-9) {
-        return Err(SimError(format!(
-            "{what} must be a non-zero finite vector, got {a:?}"
-        )));
+        return Err(SimError(format!("{what} must be a non-zero finite vector, got {a:?}")));
     }
     Ok(v / n)
 }
@@ -633,9 +588,7 @@ fn non_negative(x: f64, what: &str) -> Result<(), SimError> {
     if x.is_finite() && x >= 0.0 {
         Ok(())
     } else {
-        Err(SimError(format!(
-            "{what} must be finite and non-negative, got {x}"
-        )))
+        Err(SimError(format!("{what} must be finite and non-negative, got {x}")))
     }
 }
 
@@ -643,11 +596,7 @@ fn non_negative(x: f64, what: &str) -> Result<(), SimError> {
 fn rotation_between(from: &Vector3<f64>, to: &Vector3<f64>) -> UnitQuaternion<f64> {
     UnitQuaternion::rotation_between(from, to).unwrap_or_else(|| {
         // Antiparallel: half a turn about any axis orthogonal to `from`.
-        let ortho = if from.x.abs() < 0.9 {
-            Vector3::x()
-        } else {
-            Vector3::y()
-        };
+        let ortho = if from.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
         let axis = nalgebra::Unit::new_normalize(from.cross(&ortho));
         UnitQuaternion::from_axis_angle(&axis, std::f64::consts::PI)
     })
@@ -713,16 +662,10 @@ impl Scene {
                 // A massless capsule along the tool z axis, its rounded tip at pen_length.
                 let half = p.pen_length / 2.0 - p.pen_radius;
                 let pen = ColliderBuilder::capsule_z(half as Real, p.pen_radius as Real)
-                    .position(to_pose(&Isometry3::translation(
-                        0.0,
-                        0.0,
-                        p.pen_length / 2.0,
-                    )))
+                    .position(to_pose(&Isometry3::translation(0.0, 0.0, p.pen_length / 2.0)))
                     .density(0.0)
                     .friction(1.0);
-                world
-                    .colliders
-                    .insert_with_parent(pen, tool, &mut world.bodies);
+                world.colliders.insert_with_parent(pen, tool, &mut world.bodies);
             }
             SceneConfig::Obstacle(o) => {
                 positive(o.half_extents[0], "half_extents")?;
@@ -733,33 +676,25 @@ impl Scene {
                     return Err(SimError("appear_at_s must be finite".into()));
                 }
                 let pose = Isometry3::from_parts(Translation3::from(point(o.position).coords), rot);
-                let body = world
-                    .bodies
-                    .insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
+                let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
                 let [hx, hy, hz] = o.half_extents;
                 let collider = ColliderBuilder::cuboid(hx as Real, hy as Real, hz as Real)
                     .friction(o.friction as Real)
                     .friction_combine_rule(CoefficientCombineRule::Multiply)
                     .enabled(o.appear_at_s <= 0.0);
-                let ch = world
-                    .colliders
-                    .insert_with_parent(collider, body, &mut world.bodies);
+                let ch = world.colliders.insert_with_parent(collider, body, &mut world.bodies);
                 let mut obj = Object::new(&o.name, body, vec![ch], None);
                 obj.appear_at = Some(o.appear_at_s);
                 scene.objects.push(obj);
                 if let Some(s) = &o.surface {
                     if s.name == o.name {
-                        return Err(SimError(
-                            "the obstacle and its surface need different names".into(),
-                        ));
+                        return Err(SimError("the obstacle and its surface need different names".into()));
                     }
                     scene.add_plane(world, mount, s)?;
                 }
                 if let Some(f) = &o.flexible_surface {
                     if f.name == o.name || o.surface.as_ref().is_some_and(|s| s.name == f.name) {
-                        return Err(SimError(
-                            "the obstacle and its surfaces need different names".into(),
-                        ));
+                        return Err(SimError("the obstacle and its surfaces need different names".into()));
                     }
                     scene.add_flexible_surface(world, mount, f)?;
                 }
@@ -779,50 +714,33 @@ impl Scene {
                 check_handle(d.handle_position, mount, &tool_pose)?;
                 let handle = tool_pose.translation.vector;
                 let (hinge, ax, towards) = d.hinge(&rot, &handle)?;
-                let frame =
-                    nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
-                let door_pose = Isometry3::from_parts(
-                    Translation3::from(hinge),
-                    UnitQuaternion::from_rotation_matrix(&frame),
-                );
+                let frame = nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
+                let door_pose = Isometry3::from_parts(Translation3::from(hinge), UnitQuaternion::from_rotation_matrix(&frame));
                 // A uniform leaf from hinge to handle: COM at r/2, I about the hinge m r²/3.
                 let r = d.radius_m;
                 let m = d.mass_kg;
                 let i_com = m * r * r / 12.0;
-                let body = world.bodies.insert(
-                    RigidBodyBuilder::dynamic()
-                        .pose(to_pose(&door_pose))
-                        .can_sleep(false)
-                        .additional_mass_properties(MassProperties::new(
-                            Vector::new(0.0, (r / 2.0) as Real, 0.0),
-                            m as Real,
-                            Vector::new(i_com as Real, (m * 0.01) as Real, i_com as Real),
-                        )),
-                );
-                let ground = world
+                let body = world
                     .bodies
-                    .insert(RigidBodyBuilder::fixed().pose(to_pose(&door_pose)));
+                    .insert(
+                        RigidBodyBuilder::dynamic()
+                            .pose(to_pose(&door_pose))
+                            .can_sleep(false)
+                            .additional_mass_properties(MassProperties::new(
+                                Vector::new(0.0, (r / 2.0) as Real, 0.0),
+                                m as Real,
+                                Vector::new(i_com as Real, (m * 0.01) as Real, i_com as Real),
+                            )),
+                    );
+                let ground = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&door_pose)));
                 let joint = RevoluteJointBuilder::new(Vector::X)
                     .motor_model(MotorModel::ForceBased)
-                    .motor_position(
-                        0.0,
-                        d.stiffness_nm_per_rad as Real,
-                        d.damping_nm_s_per_rad as Real,
-                    )
+                    .motor_position(0.0, d.stiffness_nm_per_rad as Real, d.damping_nm_s_per_rad as Real)
                     .limits([0.0, d.max_angle_rad as Real])
                     .contacts_enabled(false);
                 world.impulse_joints.insert(ground, body, joint, true);
                 let local = door_pose.inverse() * tool_pose;
-                scene.add_grasp(
-                    world,
-                    &d.name,
-                    body,
-                    door_pose,
-                    JointKind::Revolute,
-                    ax,
-                    local,
-                    &d.grasp,
-                )?;
+                scene.add_grasp(world, &d.name, body, door_pose, JointKind::Revolute, ax, local, &d.grasp)?;
             }
             SceneConfig::Drawer(d) => {
                 let axis = rot * unit(d.axis, "axis")?;
@@ -834,61 +752,33 @@ impl Scene {
                 check_handle(d.handle_position, mount, &tool_pose)?;
                 // Drawer frame: origin at the handle at rest, x = the opening direction.
                 let frame = rotation_between(&Vector3::x(), &axis);
-                let pose =
-                    Isometry3::from_parts(Translation3::from(tool_pose.translation.vector), frame);
+                let pose = Isometry3::from_parts(Translation3::from(tool_pose.translation.vector), frame);
                 let m = d.mass_kg;
                 let body = world.bodies.insert(
                     RigidBodyBuilder::dynamic()
                         .pose(to_pose(&pose))
                         .can_sleep(false)
-                        .additional_mass_properties(MassProperties::new(
-                            Vector::ZERO,
-                            m as Real,
-                            Vector::splat((m * 0.02) as Real),
-                        )),
+                        .additional_mass_properties(MassProperties::new(Vector::ZERO, m as Real, Vector::splat((m * 0.02) as Real))),
                 );
-                let ground = world
-                    .bodies
-                    .insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
+                let ground = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
                 // Dry friction: a velocity motor (target 0) with a damping large enough to
                 // stop the slide within a step, its force capped at friction_n; the
                 // viscous part goes in the joint's own damping via a second motor term.
                 let dt = world.integration_parameters.dt as f64;
-                let stiction = if d.friction_n > 0.0 {
-                    (50.0 * m / dt).max(1e3)
-                } else {
-                    0.0
-                };
+                let stiction = if d.friction_n > 0.0 { (50.0 * m / dt).max(1e3) } else { 0.0 };
                 let joint = PrismaticJointBuilder::new(Vector::X)
                     .motor_model(MotorModel::ForceBased)
                     .motor_velocity(0.0, (stiction + d.damping_n_s_per_m) as Real)
-                    .motor_max_force(if d.friction_n > 0.0 {
-                        d.friction_n as Real
-                    } else {
-                        Real::MAX
-                    })
+                    .motor_max_force(if d.friction_n > 0.0 { d.friction_n as Real } else { Real::MAX })
                     .limits([0.0, d.travel_m as Real])
                     .contacts_enabled(false);
                 world.impulse_joints.insert(ground, body, joint, true);
                 let local = pose.inverse() * tool_pose;
-                scene.add_grasp(
-                    world,
-                    &d.name,
-                    body,
-                    pose,
-                    JointKind::Prismatic,
-                    axis,
-                    local,
-                    &d.grasp,
-                )?;
+                scene.add_grasp(world, &d.name, body, pose, JointKind::Prismatic, axis, local, &d.grasp)?;
             }
             SceneConfig::PersonPush(p) => {
                 if !(1..=links.len()).contains(&p.link) {
-                    return Err(SimError(format!(
-                        "link must be 1..={}, got {}",
-                        links.len(),
-                        p.link
-                    )));
+                    return Err(SimError(format!("link must be 1..={}, got {}", links.len(), p.link)));
                 }
                 let dir = rot * unit(p.direction, "direction")?;
                 non_negative(p.magnitude_n, "magnitude_n")?;
@@ -918,12 +808,7 @@ impl Scene {
         Ok(scene)
     }
 
-    fn add_flexible_surface(
-        &mut self,
-        world: &mut PhysicsWorld,
-        mount: &Isometry3<f64>,
-        c: &FlexibleSurface,
-    ) -> Result<(), SimError> {
+    fn add_flexible_surface(&mut self, world: &mut PhysicsWorld, mount: &Isometry3<f64>, c: &FlexibleSurface) -> Result<(), SimError> {
         let rot = mount.rotation;
         let point = |p: [f64; 3]| mount * nalgebra::Point3::from(v3(p));
         positive(c.stiffness_n_per_m, "stiffness_n_per_m")?;
@@ -939,11 +824,7 @@ impl Scene {
             RigidBodyBuilder::dynamic()
                 .pose(to_pose(&body_pose))
                 .can_sleep(false)
-                .additional_mass_properties(MassProperties::new(
-                    Vector::ZERO,
-                    c.mass_kg as Real,
-                    Vector::splat((c.mass_kg * 0.1) as Real),
-                )),
+                .additional_mass_properties(MassProperties::new(Vector::ZERO, c.mass_kg as Real, Vector::splat((c.mass_kg * 0.1) as Real))),
         );
         // A ball: ball-ball contacts are analytic in parry (a ball-cylinder pair
         // goes through GJK, whose contact was seen to drop out for single steps).
@@ -951,40 +832,19 @@ impl Scene {
             .density(0.0)
             .friction(c.friction as Real)
             .friction_combine_rule(CoefficientCombineRule::Multiply);
-        let ch = world
-            .colliders
-            .insert_with_parent(collider, body, &mut world.bodies);
-        let ground = world
-            .bodies
-            .insert(RigidBodyBuilder::fixed().pose(to_pose(&body_pose)));
+        let ch = world.colliders.insert_with_parent(collider, body, &mut world.bodies);
+        let ground = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&body_pose)));
         let joint = PrismaticJointBuilder::new(Vector::X)
             .motor_model(MotorModel::ForceBased)
-            .motor_position(
-                0.0,
-                c.stiffness_n_per_m as Real,
-                c.damping_n_s_per_m as Real,
-            )
+            .motor_position(0.0, c.stiffness_n_per_m as Real, c.damping_n_s_per_m as Real)
             .contacts_enabled(false);
         world.impulse_joints.insert(ground, body, joint, true);
-        self.objects.push(Object::new(
-            &c.name,
-            body,
-            vec![ch],
-            Some(ObjJoint {
-                kind: JointKind::Prismatic,
-                axis: x,
-                rest: body_pose,
-            }),
-        ));
+        self.objects
+            .push(Object::new(&c.name, body, vec![ch], Some(ObjJoint { kind: JointKind::Prismatic, axis: x, rest: body_pose })));
         Ok(())
     }
 
-    fn add_plane(
-        &mut self,
-        world: &mut PhysicsWorld,
-        mount: &Isometry3<f64>,
-        p: &Plane,
-    ) -> Result<(), SimError> {
+    fn add_plane(&mut self, world: &mut PhysicsWorld, mount: &Isometry3<f64>, p: &Plane) -> Result<(), SimError> {
         let n = mount.rotation * unit(p.normal, "normal")?;
         positive(p.size[0], "size")?;
         positive(p.size[1], "size")?;
@@ -994,26 +854,13 @@ impl Scene {
         let r = rotation_between(&-Vector3::x(), &n);
         let centre = mount * nalgebra::Point3::from(v3(p.position));
         let pose = Isometry3::from_parts(Translation3::from(centre.coords), r);
-        let body = world
-            .bodies
-            .insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
-        let collider = ColliderBuilder::cuboid(
-            (p.thickness / 2.0) as Real,
-            (p.size[0] / 2.0) as Real,
-            (p.size[1] / 2.0) as Real,
-        )
-        .position(to_pose(&Isometry3::translation(
-            p.thickness / 2.0,
-            0.0,
-            0.0,
-        )))
-        .friction(p.friction as Real)
-        .friction_combine_rule(CoefficientCombineRule::Multiply);
-        let ch = world
-            .colliders
-            .insert_with_parent(collider, body, &mut world.bodies);
-        self.objects
-            .push(Object::new(&p.name, body, vec![ch], None));
+        let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
+        let collider = ColliderBuilder::cuboid((p.thickness / 2.0) as Real, (p.size[0] / 2.0) as Real, (p.size[1] / 2.0) as Real)
+            .position(to_pose(&Isometry3::translation(p.thickness / 2.0, 0.0, 0.0)))
+            .friction(p.friction as Real)
+            .friction_combine_rule(CoefficientCombineRule::Multiply);
+        let ch = world.colliders.insert_with_parent(collider, body, &mut world.bodies);
+        self.objects.push(Object::new(&p.name, body, vec![ch], None));
         Ok(())
     }
 
@@ -1042,25 +889,14 @@ impl Scene {
             (JointAxis::LinY, g.linear_stiffness, g.linear_damping),
             (JointAxis::LinZ, g.linear_stiffness, g.linear_damping),
             (JointAxis::AngX, g.angular_stiffness, g.angular_damping),
-            (
-                JointAxis::AngY,
-                if g.free_about_tool_y { 0.0 } else { g.angular_stiffness },
-                g.angular_damping,
-            ),
+            (JointAxis::AngY, if g.free_about_tool_y { 0.0 } else { g.angular_stiffness }, g.angular_damping),
             (JointAxis::AngZ, g.angular_stiffness, g.angular_damping),
         ] {
-            b = b
-                .motor_model(axis, MotorModel::ForceBased)
-                .motor_position(axis, 0.0, k as Real, d as Real);
+            b = b.motor_model(axis, MotorModel::ForceBased).motor_position(axis, 0.0, k as Real, d as Real);
         }
-        world
-            .impulse_joints
-            .insert(body, self.tool, b.build(), true);
+        world.impulse_joints.insert(body, self.tool, b.build(), true);
         let mut obj = Object::new(name, body, Vec::new(), Some(ObjJoint { kind, axis, rest }));
-        obj.grasp = Some(GraspState {
-            local,
-            cfg: g.clone(),
-        });
+        obj.grasp = Some(GraspState { local, cfg: g.clone() });
         self.objects.push(obj);
         Ok(())
     }
@@ -1120,11 +956,7 @@ impl Scene {
             let origin = pose_of(world, o.body).translation.vector;
             for &oc in &o.colliders {
                 for pair in world.contact_pairs_with(oc) {
-                    let other = if pair.collider1 == oc {
-                        pair.collider2
-                    } else {
-                        pair.collider1
-                    };
+                    let other = if pair.collider1 == oc { pair.collider2 } else { pair.collider1 };
                     let other_body = world.colliders.get(other).and_then(|c| c.parent());
                     if !other_body.is_some_and(|b| self.robot_bodies.contains(&b)) {
                         continue;
@@ -1148,8 +980,7 @@ impl Scene {
                 let rb_o = &world.bodies[o.body];
                 let rb_t = &world.bodies[self.tool];
                 let hp = to_rapier(&handle.translation.vector);
-                let dv = from_rapier(rb_t.velocity_at_point(hp))
-                    - from_rapier(rb_o.velocity_at_point(hp));
+                let dv = from_rapier(rb_t.velocity_at_point(hp)) - from_rapier(rb_o.velocity_at_point(hp));
                 let dw = from_rapier(rb_t.angvel()) - from_rapier(rb_o.angvel());
                 let f = dp * g.cfg.linear_stiffness + dv * g.cfg.linear_damping;
                 let mut sprung = dth;
@@ -1192,18 +1023,10 @@ impl Scene {
         let mut contacts: Vec<ObjectContact> = self
             .objects
             .iter()
-            .map(|o| ObjectContact {
-                object: o.name.clone(),
-                force: [o.wrench[0], o.wrench[1], o.wrench[2]],
-                torque: [o.wrench[3], o.wrench[4], o.wrench[5]],
-            })
+            .map(|o| ObjectContact { object: o.name.clone(), force: [o.wrench[0], o.wrench[1], o.wrench[2]], torque: [o.wrench[3], o.wrench[4], o.wrench[5]] })
             .collect();
         if let Some((p, _, _)) = &self.push {
-            contacts.push(ObjectContact {
-                object: p.name.clone(),
-                force: self.push_wrench,
-                torque: [0.0; 3],
-            });
+            contacts.push(ObjectContact { object: p.name.clone(), force: self.push_wrench, torque: [0.0; 3] });
         }
         let objects = self
             .objects
@@ -1213,51 +1036,19 @@ impl Scene {
                 let pose = pose_of(world, o.body);
                 let rb = &world.bodies[o.body];
                 let (position, velocity) = match j.kind {
-                    JointKind::Prismatic => (
-                        (pose.translation.vector - j.rest.translation.vector).dot(&j.axis),
-                        from_rapier(rb.linvel()).dot(&j.axis),
-                    ),
-                    JointKind::Revolute => (
-                        (pose.rotation * j.rest.rotation.inverse())
-                            .scaled_axis()
-                            .dot(&j.axis),
-                        from_rapier(rb.angvel()).dot(&j.axis),
-                    ),
+                    JointKind::Prismatic => ((pose.translation.vector - j.rest.translation.vector).dot(&j.axis), from_rapier(rb.linvel()).dot(&j.axis)),
+                    JointKind::Revolute => ((pose.rotation * j.rest.rotation.inverse()).scaled_axis().dot(&j.axis), from_rapier(rb.angvel()).dot(&j.axis)),
                 };
-                Some(ObjectJoint {
-                    object: o.name.clone(),
-                    position,
-                    velocity,
-                })
+                Some(ObjectJoint { object: o.name.clone(), position, velocity })
             })
             .collect();
-        SceneTruth {
-            tick,
-            time,
-            tool_pose: pose_of(world, self.tool),
-            contacts,
-            objects,
-        }
+        SceneTruth { tick, time, tool_pose: pose_of(world, self.tool), contacts, objects }
     }
 }
 
 impl Object {
-    fn new(
-        name: &str,
-        body: RigidBodyHandle,
-        colliders: Vec<ColliderHandle>,
-        joint: Option<ObjJoint>,
-    ) -> Self {
-        Object {
-            name: name.to_string(),
-            body,
-            colliders,
-            joint,
-            grasp: None,
-            appear_at: None,
-            impulse: [0.0; 6],
-            wrench: [0.0; 6],
-        }
+    fn new(name: &str, body: RigidBodyHandle, colliders: Vec<ColliderHandle>, joint: Option<ObjJoint>) -> Self {
+        Object { name: name.to_string(), body, colliders, joint, grasp: None, appear_at: None, impulse: [0.0; 6], wrench: [0.0; 6] }
     }
 }
 
@@ -1266,18 +1057,12 @@ fn pose_of_rb(rb: &RigidBody) -> Isometry3<f64> {
     iso.cast::<f64>()
 }
 
-fn check_handle(
-    expected: Option<[f64; 3]>,
-    mount: &Isometry3<f64>,
-    tool: &Isometry3<f64>,
-) -> Result<(), SimError> {
+fn check_handle(expected: Option<[f64; 3]>, mount: &Isometry3<f64>, tool: &Isometry3<f64>) -> Result<(), SimError> {
     if let Some(h) = expected {
         let p = mount * nalgebra::Point3::from(v3(h));
         let d = (p.coords - tool.translation.vector).norm();
         if d.is_nan() || d > 5e-3 {
-            return Err(SimError(format!(
-                "handle_position {h:?} is {d:.3} m from the tool at q0: the handle must be grasped at the start"
-            )));
+            return Err(SimError(format!("handle_position {h:?} is {d:.3} m from the tool at q0: the handle must be grasped at the start")));
         }
     }
     Ok(())

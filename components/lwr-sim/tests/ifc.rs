@@ -9,10 +9,7 @@ use strata_lwr_sim::{JointFriction, LwrSim, MountPose, SimConfig};
 const Q0: [f64; 7] = [0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0];
 
 fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f64::max)
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
 }
 
 /// Holds q_v = q0 for `seconds` and returns the largest |q − q0| seen.
@@ -30,24 +27,15 @@ fn hold_drift(config: SimConfig, seconds: f64) -> (f64, LwrSim) {
 #[test]
 fn hold_pose_under_gravity_drifts_less_than_1_mrad_over_10_s() {
     let (drift, sim) = hold_drift(SimConfig::default(), 10.0);
-    println!(
-        "hold: max |q - q0| over {:.1} s = {drift:.3e} rad",
-        sim.time()
-    );
+    println!("hold: max |q - q0| over {:.1} s = {drift:.3e} rad", sim.time());
     assert!((sim.time() - 10.0).abs() < 1e-9);
     assert!(drift < 1e-3, "drift {drift} rad");
 }
 
 #[test]
 fn hold_works_on_a_tilted_mount_and_tool_pose_matches_the_model() {
-    let mount = MountPose {
-        xyz: [0.3, -0.2, 0.8],
-        rpy: [0.4, -0.3, 1.0],
-    };
-    let config = SimConfig {
-        base_pose: mount,
-        ..SimConfig::default()
-    };
+    let mount = MountPose { xyz: [0.3, -0.2, 0.8], rpy: [0.4, -0.3, 1.0] };
+    let config = SimConfig { base_pose: mount, ..SimConfig::default() };
     let (drift, sim) = hold_drift(config, 4.0);
     println!("tilted mount hold: drift {drift:.3e} rad");
     assert!(drift < 1e-3, "drift {drift} rad");
@@ -65,14 +53,8 @@ fn hold_works_on_a_tilted_mount_and_tool_pose_matches_the_model() {
 /// every `dt`.
 fn step_metrics(x: &[f64], start: f64, target: f64, dt: f64) -> (f64, f64) {
     let step = target - start;
-    let peak = x
-        .iter()
-        .map(|v| (v - start) / step)
-        .fold(f64::MIN, f64::max);
-    let last_out = x
-        .iter()
-        .rposition(|v| ((v - target) / step).abs() > 0.02)
-        .map_or(0, |k| k + 1);
+    let peak = x.iter().map(|v| (v - start) / step).fold(f64::MIN, f64::max);
+    let last_out = x.iter().rposition(|v| ((v - target) / step).abs() > 0.02).map_or(0, |k| k + 1);
     (peak - 1.0, last_out as f64 * dt)
 }
 
@@ -127,14 +109,8 @@ fn joint_step_response_matches_the_second_order_model() {
             ts_m
         );
         if asserted {
-            assert!(
-                ((os - os_m) / os_m).abs() < 0.10,
-                "overshoot {os} vs model {os_m}"
-            );
-            assert!(
-                ((ts - ts_m) / ts_m).abs() < 0.10,
-                "settling {ts} vs model {ts_m}"
-            );
+            assert!(((os - os_m) / os_m).abs() < 0.10, "overshoot {os} vs model {os_m}");
+            assert!(((ts - ts_m) / ts_m).abs() < 0.10, "settling {ts} vs model {ts_m}");
         }
     }
 }
@@ -153,12 +129,7 @@ fn sampled_arm_model(sim: &LwrSim, joint: usize, step: f64, ticks: usize) -> Vec
     let (mut x, mut v) = (DVector::zeros(7), DVector::<f64>::zeros(7));
     (0..ticks)
         .map(|_| {
-            let tau = DVector::from_iterator(
-                7,
-                (0..7).map(|i| {
-                    c.stiffness[i] * (if i == joint { step } else { 0.0 } - x[i]) - d[i] * v[i]
-                }),
-            );
+            let tau = DVector::from_iterator(7, (0..7).map(|i| c.stiffness[i] * (if i == joint { step } else { 0.0 } - x[i]) - d[i] * v[i]));
             let acc = &a_inv * tau;
             x += &v * dt + &acc * (0.5 * dt * dt);
             v += &acc * dt;
@@ -183,19 +154,9 @@ fn joint_4_step_response_matches_the_coupled_arm_model() {
     let x: Vec<f64> = (0..ticks).map(|_| sim.step(&q_v).q[joint]).collect();
     let (os, ts) = step_metrics(&x, Q0[joint], q_v[joint], dt);
     let (os_m, ts_m) = step_metrics(&model, 0.0, step, dt);
-    println!(
-        "joint 4 (coupled arm model): overshoot sim {:.3} % / model {:.3} %; 2 % settling sim {ts:.3} s / model {ts_m:.3} s",
-        os * 100.0,
-        os_m * 100.0
-    );
-    assert!(
-        ((os - os_m) / os_m).abs() < 0.10,
-        "overshoot {os} vs model {os_m}"
-    );
-    assert!(
-        ((ts - ts_m) / ts_m).abs() < 0.10,
-        "settling {ts} vs model {ts_m}"
-    );
+    println!("joint 4 (coupled arm model): overshoot sim {:.3} % / model {:.3} %; 2 % settling sim {ts:.3} s / model {ts_m:.3} s", os * 100.0, os_m * 100.0);
+    assert!(((os - os_m) / os_m).abs() < 0.10, "overshoot {os} vs model {os_m}");
+    assert!(((ts - ts_m) / ts_m).abs() < 0.10, "settling {ts} vs model {ts_m}");
 }
 
 #[test]
@@ -205,19 +166,9 @@ fn controller_inertia_model_matches_the_plant() {
     for i in 0..7 {
         a[(i, i)] += sim.config().armature[i];
     }
-    let model: Vec<f64> = a
-        .try_inverse()
-        .unwrap()
-        .diagonal()
-        .iter()
-        .copied()
-        .collect();
+    let model: Vec<f64> = a.try_inverse().unwrap().diagonal().iter().copied().collect();
     let plant = sim.plant_inverse_inertia_diagonal();
-    let worst = model
-        .iter()
-        .zip(&plant)
-        .map(|(m, p)| ((m - p) / p).abs())
-        .fold(0.0, f64::max);
+    let worst = model.iter().zip(&plant).map(|(m, p)| ((m - p) / p).abs()).fold(0.0, f64::max);
     println!("diag((M + B)^-1): model {model:?}\n                  plant {plant:?}; worst relative difference {worst:.2e}");
     assert!(worst < 1e-4, "worst {worst}");
 }
@@ -226,30 +177,21 @@ fn controller_inertia_model_matches_the_plant() {
 fn stable_for_k_100_to_2000_at_500_hz_and_1_khz() {
     for rate_hz in [500.0, 1000.0] {
         for k in [100.0, 400.0, 2000.0] {
-            let config = SimConfig {
-                rate_hz,
-                stiffness: vec![k; 7],
-                ..SimConfig::default()
-            };
+            let config = SimConfig { rate_hz, stiffness: vec![k; 7], ..SimConfig::default() };
             let mut sim = LwrSim::new(config.clone(), &Q0).unwrap();
             let step = 0.1;
             let q_v: Vec<f64> = Q0.iter().map(|q| q + step).collect();
             // Bounded means: no joint moves faster than an undamped oscillator started by
             // the same step would (step · ωn, ωn from the joint's inertia), with margin.
             let m = sim.link_inertia_diagonal(&Q0);
-            let wn_max = (0..7)
-                .map(|i| (k / (m[i] + config.armature[i])).sqrt())
-                .fold(0.0, f64::max);
+            let wn_max = (0..7).map(|i| (k / (m[i] + config.armature[i])).sqrt()).fold(0.0, f64::max);
             let bound = 1.5 * step * wn_max;
             let ticks = (10.0 * rate_hz) as usize;
             let (mut max_qdot, mut saturated_ticks) = (0.0f64, 0usize);
             let mut last = None;
             for _ in 0..ticks {
                 let s = sim.step(&q_v);
-                assert!(
-                    s.q.iter().chain(&s.qdot).all(|v| v.is_finite()),
-                    "non-finite state"
-                );
+                assert!(s.q.iter().chain(&s.qdot).all(|v| v.is_finite()), "non-finite state");
                 max_qdot = max_qdot.max(s.qdot.iter().fold(0.0, |m, v| m.max(v.abs())));
                 saturated_ticks += s.saturated.iter().any(|&b| b) as usize;
                 last = Some(s);
@@ -279,12 +221,7 @@ fn two_runs_of_the_same_commands_are_bit_identical() {
             q_v[3] += 0.2 * (3.0 * t).sin() + bump;
             q_v[5] += 0.4 * (5.0 * t).cos() - 0.4;
             let s = sim.step(&q_v);
-            bits.extend(
-                s.q.iter()
-                    .chain(&s.qdot)
-                    .chain(&s.tau_measured)
-                    .map(|v| v.to_bits()),
-            );
+            bits.extend(s.q.iter().chain(&s.qdot).chain(&s.tau_measured).map(|v| v.to_bits()));
         }
         bits
     };
@@ -298,10 +235,7 @@ fn two_runs_of_the_same_commands_are_bit_identical() {
 #[test]
 fn unmodelled_tool_mass_sags_by_the_static_deflection() {
     let m = 1.0;
-    let config = SimConfig {
-        tool_mass_kg: m,
-        ..SimConfig::default()
-    };
+    let config = SimConfig { tool_mass_kg: m, ..SimConfig::default() };
     let k = config.stiffness.clone();
     let gravity = nalgebra::Vector3::from(config.gravity);
     let (drift, sim) = hold_drift(config, 5.0);
@@ -315,21 +249,12 @@ fn unmodelled_tool_mass_sags_by_the_static_deflection() {
     let sag = DVector::from_iterator(7, (0..7).map(|i| sim.q()[i] - Q0[i]));
     let rel = (&sag - &predicted).norm() / predicted.norm();
     println!("tool mass {m} kg: sag {:?}", sag.as_slice());
-    println!(
-        "            predicted {:?}; relative error {:.2} %",
-        predicted.as_slice(),
-        rel * 100.0
-    );
+    println!("            predicted {:?}; relative error {:.2} %", predicted.as_slice(), rel * 100.0);
     assert!(rel < 0.20, "relative error {rel}");
     let big = predicted.amax();
     for i in 0..7 {
         if predicted[i].abs() > 0.1 * big {
-            assert_eq!(
-                sag[i].signum(),
-                predicted[i].signum(),
-                "joint {} sags the wrong way",
-                i + 1
-            );
+            assert_eq!(sag[i].signum(), predicted[i].signum(), "joint {} sags the wrong way", i + 1);
         }
     }
     // The hold test would catch such a model error: it is far above 1 mrad.
@@ -339,10 +264,7 @@ fn unmodelled_tool_mass_sags_by_the_static_deflection() {
 #[test]
 fn joint_torque_sensors_read_gravity_and_the_tool_load_at_rest() {
     let m = 1.0;
-    let config = SimConfig {
-        tool_mass_kg: m,
-        ..SimConfig::default()
-    };
+    let config = SimConfig { tool_mass_kg: m, ..SimConfig::default() };
     let gravity = nalgebra::Vector3::from(config.gravity);
     let mut sim = LwrSim::new(config, &Q0).unwrap();
     let mut s = sim.step(&Q0);
@@ -354,14 +276,8 @@ fn joint_torque_sensors_read_gravity_and_the_tool_load_at_rest() {
     let j = jacobian(model, &forward_kinematics(model, &s.q), model.tip);
     let tool = j.rows(0, 3).transpose() * (gravity * m);
     let expected = sim.gravity_model(&s.q) - tool;
-    let err = (0..7)
-        .map(|i| (s.tau_measured[i] - expected[i]).abs())
-        .fold(0.0, f64::max);
-    println!(
-        "sensor at rest with 1 kg tool: {:?}\n expected {:?}; max error {err:.2e} Nm",
-        s.tau_measured,
-        expected.as_slice()
-    );
+    let err = (0..7).map(|i| (s.tau_measured[i] - expected[i]).abs()).fold(0.0, f64::max);
+    println!("sensor at rest with 1 kg tool: {:?}\n expected {:?}; max error {err:.2e} Nm", s.tau_measured, expected.as_slice());
     assert!(err < 1e-2, "max error {err} Nm");
     // And it is not just τ_c: the commanded torque differs from ĝ by the tool load.
     assert!(max_abs_diff(&s.tau_measured, sim.gravity_model(&s.q).as_slice()) > 1.0);
@@ -370,14 +286,8 @@ fn joint_torque_sensors_read_gravity_and_the_tool_load_at_rest() {
 #[test]
 fn joint_friction_is_stable_and_leaves_a_bounded_error() {
     let coulomb = vec![2.0; 7];
-    let friction = JointFriction {
-        coulomb: coulomb.clone(),
-        viscous: vec![0.5; 7],
-    };
-    let config = SimConfig {
-        joint_friction: Some(friction),
-        ..SimConfig::default()
-    };
+    let friction = JointFriction { coulomb: coulomb.clone(), viscous: vec![0.5; 7] };
+    let config = SimConfig { joint_friction: Some(friction), ..SimConfig::default() };
     let k = config.stiffness.clone();
     let mut sim = LwrSim::new(config, &Q0).unwrap();
     let q_v: Vec<f64> = Q0.iter().map(|q| q + 0.05).collect();
@@ -388,17 +298,9 @@ fn joint_friction_is_stable_and_leaves_a_bounded_error() {
     }
     // Dry friction stops each joint within its break-away band |q_v − q| ≤ c / K.
     let err: Vec<f64> = (0..7).map(|i| (q_v[i] - s.q[i]).abs()).collect();
-    println!(
-        "friction: final |q_v - q| {err:?} (bands c/K = {:.4})",
-        coulomb[0] / k[0]
-    );
+    println!("friction: final |q_v - q| {err:?} (bands c/K = {:.4})", coulomb[0] / k[0]);
     for i in 0..7 {
-        assert!(
-            err[i] <= coulomb[i] / k[i] * 1.05 + 1e-5,
-            "joint {} error {}",
-            i + 1,
-            err[i]
-        );
+        assert!(err[i] <= coulomb[i] / k[i] * 1.05 + 1e-5, "joint {} error {}", i + 1, err[i]);
     }
 }
 
@@ -410,10 +312,7 @@ fn config_deserializes_with_defaults() {
     assert_eq!(c.rate_hz, 1000.0);
     assert_eq!(c.substeps, 2);
     assert!(serde_json::from_str::<SimConfig>(r#"{"stifness": [1]}"#).is_err());
-    let bad = SimConfig {
-        stiffness: vec![400.0; 6],
-        ..SimConfig::default()
-    };
+    let bad = SimConfig { stiffness: vec![400.0; 6], ..SimConfig::default() };
     assert!(LwrSim::new(bad, &Q0).is_err());
 }
 

@@ -6,18 +6,12 @@ use nalgebra::{DMatrix, DVector, Isometry3, UnitQuaternion, Vector3};
 use strata_core::kinematics::{forward_kinematics, jacobian, pose};
 use strata_core::linalg::pinv;
 use strata_core::tasks::{damped_model_torque, model_wrench, pose_error};
-use strata_lwr_sim::scene::{
-    Door, Drawer, FlexibleSurface, Obstacle, Paper, PersonPush, Plane, Q0_FRONT, Q0_PEN,
-};
+use strata_lwr_sim::scene::{Door, Drawer, FlexibleSurface, Obstacle, Paper, PersonPush, Plane, Q0_FRONT, Q0_PEN};
 use strata_lwr_sim::{LwrSim, SceneConfig, SimConfig, Step};
 
 fn sim_with(scene: SceneConfig, k: f64) -> LwrSim {
     let q0 = scene.suggested_q0();
-    let config = SimConfig {
-        stiffness: vec![k; 7],
-        scene,
-        ..SimConfig::default()
-    };
+    let config = SimConfig { stiffness: vec![k; 7], scene, ..SimConfig::default() };
     LwrSim::new(config, &q0).expect("sim")
 }
 
@@ -47,10 +41,7 @@ fn offset(sim: &LwrSim, q: &[f64], dx: [f64; 6]) -> Vec<f64> {
     let m = sim.model();
     let p = pose(m, q, m.tip);
     let rot = UnitQuaternion::from_scaled_axis(Vector3::new(dx[3], dx[4], dx[5]));
-    let target = Isometry3::from_parts(
-        (p.translation.vector + Vector3::new(dx[0], dx[1], dx[2])).into(),
-        rot * p.rotation,
-    );
+    let target = Isometry3::from_parts((p.translation.vector + Vector3::new(dx[0], dx[1], dx[2])).into(), rot * p.rotation);
     ik(sim, q, &target)
 }
 
@@ -65,11 +56,7 @@ fn ramp_and_hold(sim: &mut LwrSim, target: &[f64], ramp_s: f64, total_s: f64) ->
     for k in 0..ticks {
         let s = ((k + 1) as f64 / ramp as f64).min(1.0);
         let s = s * s * (3.0 - 2.0 * s);
-        let q_v: Vec<f64> = start
-            .iter()
-            .zip(target)
-            .map(|(a, b)| a + s * (b - a))
-            .collect();
+        let q_v: Vec<f64> = start.iter().zip(target).map(|(a, b)| a + s * (b - a)).collect();
         last = Some(sim.step(&q_v));
     }
     last.expect("ticks > 0")
@@ -81,21 +68,13 @@ fn rel(a: f64, b: f64) -> f64 {
 
 fn truth_force(sim: &LwrSim, name: &str) -> Vector3<f64> {
     let t = sim.truth();
-    let c = t
-        .contacts
-        .iter()
-        .find(|c| c.object == name)
-        .expect("object in Truth");
+    let c = t.contacts.iter().find(|c| c.object == name).expect("object in Truth");
     Vector3::from(c.force)
 }
 
 fn joint_truth(sim: &LwrSim, name: &str) -> (f64, f64) {
     let t = sim.truth();
-    let o = t
-        .objects
-        .iter()
-        .find(|o| o.object == name)
-        .expect("object in Truth");
+    let o = t.objects.iter().find(|o| o.object == name).expect("object in Truth");
     (o.position, o.velocity)
 }
 
@@ -104,11 +83,7 @@ fn suggested_q0_puts_the_tool_in_front_pointing_along_x() {
     let sim = sim_with(SceneConfig::FreeSpace, 400.0);
     let p = sim.tool_pose();
     let z = p.rotation * Vector3::z();
-    println!(
-        "Q0_FRONT: tool at {:?}, tool z = {:?}",
-        p.translation.vector.as_slice(),
-        z.as_slice()
-    );
+    println!("Q0_FRONT: tool at {:?}, tool z = {:?}", p.translation.vector.as_slice(), z.as_slice());
     assert!((p.translation.vector - Vector3::new(0.55, 0.0, 0.6)).norm() < 1e-3);
     assert!((z - Vector3::x()).norm() < 1e-3);
     let sim = sim_with(SceneConfig::Paper(Paper::default()), 400.0);
@@ -162,10 +137,7 @@ fn static_contact(scene: SceneConfig, name: &str, depth: f64) -> (LwrSim, f64) {
     let ft = s.tool_wrench;
     println!(
         "{name}: model wrench {:?}\n  F/T {:?}\n  Truth force {:?}; |qdot| max {:.2e}",
-        h.as_slice()
-            .iter()
-            .map(|x| format!("{x:.3}"))
-            .collect::<Vec<_>>(),
+        h.as_slice().iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>(),
         ft.iter().map(|x| format!("{x:.3}")).collect::<Vec<_>>(),
         truth.as_slice(),
         s.qdot.iter().fold(0.0f64, |m, x| m.max(x.abs()))
@@ -178,34 +150,14 @@ fn static_contact(scene: SceneConfig, name: &str, depth: f64) -> (LwrSim, f64) {
         100.0 * rel(h[0], truth.x),
         100.0 * rel(ft[0], truth.x)
     );
-    assert!(
-        truth.x > 5.0 && truth.x < 15.0,
-        "static force {} N not in 5-15 N",
-        truth.x
-    );
-    assert!(
-        rel(h[0], truth.x) < 0.05,
-        "model wrench {} vs Truth {}",
-        h[0],
-        truth.x
-    );
-    assert!(
-        rel(ft[0], truth.x) < 0.05,
-        "F/T {} vs Truth {}",
-        ft[0],
-        truth.x
-    );
+    assert!(truth.x > 5.0 && truth.x < 15.0, "static force {} N not in 5-15 N", truth.x);
+    assert!(rel(h[0], truth.x) < 0.05, "model wrench {} vs Truth {}", h[0], truth.x);
+    assert!(rel(ft[0], truth.x) < 0.05, "F/T {} vs Truth {}", ft[0], truth.x);
     // The F/T force equals the Truth force and the model wrench in every component, the
     // tangential (friction) ones included.
     for i in 0..3 {
-        assert!(
-            (ft[i] - truth[i]).abs() < 0.05 * truth.x,
-            "F/T {ft:?} vs Truth {truth:?}"
-        );
-        assert!(
-            (ft[i] - h[i]).abs() < 0.05 * truth.x,
-            "F/T {ft:?} vs model {h:?}"
-        );
+        assert!((ft[i] - truth[i]).abs() < 0.05 * truth.x, "F/T {ft:?} vs Truth {truth:?}");
+        assert!((ft[i] - h[i]).abs() < 0.05 * truth.x, "F/T {ft:?} vs model {h:?}");
     }
     (sim, truth.x)
 }
@@ -216,10 +168,7 @@ fn static_contact_on_the_flexible_surface_matches_model_truth_and_spring() {
     let k = surface.stiffness_n_per_m;
     let (sim, f) = static_contact(SceneConfig::FlexibleSurface(surface), "surface", 0.04);
     let (delta, v) = joint_truth(&sim, "surface");
-    println!(
-        "  spring: k δ = {k} × {delta:.5} = {:.3} N vs Truth {f:.3} N (v = {v:.1e})",
-        k * delta
-    );
+    println!("  spring: k δ = {k} × {delta:.5} = {:.3} N vs Truth {f:.3} N (v = {v:.1e})", k * delta);
     assert!(rel(k * delta, f) < 0.02, "k δ = {} vs {}", k * delta, f);
 }
 
@@ -229,11 +178,7 @@ fn static_contact_on_the_flexible_surface_matches_model_truth_and_spring() {
 fn obstacle_scene_with_a_flexible_surface_senses_the_plate() {
     let surface = FlexibleSurface::default();
     let k = surface.stiffness_n_per_m;
-    let obstacle = Obstacle {
-        appear_at_s: 100.0,
-        flexible_surface: Some(surface),
-        ..Obstacle::default()
-    };
+    let obstacle = Obstacle { appear_at_s: 100.0, flexible_surface: Some(surface), ..Obstacle::default() };
     let (sim, f) = static_contact(SceneConfig::Obstacle(obstacle), "surface", 0.04);
     let (delta, _) = joint_truth(&sim, "surface");
     println!("  obstacle scene: k δ = {:.3} N vs Truth {f:.3} N", k * delta);
@@ -257,19 +202,11 @@ fn static_contact_with_the_pen_on_paper_matches_model_and_truth() {
     let h = model_wrench(&jac(&sim, &s_q), &sim.config().stiffness, &q_v, &s_q);
     let r = sim.tool_pose().rotation * Vector3::new(0.0, 0.0, 0.1);
     let m = r.cross(&Vector3::new(w[0], w[1], w[2]));
-    println!(
-        "  pen: F/T torque {:?}\n  r × f {:?}\n  model torque {:?} (normal {f:.2} N)",
-        &w[3..],
-        m.as_slice(),
-        &h.as_slice()[3..]
-    );
+    println!("  pen: F/T torque {:?}\n  r × f {:?}\n  model torque {:?} (normal {f:.2} N)", &w[3..], m.as_slice(), &h.as_slice()[3..]);
     let tol = 0.05 * 0.1 * f;
     for i in 0..3 {
         assert!((w[3 + i] - m[i]).abs() < tol, "torque {w:?} vs r × f {m:?}");
-        assert!(
-            (w[3 + i] - h[3 + i]).abs() < tol,
-            "torque {w:?} vs model {h:?}"
-        );
+        assert!((w[3 + i] - h[3 + i]).abs() < tol, "torque {w:?} vs model {h:?}");
     }
 }
 
@@ -324,29 +261,17 @@ fn drawer_slides_along_its_axis_against_friction_and_resists_orthogonal_pushes()
     let friction = drawer.friction_n;
     let scene = || SceneConfig::Drawer(Drawer::default());
     let pull = 0.05;
-    let (d_pull, f_pull, _) = push_articulated(
-        scene(),
-        "drawer",
-        [pull * a[0], pull * a[1], pull * a[2], 0.0, 0.0, 0.0],
-    );
+    let (d_pull, f_pull, _) = push_articulated(scene(), "drawer", [pull * a[0], pull * a[1], pull * a[2], 0.0, 0.0, 0.0]);
     // While sliding (mid-ramp, constant speed), the pull is the dry friction plus c v.
     let mut sim = sim_with(scene(), 400.0);
     let q0 = sim.q().to_vec();
-    let q_v = offset(
-        &sim,
-        &q0,
-        [pull * a[0], pull * a[1], pull * a[2], 0.0, 0.0, 0.0],
-    );
+    let q_v = offset(&sim, &q0, [pull * a[0], pull * a[1], pull * a[2], 0.0, 0.0, 0.0]);
     ramp_and_hold(&mut sim, &q_v, 1.0, 0.5);
     let (_, v_mid) = joint_truth(&sim, "drawer");
     let f_mid = truth_force(&sim, "drawer").dot(&Vector3::from(a));
     let expected_mid = friction + Drawer::default().damping_n_s_per_m * v_mid;
     // Orthogonal in the x-y plane, and vertical.
-    let (d_side, f_side, _) = push_articulated(
-        scene(),
-        "drawer",
-        [-0.02 * a[1], 0.02 * a[0], 0.0, 0.0, 0.0, 0.0],
-    );
+    let (d_side, f_side, _) = push_articulated(scene(), "drawer", [-0.02 * a[1], 0.02 * a[0], 0.0, 0.0, 0.0, 0.0]);
     let (d_up, f_up, _) = push_articulated(scene(), "drawer", [0.0, 0.0, 0.02, 0.0, 0.0, 0.0]);
     let f_along = f_pull.dot(&Vector3::from(a));
     println!(
@@ -358,14 +283,8 @@ fn drawer_slides_along_its_axis_against_friction_and_resists_orthogonal_pushes()
     );
     assert!(d_pull > 0.04 && d_pull < 0.055, "drawer slid {d_pull}");
     assert!(v_mid > 0.03, "not sliding at mid-ramp: {v_mid}");
-    assert!(
-        rel(f_mid, expected_mid) < 0.2,
-        "sliding force {f_mid} vs {expected_mid}"
-    );
-    assert!(
-        f_along.abs() <= friction * 1.05,
-        "at rest, |f| ≤ the dry friction: {f_along}"
-    );
+    assert!(rel(f_mid, expected_mid) < 0.2, "sliding force {f_mid} vs {expected_mid}");
+    assert!(f_along.abs() <= friction * 1.05, "at rest, |f| ≤ the dry friction: {f_along}");
     // Orthogonal: the arm's anisotropic Cartesian stiffness turns part of a sideways
     // set-point offset into a pull along the slide, so the drawer gives a little there.
     assert!(d_side.abs() < 0.25 * d_pull && d_up.abs() < 0.1 * d_pull);
@@ -376,14 +295,9 @@ fn drawer_slides_along_its_axis_against_friction_and_resists_orthogonal_pushes()
 fn stable_in_contact_for_k_100_400_2000() {
     // Pressed 1 cm (surface) / 2 mm (rigid table) beyond first contact, then wiped along
     // y with a 2 cm, 0.32 Hz sinusoid; 10 s each.
-    for (scene, name, depth) in [
-        (
-            SceneConfig::FlexibleSurface(FlexibleSurface::default()),
-            "surface",
-            0.04,
-        ),
-        (SceneConfig::Table(Plane::default()), "table", 0.032),
-    ] {
+    for (scene, name, depth) in
+        [(SceneConfig::FlexibleSurface(FlexibleSurface::default()), "surface", 0.04), (SceneConfig::Table(Plane::default()), "table", 0.032)]
+    {
         for k in [100.0, 400.0, 2000.0] {
             let mut sim = sim_with(scene.clone(), k);
             let q0 = sim.q().to_vec();
@@ -396,22 +310,10 @@ fn stable_in_contact_for_k_100_400_2000() {
                 let t = i as f64 / rate;
                 let s = (t / 1.0).min(1.0);
                 let s = s * s * (3.0 - 2.0 * s);
-                let w = if t > 2.0 {
-                    (2.0 * (t - 2.0)).sin()
-                } else {
-                    0.0
-                };
-                let q_v: Vec<f64> = (0..7)
-                    .map(|j| q0[j] + s * (q_press[j] - q0[j]) + w * (q_wipe[j] - q_press[j]))
-                    .collect();
+                let w = if t > 2.0 { (2.0 * (t - 2.0)).sin() } else { 0.0 };
+                let q_v: Vec<f64> = (0..7).map(|j| q0[j] + s * (q_press[j] - q0[j]) + w * (q_wipe[j] - q_press[j])).collect();
                 let st = sim.step(&q_v);
-                assert!(
-                    st.q.iter()
-                        .chain(&st.qdot)
-                        .chain(&st.tool_wrench)
-                        .all(|x| x.is_finite()),
-                    "K = {k}: not finite"
-                );
+                assert!(st.q.iter().chain(&st.qdot).chain(&st.tool_wrench).all(|x| x.is_finite()), "K = {k}: not finite");
                 max_qdot = st.qdot.iter().fold(max_qdot, |m, x| m.max(x.abs()));
                 if t > 5.0 {
                     let f = st.tool_wrench[0];
@@ -427,14 +329,8 @@ fn stable_in_contact_for_k_100_400_2000() {
                 "{name}, K = {k}: max |qdot| {max_qdot:.3} rad/s; f_x over the last 5 s: mean {mean:.2} N, min {f_min:.2}, max {f_max:.2}; final Truth {truth:.2} N"
             );
             assert!(max_qdot < 1.0, "K = {k}: |qdot| up to {max_qdot}");
-            assert!(
-                f_min > 0.3 * mean && mean > 1.0,
-                "K = {k}: contact lost or bouncing ({f_min} N, mean {mean})"
-            );
-            assert!(
-                f_max < 2.0 * mean + 5.0,
-                "K = {k}: force grows to {f_max} N (mean {mean})"
-            );
+            assert!(f_min > 0.3 * mean && mean > 1.0, "K = {k}: contact lost or bouncing ({f_min} N, mean {mean})");
+            assert!(f_max < 2.0 * mean + 5.0, "K = {k}: force grows to {f_max} N (mean {mean})");
         }
     }
 }
@@ -468,9 +364,7 @@ fn obstacle_appears_at_its_time_and_the_arm_stays_bounded() {
     seg(&mut sim, &q0, &inside, 0.4, &mut watch);
     seg(&mut sim, &inside, &q0, 0.4, &mut watch);
     let early_truth = truth_force(&sim, "obstacle").norm();
-    println!(
-        "obstacle: before {appear} s the tool reached y = {reached:.3} (face at {face_y:.3}), max |F/T| {early_force:.2e}, Truth {early_truth:.2e}"
-    );
+    println!("obstacle: before {appear} s the tool reached y = {reached:.3} (face at {face_y:.3}), max |F/T| {early_force:.2e}, Truth {early_truth:.2e}");
     assert!(sim.time() < appear);
     assert!(reached > face_y, "the tool did not pass the face");
     assert!(early_force == 0.0 && early_truth == 0.0);
@@ -500,24 +394,13 @@ fn obstacle_appears_at_its_time_and_the_arm_stays_bounded() {
     assert!(f.y > 5.0, "no contact force on the obstacle: {f:?}");
     // The wrist touches it, not the tool: the flange F/T does not see that contact.
     assert!(ft[1].abs() < 1e-9);
-    assert!(
-        max_y + 0.055 < face_y + 0.005,
-        "the arm went into it: {max_y}"
-    );
+    assert!(max_y + 0.055 < face_y + 0.005, "the arm went into it: {max_y}");
     assert!(max_qdot < 2.0 && sim.qdot().iter().all(|x| x.abs() < 1e-2));
 }
 
 #[test]
 fn person_push_deflects_the_arm_by_the_joint_compliance() {
-    let push = PersonPush {
-        link: 7,
-        direction: [0.0, 1.0, 0.3],
-        magnitude_n: 10.0,
-        start_s: 0.5,
-        duration_s: 3.0,
-        ramp_s: 0.3,
-        ..PersonPush::default()
-    };
+    let push = PersonPush { link: 7, direction: [0.0, 1.0, 0.3], magnitude_n: 10.0, start_s: 0.5, duration_s: 3.0, ramp_s: 0.3, ..PersonPush::default() };
     let dir = Vector3::new(0.0, 1.0, 0.3).normalize();
     let f = dir * push.magnitude_n;
     let mut sim = sim_with(SceneConfig::PersonPush(push), 400.0);
@@ -553,12 +436,7 @@ fn person_push_deflects_the_arm_by_the_joint_compliance() {
     for _ in 0..(2.0 * rate) as usize {
         sim.step(&q0);
     }
-    let back = sim
-        .q()
-        .iter()
-        .zip(&q0)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f64::max);
+    let back = sim.q().iter().zip(&q0).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
     println!("  2 s after the push: max |q − q0| {back:.2e} rad");
     assert!(back < 1e-3);
 }
@@ -566,10 +444,7 @@ fn person_push_deflects_the_arm_by_the_joint_compliance() {
 #[test]
 fn two_runs_of_a_contact_scene_are_bit_identical() {
     let run = |eps: f64| {
-        let mut sim = sim_with(
-            SceneConfig::FlexibleSurface(FlexibleSurface::default()),
-            400.0,
-        );
+        let mut sim = sim_with(SceneConfig::FlexibleSurface(FlexibleSurface::default()), 400.0);
         let q0 = sim.q().to_vec();
         let dq = offset(&sim, &q0, [0.04, 0.0, 0.0, 0.0, 0.0, 0.0]);
         let dy = offset(&sim, &q0, [0.0, 0.03, 0.03, 0.0, 0.0, 0.0]);
@@ -579,12 +454,7 @@ fn two_runs_of_a_contact_scene_are_bit_identical() {
             let s = (t / 0.5).min(1.0);
             let w = (3.0 * t).sin();
             let q_v: Vec<f64> = (0..7)
-                .map(|j| {
-                    q0[j]
-                        + s * (dq[j] - q0[j])
-                        + w * (dy[j] - q0[j])
-                        + if i >= 700 { eps } else { 0.0 }
-                })
+                .map(|j| q0[j] + s * (dq[j] - q0[j]) + w * (dy[j] - q0[j]) + if i >= 700 { eps } else { 0.0 })
                 .collect();
             let st = sim.step(&q_v);
             bits.extend(st.q.iter().chain(&st.tool_wrench).map(|x| x.to_bits()));
@@ -594,27 +464,17 @@ fn two_runs_of_a_contact_scene_are_bit_identical() {
     let (a, fa) = run(0.0);
     let (b, _) = run(0.0);
     let (c, _) = run(1e-6);
-    println!(
-        "bit-identical: {} values, final contact force {fa:.2} N",
-        a.len()
-    );
+    println!("bit-identical: {} values, final contact force {fa:.2} N", a.len());
     assert!(fa > 1.0, "the run was not in contact");
     let differ = |x: &[u64], y: &[u64]| x.iter().zip(y).filter(|(p, q)| p != q).count();
-    println!(
-        "  identical run: {} values differ; perturbed run (q_v + 1e-6 rad from tick 700): {}",
-        differ(&a, &b),
-        differ(&a, &c)
-    );
+    println!("  identical run: {} values differ; perturbed run (q_v + 1e-6 rad from tick 700): {}", differ(&a, &b), differ(&a, &c));
     assert!(a == b, "two runs differ");
     assert!(a != c, "a perturbed run must differ");
 }
 
 #[test]
 fn scene_config_deserializes_with_defaults() {
-    let c: SimConfig = serde_json::from_str(
-        r#"{"scene": {"kind": "flexible_surface", "stiffness_n_per_m": 3000}}"#,
-    )
-    .unwrap();
+    let c: SimConfig = serde_json::from_str(r#"{"scene": {"kind": "flexible_surface", "stiffness_n_per_m": 3000}}"#).unwrap();
     match &c.scene {
         SceneConfig::FlexibleSurface(s) => {
             assert_eq!(s.stiffness_n_per_m, 3000.0);
@@ -635,29 +495,12 @@ fn scene_config_deserializes_with_defaults() {
     ] {
         let s: SceneConfig = serde_json::from_str(json).unwrap_or_else(|e| panic!("{json}: {e}"));
         // Builds.
-        LwrSim::new(
-            SimConfig {
-                scene: s.clone(),
-                ..SimConfig::default()
-            },
-            &s.suggested_q0(),
-        )
-        .unwrap();
+        LwrSim::new(SimConfig { scene: s.clone(), ..SimConfig::default() }, &s.suggested_q0()).unwrap();
     }
     assert!(serde_json::from_str::<SceneConfig>(r#"{"kind": "table", "colour": 1}"#).is_err());
     assert!(serde_json::from_str::<SceneConfig>(r#"{"kind": "swimming_pool"}"#).is_err());
-    let bad = SceneConfig::Door(Door {
-        handle_position: Some([0.0, 0.0, 0.0]),
-        ..Door::default()
-    });
-    assert!(LwrSim::new(
-        SimConfig {
-            scene: bad,
-            ..SimConfig::default()
-        },
-        &Q0_FRONT
-    )
-    .is_err());
+    let bad = SceneConfig::Door(Door { handle_position: Some([0.0, 0.0, 0.0]), ..Door::default() });
+    assert!(LwrSim::new(SimConfig { scene: bad, ..SimConfig::default() }, &Q0_FRONT).is_err());
 }
 
 #[test]

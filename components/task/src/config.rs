@@ -157,12 +157,7 @@ fn type_name(v: &Value) -> &'static str {
 
 impl RawConfig {
     fn error(&self, span: Option<Range<usize>>, key: &str, message: impl Into<String>) -> ConfigError {
-        ConfigError {
-            file: self.file.clone(),
-            line: span.map(|s| line_of(&self.text, s.start)),
-            key: key.into(),
-            message: message.into(),
-        }
+        ConfigError { file: self.file.clone(), line: span.map(|s| line_of(&self.text, s.start)), key: key.into(), message: message.into() }
     }
 
     /// Parses the text of `file` (named in errors): syntax, keys, types and names.
@@ -172,14 +167,7 @@ impl RawConfig {
             // serde's messages for unknown fields name the key; keep toml's wording.
             ConfigError { file: file.into(), line: e.span().map(|s| line_of(text, s.start)), key: String::new(), message }
         })?;
-        let mut config = RawConfig {
-            file: file.into(),
-            text: text.into(),
-            raw: raw.clone(),
-            kind: (Kind::Pose, 0..0),
-            id: String::new(),
-            priority: 0,
-        };
+        let mut config = RawConfig { file: file.into(), text: text.into(), raw: raw.clone(), kind: (Kind::Pose, 0..0), id: String::new(), priority: 0 };
         let missing = |config: &RawConfig, key: &str| config.error(None, key, "missing (required)");
         // id
         let id = raw.id.as_ref().ok_or_else(|| missing(&config, "id"))?;
@@ -257,7 +245,9 @@ impl RawConfig {
                 })?
             }
             None => match tool_link {
-                Some(name) => model.frame_id(name).ok_or_else(|| self.error(None, "frame", format!("the robot's tool link '{name}' is not on its chain")))?,
+                Some(name) => model
+                    .frame_id(name)
+                    .ok_or_else(|| self.error(None, "frame", format!("the robot's tool link '{name}' is not on its chain")))?,
                 None => model.tip,
             },
         };
@@ -269,11 +259,7 @@ impl RawConfig {
                 Value::String(s) if s == "model_damped" => Feedback::ModelDamped,
                 Value::String(s) if s == "measured" => Feedback::Measured,
                 other => {
-                    return Err(self.error(
-                        Some(f.span()),
-                        "feedback",
-                        format!("expected \"model\", \"model_damped\" or \"measured\", found {}", show(other)),
-                    ))
+                    return Err(self.error(Some(f.span()), "feedback", format!("expected \"model\", \"model_damped\" or \"measured\", found {}", show(other))))
                 }
             },
         };
@@ -314,7 +300,9 @@ impl RawConfig {
                             strata_bus::keys::check_id(s).map_err(|err| self.error(Some(e.span()), "from_constraint.estimator", err))?;
                             s.clone()
                         }
-                        other => return Err(self.error(Some(e.span()), "from_constraint.estimator", format!("expected an estimator id, found {}", show(other)))),
+                        other => {
+                            return Err(self.error(Some(e.span()), "from_constraint.estimator", format!("expected an estimator id, found {}", show(other))))
+                        }
                     },
                     None => return Err(self.error(Some(fc.span()), "from_constraint.estimator", "missing (required)")),
                 };
@@ -374,11 +362,7 @@ impl RawConfig {
                             axes.push(*i as usize)
                         }
                         Value::Integer(i) => {
-                            return Err(self.error(
-                                Some(a.span()),
-                                "subspace.axes",
-                                format!("axis {i} is outside the task space (0-based, 0 to {})", dim - 1),
-                            ))
+                            return Err(self.error(Some(a.span()), "subspace.axes", format!("axis {i} is outside the task space (0-based, 0 to {})", dim - 1)))
                         }
                         other => return Err(self.error(Some(a.span()), "subspace.axes", format!("{} is not an axis index", show(other)))),
                     }
@@ -415,7 +399,11 @@ impl RawConfig {
             let Value::Array(items) = row else { return Err(bad(format!("row {r} is not a list"))) };
             let row: Vec<f64> = items
                 .iter()
-                .map(|x| number(x).filter(|x| x.is_finite()).ok_or_else(|| bad(format!("row {r}: {} is not a finite number", show(x)))))
+                .map(|x| {
+                    number(x)
+                        .filter(|x| x.is_finite())
+                        .ok_or_else(|| bad(format!("row {r}: {} is not a finite number", show(x))))
+                })
                 .collect::<Result<_, _>>()?;
             if let Some(first) = out.first().map(|f: &Vec<f64>| f.len()) {
                 if row.len() != first {
@@ -514,14 +502,20 @@ impl RawConfig {
     fn numbers(&self, items: &[Value], at: &Spanned<Value>, key: &str) -> Result<Vec<f64>, ConfigError> {
         items
             .iter()
-            .map(|x| number(x).filter(|v| v.is_finite()).ok_or_else(|| self.error(Some(at.span()), key, format!("{} is not a finite number", show(x)))))
+            .map(|x| {
+                number(x)
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| self.error(Some(at.span()), key, format!("{} is not a finite number", show(x))))
+            })
             .collect()
     }
 
     fn term(&self, i: usize, item: &Value, at: &Spanned<Value>, size: usize) -> Result<Term, ConfigError> {
         let key = format!("desired.terms[{i}]");
         let bad = |m: String| self.error(Some(at.span()), &key, m);
-        let Value::Table(t) = item else { return Err(bad(format!("expected {{ circle = {{..}} }}, {{ wiping = {{..}} }} or {{ ramp = {{..}} }}, found {}", show(item)))) };
+        let Value::Table(t) = item else {
+            return Err(bad(format!("expected {{ circle = {{..}} }}, {{ wiping = {{..}} }} or {{ ramp = {{..}} }}, found {}", show(item))));
+        };
         if t.len() != 1 {
             return Err(bad("a term is a table with exactly one of circle, wiping or ramp".into()));
         }
@@ -539,12 +533,21 @@ impl RawConfig {
         let get = |k: &str| body.get(k).ok_or_else(|| bad(format!("{name}: missing {k}")));
         let scalar = |k: &str| -> Result<f64, ConfigError> {
             let v = get(k)?;
-            number(v).filter(|x| x.is_finite()).ok_or_else(|| bad(format!("{name}.{k}: {} is not a finite number", show(v))))
+            number(v)
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| bad(format!("{name}.{k}: {} is not a finite number", show(v))))
         };
         let list = |k: &str| -> Result<Vec<f64>, ConfigError> {
             let v = get(k)?;
             let Value::Array(items) = v else { return Err(bad(format!("{name}.{k}: expected a list, found {}", show(v)))) };
-            items.iter().map(|x| number(x).filter(|x| x.is_finite()).ok_or_else(|| bad(format!("{name}.{k}: {} is not a finite number", show(x))))).collect()
+            items
+                .iter()
+                .map(|x| {
+                    number(x)
+                        .filter(|x| x.is_finite())
+                        .ok_or_else(|| bad(format!("{name}.{k}: {} is not a finite number", show(x))))
+                })
+                .collect()
         };
         let pair = |k: &str| -> Result<[f64; 2], ConfigError> {
             let v = list(k)?;
@@ -570,7 +573,11 @@ impl RawConfig {
                 if delta.len() != size {
                     return Err(bad(format!("ramp.delta: has {} entries, the space {size}", delta.len())));
                 }
-                Term::Ramp { delta: DVector::from_vec(delta), start_s: if body.contains_key("start_s") { scalar("start_s")? } else { 0.0 }, duration_s: scalar("duration_s")? }
+                Term::Ramp {
+                    delta: DVector::from_vec(delta),
+                    start_s: if body.contains_key("start_s") { scalar("start_s")? } else { 0.0 },
+                    duration_s: scalar("duration_s")?,
+                }
             }
         })
     }
@@ -591,7 +598,7 @@ fn frame_names(model: &RobotModel) -> String {
 /// Reads and parses `path` (syntax only; see [`RawConfig::resolve`]).
 pub fn read(path: &std::path::Path) -> Result<RawConfig, ConfigError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| ConfigError { file: file.clone(), line: None, key: String::new(), message: format!("cannot read: {e}") })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| ConfigError { file: file.clone(), line: None, key: String::new(), message: format!("cannot read: {e}") })?;
     RawConfig::parse(&file, &text)
 }

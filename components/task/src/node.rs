@@ -161,7 +161,13 @@ impl Impedance {
 pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, ifc: &Impedance, state: &State, t: f64) -> Result<Contribution, String> {
     let n = model.dof();
     if state.q.len() != n || state.qdot.len() != n || state.q_v.len() != n {
-        return Err(format!("State {}: joint vectors of length {}/{}/{}, the robot has {n} joints", state.seq, state.q.len(), state.qdot.len(), state.q_v.len()));
+        return Err(format!(
+            "State {}: joint vectors of length {}/{}/{}, the robot has {n} joints",
+            state.seq,
+            state.q.len(),
+            state.qdot.len(),
+            state.q_v.len()
+        ));
     }
     let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
     if !finite(&state.q) || !finite(&state.qdot) || !finite(&state.q_v) {
@@ -278,7 +284,9 @@ impl Responder {
             };
             if changed {
                 match &now {
-                    Source::Estimate(c) => eprintln!("strata task {}: State {}: σ_d from estimator '{}' (Constraint {c})", self.id, state.seq, cs.from.estimator),
+                    Source::Estimate(c) => {
+                        eprintln!("strata task {}: State {}: σ_d from estimator '{}' (Constraint {c})", self.id, state.seq, cs.from.estimator)
+                    }
                     Source::Fallback(why) => eprintln!("strata task {}: State {}: σ_d = 0 ({why})", self.id, state.seq),
                 }
             }
@@ -316,8 +324,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let bus = args.bus.open()?;
     let model_msg = bus.wait_for_model(args.model_timeout, &stop)?;
     let model = robot_model(&model_msg)?;
-    let TaskConfig { id, spec, from_constraint } =
-        raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref()).map_err(|e| Exit::Input(e.to_string()))?;
+    let TaskConfig { id, spec, from_constraint } = raw
+        .resolve(&model, Some(&model_msg.tool_link), args.id.as_deref())
+        .map_err(|e| Exit::Input(e.to_string()))?;
 
     let ifc = Impedance::of(&model_msg, &spec)?;
     let to_base = model_msg.base_pose.rotation().inverse();

@@ -164,7 +164,12 @@ terms = [{ wiping = { axes = [1, 2], radii = [0.1, 0.05], frequencies_hz = [0.2,
 #[test]
 fn feedback_names_its_source() {
     let model = model();
-    for (text, expected) in [("", Feedback::Model), ("feedback = \"model\"\n", Feedback::Model), ("feedback = \"model_damped\"\n", Feedback::ModelDamped), ("feedback = \"measured\"\n", Feedback::Measured)] {
+    for (text, expected) in [
+        ("", Feedback::Model),
+        ("feedback = \"model\"\n", Feedback::Model),
+        ("feedback = \"model_damped\"\n", Feedback::ModelDamped),
+        ("feedback = \"measured\"\n", Feedback::Measured),
+    ] {
         let file = format!("id = \"t\"\npriority = 1\ntype = \"joint_torque\"\ngain = 1\n{text}[desired]\nbase = 0.0\n");
         let config = RawConfig::parse("x.toml", &file).unwrap().resolve(&model, None, None).unwrap();
         assert_eq!(config.spec.kind, TaskKind::JointTorque { feedback: expected }, "{text}");

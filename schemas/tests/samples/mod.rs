@@ -6,8 +6,8 @@
 use std::f64::consts::FRAC_1_SQRT_2;
 
 use strata_schemas::{
-    decode, encode, Command, Constraint, ConstraintKind, ContactTruth, Contribution, DecodeError,
-    Kind, Matrix, Model, ObjectJointTruth, Pose, Rejection, State, Status, TaskStatus, Truth,
+    decode, encode, Command, Constraint, ConstraintKind, ContactTruth, Contribution, DecodeError, Kind, Matrix, Model, ObjectJointTruth, Pose, Rejection,
+    State, Status, TaskStatus, Truth,
 };
 
 /// Any one of the seven top-level messages.
@@ -100,14 +100,8 @@ fn jacobian(n: u32, offset: f64) -> Matrix {
 /// Every sample, named as its golden file (`<name>.bin` / `<name>.json`). The
 /// part of the name before the first `_` is the message type in lower case.
 pub fn all() -> Vec<(&'static str, Sample)> {
-    let tool_pose = Pose {
-        position: [0.45, -0.1, 0.62],
-        orientation: [0.0, 1.0, 0.0, 0.0],
-    };
-    let tool_pose_virtual = Pose {
-        position: [0.452, -0.0975, 0.6183],
-        orientation: [0.6, 0.0, -0.8, 0.0],
-    };
+    let tool_pose = Pose { position: [0.45, -0.1, 0.62], orientation: [0.0, 1.0, 0.0, 0.0] };
+    let tool_pose_virtual = Pose { position: [0.452, -0.0975, 0.6183], orientation: [0.6, 0.0, -0.8, 0.0] };
     vec![
         (
             "state",
@@ -145,25 +139,14 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 flags: State::HOLD | State::COMMAND_REJECTED,
             }),
         ),
-        (
-            "command",
-            Sample::Command(Command {
-                seq: 41,
-                q_v: vec![0.25, -1.5],
-                qdot_v: vec![0.0, -0.125],
-            }),
-        ),
+        ("command", Sample::Command(Command { seq: 41, q_v: vec![0.25, -1.5], qdot_v: vec![0.0, -0.125] })),
         (
             "contribution",
             Sample::Contribution(Contribution {
                 task_id: "Türgriff-λ".into(),
                 priority: 2,
                 state_seq: 1234,
-                a: Matrix::from_rows(&[
-                    [0.0, 0.1, -0.2, 0.3, -0.4, 0.5, -0.6],
-                    [1.0, -1.0, 0.0, 0.0, 2.5e-3, -7.0, 1e10],
-                ])
-                .unwrap(),
+                a: Matrix::from_rows(&[[0.0, 0.1, -0.2, 0.3, -0.4, 0.5, -0.6], [1.0, -1.0, 0.0, 0.0, 2.5e-3, -7.0, 1e10]]).unwrap(),
                 lambda: vec![0.05, -0.3],
                 error_norm: 0.0123,
             }),
@@ -216,50 +199,19 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 compute_ns: 35_250,
                 deadline_misses: 3,
                 tasks: vec![
-                    TaskStatus {
-                        task_id: "tool-pose".into(),
-                        priority: 1,
-                        rows: 6,
-                        age_cycles: 0,
-                        residual: 1.2e-12,
-                        error_norm: 0.004,
-                    },
-                    TaskStatus {
-                        task_id: "Türgriff-λ".into(),
-                        priority: 2,
-                        rows: 2,
-                        age_cycles: 1,
-                        residual: 0.031,
-                        error_norm: 0.0123,
-                    },
+                    TaskStatus { task_id: "tool-pose".into(), priority: 1, rows: 6, age_cycles: 0, residual: 1.2e-12, error_norm: 0.004 },
+                    TaskStatus { task_id: "Türgriff-λ".into(), priority: 2, rows: 2, age_cycles: 1, residual: 0.031, error_norm: 0.0123 },
                 ],
                 rejected_total: 5,
                 rejected: vec![
-                    Rejection {
-                        task_id: "wrench".into(),
-                        reason: "lambda[1] is NaN".into(),
-                        count: 4,
-                    },
-                    Rejection {
-                        task_id: "ghost".into(),
-                        reason: "priority 0 (must be ≥ 1)".into(),
-                        count: 1,
-                    },
+                    Rejection { task_id: "wrench".into(), reason: "lambda[1] is NaN".into(), count: 4 },
+                    Rejection { task_id: "ghost".into(), reason: "priority 0 (must be ≥ 1)".into(), count: 1 },
                 ],
             }),
         ),
         (
             "status_idle",
-            Sample::Status(Status {
-                seq: 0,
-                cycles: 0,
-                latency_ns: 0,
-                compute_ns: 0,
-                deadline_misses: 0,
-                tasks: vec![],
-                rejected_total: 0,
-                rejected: vec![],
-            }),
+            Sample::Status(Status { seq: 0, cycles: 0, latency_ns: 0, compute_ns: 0, deadline_misses: 0, tasks: vec![], rejected_total: 0, rejected: vec![] }),
         ),
         (
             "truth",
@@ -267,22 +219,10 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 seq: 1234,
                 time: 2.468,
                 tool_pose,
-                contacts: vec![ContactTruth {
-                    object: "table".into(),
-                    force: [0.0, 0.0, -15.5],
-                    torque: [0.01, -0.2, 0.0],
-                }],
+                contacts: vec![ContactTruth { object: "table".into(), force: [0.0, 0.0, -15.5], torque: [0.01, -0.2, 0.0] }],
                 objects: vec![
-                    ObjectJointTruth {
-                        object: "door".into(),
-                        position: -0.35,
-                        velocity: 0.02,
-                    },
-                    ObjectJointTruth {
-                        object: "drawer".into(),
-                        position: 0.12,
-                        velocity: -0.001,
-                    },
+                    ObjectJointTruth { object: "door".into(), position: -0.35, velocity: 0.02 },
+                    ObjectJointTruth { object: "drawer".into(), position: 0.12, velocity: -0.001 },
                 ],
             }),
         ),
@@ -301,10 +241,7 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 base_link: "lwr_base_link".into(),
                 tool_link: "lwr_7_link".into(),
                 joint_names: (1..=7).map(|i| format!("lwr_{i}_joint")).collect(),
-                base_pose: Pose {
-                    position: [0.0, -0.25, 0.8],
-                    orientation: [0.0, 0.0, FRAC_1_SQRT_2, FRAC_1_SQRT_2],
-                },
+                base_pose: Pose { position: [0.0, -0.25, 0.8], orientation: [0.0, 0.0, FRAC_1_SQRT_2, FRAC_1_SQRT_2] },
                 stiffness: vec![800.0, 800.0, 600.0, 600.0, 400.0, 200.0, 200.0],
                 damping: vec![0.7, 0.7, 0.7, 0.7, 0.7, 0.5, 0.5],
                 rate_hz: 500.0,
