@@ -4,7 +4,8 @@ use crate::InputError;
 use serde_json::json;
 use std::path::PathBuf;
 use strata_core::kinematics::{forward_kinematics, frame_pose, gravity_torques, jacobian, GRAVITY};
-use strata_core::{RobotModel, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::RobotModel;
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 
 #[derive(clap::Args)]
 pub struct Args {

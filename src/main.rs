@@ -52,14 +52,14 @@ impl std::fmt::Display for InputError {
 }
 
 /// Exit status of a networked role: 0 after a clean stop, 2 for bad input, 1 for a failure.
-fn component_exit(role: &str, result: Result<(), strata_bus::Exit>) -> ExitCode {
+fn component_exit(role: &str, result: Result<(), strata_runtime::Exit>) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(strata_bus::Exit::Input(message)) => {
+        Err(strata_runtime::Exit::Input(message)) => {
             eprintln!("strata {role}: {message}");
             ExitCode::from(2)
         }
-        Err(strata_bus::Exit::Failure(message)) => {
+        Err(strata_runtime::Exit::Failure(message)) => {
             eprintln!("strata {role}: {message}");
             ExitCode::from(1)
         }

@@ -4,7 +4,8 @@
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
-use strata_bus::{stop_flag, Bus, BusOptions, Exit, SessionMode, DEFAULT_ENDPOINT};
+use strata_bus::{Bus, BusOptions, SessionMode, DEFAULT_ENDPOINT};
+use strata_runtime::{stop_flag, Exit};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -21,14 +22,14 @@ pub struct Args {
     /// Pin the router's threads to these CPUs (e.g. `1` or `0,2-3`); see `--cpus` of the
     /// other roles. Default: any CPU.
     #[arg(long, value_name = "LIST")]
-    cpus: Option<strata_bus::realtime::CpuList>,
+    cpus: Option<strata_runtime::realtime::CpuList>,
 }
 
 pub fn run(args: Args) -> Result<(), Exit> {
     let listen = if args.listen.is_empty() && args.zenoh.is_none() { vec![DEFAULT_ENDPOINT.to_owned()] } else { args.listen };
     let options = BusOptions { robot: "lwr".into(), config: args.zenoh, mode: SessionMode::Router, connect: Vec::new(), listen: listen.clone() };
     let stop = stop_flag()?;
-    strata_bus::apply_scheduling(args.rt_priority, args.cpus.as_ref().map(|c| c.0.as_slice()))?;
+    strata_runtime::apply_scheduling(args.rt_priority, args.cpus.as_ref().map(|c| c.0.as_slice()))?;
     let bus = Bus::open(&options)?;
     let where_ = if listen.is_empty() { "the endpoints of the config file".to_owned() } else { listen.join(", ") };
     eprintln!("strata router: listening on {where_} (zenoh id {})", bus.session().zid());

@@ -111,7 +111,7 @@ fn state_carries_the_contract_fields_and_the_model_is_served() {
     assert_eq!((state.q.len(), state.qdot.len(), state.q_v.len(), state.tau_measured.len()), (7, 7, 7, 7));
     assert_eq!((state.jacobian.rows, state.jacobian.cols, state.jacobian.data.len()), (6, 7, 42));
     // The Jacobian in State is strata-core's of the bundled model at q (row-major).
-    let model = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL)).unwrap();
+    let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL)).unwrap();
     let j = strata_core::kinematics::jacobian(&model, &strata_core::kinematics::forward_kinematics(&model, &state.q), model.tip);
     for r in 0..6 {
         for c in 0..7 {
@@ -128,7 +128,7 @@ fn state_carries_the_contract_fields_and_the_model_is_served() {
     assert_eq!(served.joint_names, model.joint_names());
     assert_eq!(served.stiffness, vec![400.0; 7]);
     assert_eq!(served.rate_hz, 500.0);
-    assert_eq!(served.urdf, strata_core::KUKA_LWR4_URDF);
+    assert_eq!(served.urdf, strata_robots::KUKA_LWR4_URDF);
 }
 
 #[test]
@@ -265,7 +265,7 @@ fn pressing_on_the_flexible_surface_the_state_wrench_matches_truth_and_the_model
         })
         .unwrap();
     let _sim = lwr_sim(&mut set, &["--lockstep", "--config", concat!(env!("CARGO_MANIFEST_DIR"), "/deploy/hardware/flexible_surface.toml")]);
-    let model = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL)).unwrap();
+    let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL)).unwrap();
     // Push q_v 6 cm along +x (into the plate) over 1 s, then hold for 2 s.
     let first = recv(&rx, "State", LONG);
     let j = jacobian(&model, &forward_kinematics(&model, &first.q_v), model.tip);

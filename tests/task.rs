@@ -7,7 +7,8 @@ use common::{max_diff, Ev, Recorder, Set};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use std::time::Duration;
 use strata_core::kinematics::pose;
-use strata_core::{RobotModel, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::RobotModel;
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 use strata_schemas::State;
 
 const LONG: Duration = Duration::from_secs(120);

@@ -133,7 +133,7 @@ fn parse_opts() -> Opts {
             }
             "--cpus" => {
                 let list = next(i);
-                strata_bus::realtime::parse_cpu_list(&list).unwrap_or_else(|e| panic!("--cpus: {e}"));
+                strata_runtime::realtime::parse_cpu_list(&list).unwrap_or_else(|e| panic!("--cpus: {e}"));
                 o.cpus = Some(list);
                 i += 1;
             }
@@ -654,10 +654,10 @@ fn main() {
     // The measuring end runs at the arms' priority in every arm (before any zenoh thread).
     if let Some(p) = opts.arms.iter().flatten().next() {
         if let Some(cpus) = &opts.cpus {
-            let list = strata_bus::realtime::parse_cpu_list(cpus).expect("checked");
-            strata_bus::realtime::set_cpu_affinity(&list).unwrap_or_else(|e| panic!("--cpus {cpus}: {e}"));
+            let list = strata_runtime::realtime::parse_cpu_list(cpus).expect("checked");
+            strata_runtime::realtime::set_cpu_affinity(&list).unwrap_or_else(|e| panic!("--cpus {cpus}: {e}"));
         }
-        strata_bus::realtime::set_fifo_priority(*p).unwrap_or_else(|e| panic!("--rt-priority {p}: {e}"));
+        strata_runtime::realtime::set_fifo_priority(*p).unwrap_or_else(|e| panic!("--rt-priority {p}: {e}"));
     }
     let probe = if opts.probe { StallProbe::start() } else { StallProbe::off() };
     if let Some(seconds) = opts.platform_only {

@@ -62,8 +62,8 @@ impl StallProbe {
             .map(|cpu| {
                 let (stalls, stop, tx) = (stalls.clone(), stop.clone(), tx.clone());
                 std::thread::spawn(move || {
-                    let pinned = strata_bus::realtime::set_cpu_affinity(&[cpu]).is_ok();
-                    let fifo = strata_bus::realtime::set_fifo_priority(99).is_ok();
+                    let pinned = strata_runtime::realtime::set_cpu_affinity(&[cpu]).is_ok();
+                    let fifo = strata_runtime::realtime::set_fifo_priority(99).is_ok();
                     let _ = tx.send(pinned && fifo);
                     while !stop.load(Ordering::Relaxed) {
                         let before = Instant::now();

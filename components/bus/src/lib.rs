@@ -12,7 +12,6 @@
 //! cycle's hardware, tasks and combiner).
 
 pub mod keys;
-pub mod realtime;
 
 use std::fmt;
 use std::marker::PhantomData;
@@ -342,26 +341,6 @@ impl Bus {
         }))
     }
 
-    /// Asks the hardware's queryable for its Model until one answers, `timeout` seconds
-    /// at most, or `stop` is set: how every role learns the robot it works for.
-    pub fn wait_for_model(&self, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<strata_schemas::Model, Exit> {
-        let key = self.keys.model();
-        let deadline = std::time::Instant::now() + Duration::from_secs_f64(timeout.max(0.0));
-        loop {
-            if stop.load(std::sync::atomic::Ordering::SeqCst) {
-                return Err(Exit::Failure("stopped while waiting for the Model".into()));
-            }
-            match self.query::<strata_schemas::Model>(&key, Duration::from_millis(500))? {
-                Some(Ok(model)) => return Ok(model),
-                Some(Err(e)) => return Err(Exit::Failure(format!("the Model on {key} does not decode: {e}"))),
-                None if std::time::Instant::now() > deadline => {
-                    return Err(Exit::Failure(format!("no Model on {key} within {timeout} s (is the hardware node running?)")))
-                }
-                None => std::thread::sleep(Duration::from_millis(100)),
-            }
-        }
-    }
-
     /// The zenoh session, for what this crate does not wrap.
     pub fn session(&self) -> &zenoh::Session {
         &self.session
@@ -421,159 +400,11 @@ pub struct Service {
     _inner: zenoh::query::Queryable<()>,
 }
 
-/// An error in a component's config file, shown as `file:line: key: message`: one type
-/// for every role's parser (task, estimator), so that all of them report alike.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConfigError {
-    /// The file as given.
-    pub file: String,
-    /// 1-based line, when known.
-    pub line: Option<usize>,
-    /// The key at fault ("" for the file as a whole).
-    pub key: String,
-    /// What is wrong.
-    pub message: String,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}", self.file)?;
-        if let Some(line) = self.line {
-            write!(f, ":{line}")?;
-        }
-        if self.key.is_empty() {
-            write!(f, ": {}", self.message)
-        } else {
-            write!(f, ": {}: {}", self.key, self.message)
-        }
-    }
-}
-
-impl std::error::Error for ConfigError {}
-
-/// The 1-based line of byte `offset` in `text` (a TOML span's start), for [`ConfigError`].
-pub fn line_of(text: &str, offset: usize) -> usize {
-    text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
-}
-
-/// How a component ends when it cannot go on: bad input (exit status 2) or a failure
-/// while running (exit status 1). The message names what was wrong.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Exit {
-    /// A bad config file, option or value.
-    Input(String),
-    /// The bus or the component failed while running.
-    Failure(String),
-}
-
 /// Now, in ns since the Unix epoch: the receive time [`Bus::subscribe_raw`] hands out.
 pub fn unix_time_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64)
-}
-
-impl fmt::Display for Exit {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Exit::Input(m) | Exit::Failure(m) => f.write_str(m),
-        }
-    }
-}
-
-impl From<BusError> for Exit {
-    fn from(e: BusError) -> Self {
-        match e {
-            BusError::Config(_) => Exit::Input(e.to_string()),
-            _ => Exit::Failure(e.to_string()),
-        }
-    }
-}
-
-/// The command-line options every networked role shares: `--robot`, and either
-/// `--zenoh CONFIG` or `--connect ENDPOINT`.
-#[derive(clap::Args, Debug, Clone)]
-pub struct BusArgs {
-    /// Robot name: the {robot} in every key expression.
-    #[arg(long, default_value = "lwr")]
-    pub robot: String,
-    /// zenoh JSON5 config file (see deploy/zenoh/); `--connect` still adds endpoints.
-    #[arg(long, value_name = "CONFIG")]
-    pub zenoh: Option<PathBuf>,
-    /// Router endpoint to connect to [default: tcp/127.0.0.1:7447]. Repeatable: with more
-    /// than one (e.g. the router and another component's `--listen`), the component runs
-    /// as a zenoh peer linked to each.
-    #[arg(long, value_name = "ENDPOINT")]
-    pub connect: Vec<String>,
-    /// Run as a zenoh peer listening on ENDPOINT (repeatable), so that other components can
-    /// link to this one directly with `--connect` instead of going through the router.
-    /// Default: a client of the router, listening nowhere.
-    #[arg(long, value_name = "ENDPOINT")]
-    pub listen: Vec<String>,
-    /// Run this process's threads under SCHED_FIFO at PRIO (1–99) for a steadier cycle
-    /// on a busy machine; needs root or CAP_SYS_NICE. Default: ordinary scheduling.
-    #[arg(long, value_name = "PRIO", value_parser = clap::value_parser!(u8).range(1..=99))]
-    pub rt_priority: Option<u8>,
-    /// Pin this process's threads to these CPUs (e.g. `1` or `0,2-3`). Together with
-    /// `--rt-priority`, put every process of the cycle on the same CPU: wake-ups then
-    /// stay on one CPU (see strata_bus::realtime). Default: any CPU.
-    #[arg(long, value_name = "LIST")]
-    pub cpus: Option<realtime::CpuList>,
-}
-
-impl BusArgs {
-    /// Session options of a client component.
-    pub fn options(&self) -> BusOptions {
-        let connect = if self.connect.is_empty() && self.zenoh.is_none() { vec![DEFAULT_ENDPOINT.to_owned()] } else { self.connect.clone() };
-        // A component that listens, or links to more than one endpoint, must be a peer:
-        // a client holds exactly one session, to one router.
-        let mode = if self.listen.is_empty() && connect.len() <= 1 { SessionMode::Client } else { SessionMode::Peer };
-        BusOptions { robot: self.robot.clone(), config: self.zenoh.clone(), mode, connect, listen: self.listen.clone() }
-    }
-
-    /// Opens the session, naming the endpoint when no router answers. With
-    /// `--rt-priority` the process first switches to SCHED_FIFO, so that zenoh's threads
-    /// inherit it.
-    pub fn open(&self) -> Result<Bus, Exit> {
-        keys::check_id(&self.robot).map_err(|e| Exit::Input(format!("--robot: {e}")))?;
-        apply_scheduling(self.rt_priority, self.cpus.as_ref().map(|c| c.0.as_slice()))?;
-        let options = self.options();
-        match Bus::open(&options) {
-            // A direct link is an optimisation: when its port is taken (another set grabbed
-            // it between the launcher picking it and this process binding it), go on
-            // without it; the peers linked to it reach this component through the router.
-            Err(BusError::Open(e)) if !options.listen.is_empty() => {
-                eprintln!("strata: cannot listen on {} ({e}); going on without the direct link", options.listen.join(", "));
-                let fallback = BusOptions { listen: Vec::new(), ..options };
-                Bus::open(&fallback).map_err(Exit::from)
-            }
-            other => other.map_err(Exit::from),
-        }
-    }
-}
-
-/// Pins the calling thread to `cpus` and switches it to SCHED_FIFO at `priority` (see
-/// [`realtime`]); `None` leaves either alone. Call before opening the bus, so that
-/// zenoh's threads inherit both. A refusal is a failure (exit 1): a control process asked
-/// to run realtime must not silently run without it.
-pub fn apply_scheduling(priority: Option<u8>, cpus: Option<&[usize]>) -> Result<(), Exit> {
-    if let Some(cpus) = cpus {
-        realtime::set_cpu_affinity(cpus).map_err(|e| Exit::Failure(format!("--cpus: {e}")))?;
-    }
-    if let Some(p) = priority {
-        realtime::set_fifo_priority(p).map_err(|e| Exit::Failure(format!("--rt-priority {p}: {e}")))?;
-    }
-    Ok(())
-}
-
-/// A flag that turns true on SIGINT or SIGTERM: the loop of every node polls it and
-/// stops cleanly (tokens withdrawn, session closed). Installable once per process.
-pub fn stop_flag() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>, Exit> {
-    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let set = flag.clone();
-    ctrlc::set_handler(move || set.store(true, std::sync::atomic::Ordering::SeqCst))
-        .map_err(|e| Exit::Failure(format!("cannot install the signal handler: {e}")))?;
-    Ok(flag)
 }
 
 #[cfg(test)]

@@ -1,7 +1,8 @@
 //! The combiner state machine, driven by synthetic tasks on a kinematic robot (q = q_v).
 
 use strata_combiner::{Combiner, Config};
-use strata_core::{JointLimits, Method, RobotModel, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::{JointLimits, Method, RobotModel};
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 use strata_schemas::{Contribution, Matrix, Pose, State};
 
 const DT: f64 = 0.002;

@@ -8,7 +8,8 @@ use nalgebra::{DMatrix, DVector};
 use strata_core::hierarchy::solve;
 use strata_core::kinematics::{forward_kinematics, gravity_torques, jacobian, jacobian_derivative, GRAVITY};
 use strata_core::paper::table2_surface_tracking;
-use strata_core::{stack_levels, HierarchyOptions, Method, RobotModel, RobotState, TaskRows, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::{stack_levels, HierarchyOptions, Method, RobotModel, RobotState, TaskRows};
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 
 fn lwr() -> RobotModel {
     RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap()

@@ -2,7 +2,8 @@
 //! `strata solve`: `cargo run -p strata-core --example table2_stack > stack.json`.
 
 use strata_core::paper::table2_surface_tracking;
-use strata_core::{RobotModel, RobotState, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::{RobotModel, RobotState};
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 
 fn main() {
     let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).expect("bundled URDF");

@@ -18,6 +18,6 @@ pub mod tasks;
 pub mod trajectory;
 
 pub use hierarchy::{solve, stack_levels, HierarchyOptions, Level, LevelReport, Method, Solution, TaskRows};
-pub use model::{JointLimits, RobotModel, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+pub use model::{JointLimits, RobotModel};
 pub use tasks::{DesiredIn, Feedback, Gain, RobotState, Subspace, Task, TaskKind, TaskOutput, TaskSpec};
 pub use trajectory::{Base, Term, Trajectory};

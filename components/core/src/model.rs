@@ -310,9 +310,3 @@ fn deepest_link(robot: &urdf_rs::Robot, root: &str) -> String {
     depth_first(robot, root, 0, &mut best);
     best.1
 }
-
-/// The LWR-IV URDF bundled with Strata (deploy/robots/kuka_lwr4.urdf).
-pub const KUKA_LWR4_URDF: &str = include_str!("../../../deploy/robots/kuka_lwr4.urdf");
-
-/// The tool link of the bundled LWR-IV.
-pub const KUKA_LWR4_TOOL: &str = "lwr_tool_link";

@@ -170,9 +170,9 @@ fn model_reads_the_lwr_chain_and_limits() {
 fn bad_urdfs_are_refused_with_the_name_of_what_is_wrong() {
     let err = RobotModel::from_urdf_str("<robot name='x'><link name='a'/></robot", None, None).unwrap_err();
     assert!(err.to_string().contains("does not parse"), "{err}");
-    let err = RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some("no_such_link")).unwrap_err();
+    let err = RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some("no_such_link")).unwrap_err();
     assert_eq!(err.to_string(), "URDF has no link named 'no_such_link'");
-    let bent = strata_core::KUKA_LWR4_URDF.replacen("<axis xyz=\"0 0 1\"/>", "<axis xyz=\"0 0 0\"/>", 1);
+    let bent = strata_robots::KUKA_LWR4_URDF.replacen("<axis xyz=\"0 0 1\"/>", "<axis xyz=\"0 0 0\"/>", 1);
     let err = RobotModel::from_urdf_str(&bent, None, None).unwrap_err();
     assert!(err.to_string().starts_with("joint 'lwr_joint_1': axis"), "{err}");
 }

@@ -20,7 +20,7 @@ use nalgebra::Vector3;
 use serde::Deserialize;
 use toml::{Spanned, Value};
 
-pub use strata_bus::ConfigError;
+pub use strata_runtime::ConfigError;
 
 /// A checked estimator config.
 #[derive(Debug, Clone, PartialEq)]
@@ -48,15 +48,9 @@ struct Raw {
     confidence_travel_m: V,
 }
 
-use strata_bus::line_of;
+use strata_runtime::line_of;
 
-fn number(v: &Value) -> Option<f64> {
-    match v {
-        Value::Integer(i) => Some(*i as f64),
-        Value::Float(f) => Some(*f),
-        _ => None,
-    }
-}
+use strata_runtime::toml_number as number;
 
 impl Config {
     /// Parses and checks the text of `file` (named in errors).

@@ -19,7 +19,8 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc;
 use std::time::Duration;
-use strata_bus::{stop_flag, BusArgs, Exit, Role};
+use strata_bus::Role;
+use strata_runtime::{stop_flag, BusArgs, Exit};
 use strata_schemas::{Constraint, ConstraintKind, State};
 
 /// Options of `strata estimator`.
@@ -67,7 +68,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model = bus.wait_for_model(args.model_timeout, &stop)?;
+    let model = strata_runtime::wait_for_model(&bus, args.model_timeout, &stop)?;
     let base = model.base_pose.isometry();
     let mut cfg = config.estimator.clone();
     // The guess is written in the robot base frame; the estimate lives in the world.

@@ -30,7 +30,8 @@ use serde_json::json;
 use std::sync::{Arc, Mutex};
 use strata_bus::{Bus, BusError, Subscription};
 use strata_core::tasks::pose_error;
-use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec};
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 use strata_schemas::{Command, Contribution, State, Truth};
 
 use crate::deploy::Deploy;

@@ -19,7 +19,8 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::mpsc::{channel, Sender};
 use std::time::Duration;
-use strata_bus::{Bus, BusArgs, Service};
+use strata_bus::{Bus, Service};
+use strata_runtime::BusArgs;
 
 /// How long the launcher may take to answer a request.
 const ANSWER: Duration = Duration::from_secs(15);
@@ -67,9 +68,9 @@ pub struct RemoveArgs {
 /// Checks a task file as `strata run` checks a deploy file's task; returns its id.
 pub fn check_task(file: &str, text: &str, id: Option<&str>) -> Result<String, String> {
     let cfg = strata_task::RawConfig::parse(file, text).map_err(|e| e.to_string())?;
-    let model = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL))
+    let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
         .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
-    let resolved = cfg.resolve(&model, Some(strata_core::KUKA_LWR4_TOOL), id).map_err(|e| e.to_string())?;
+    let resolved = cfg.resolve(&model, Some(strata_robots::KUKA_LWR4_TOOL), id).map_err(|e| e.to_string())?;
     Ok(resolved.id)
 }
 
@@ -117,8 +118,8 @@ fn open(role: &str, t: &Target) -> Result<Bus, ExitCode> {
     bus.open().map_err(|e| {
         eprintln!("strata {role}: no running set: {e}");
         match e {
-            strata_bus::Exit::Input(_) => ExitCode::from(2),
-            strata_bus::Exit::Failure(_) => ExitCode::from(1),
+            strata_runtime::Exit::Input(_) => ExitCode::from(2),
+            strata_runtime::Exit::Failure(_) => ExitCode::from(1),
         }
     })
 }

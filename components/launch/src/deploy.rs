@@ -96,7 +96,7 @@ struct RawCombiner {
     blend_s: Option<Spanned<f64>>,
 }
 
-use strata_bus::line_of;
+use strata_runtime::line_of;
 
 /// A table header line: (array?, dotted name, the rest of the line after the brackets).
 fn header(line: &str) -> Option<(bool, String, String)> {
@@ -271,7 +271,7 @@ impl Deploy {
         }
         // The simulator always runs the bundled LWR-IV: resolve every task against it, so
         // that dimension and frame errors also show before anything starts.
-        let model = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL))
+        let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
             .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
         let estimator = match &est {
             Some((padded, plain)) => {
@@ -283,7 +283,7 @@ impl Deploy {
         let mut tasks: Vec<DeployTask> = Vec::new();
         for (padded, plain) in &task_sections {
             let cfg = RawConfig::parse(file, padded).map_err(|e| e.to_string())?;
-            let resolved = cfg.resolve(&model, Some(strata_core::KUKA_LWR4_TOOL), None).map_err(|e| e.to_string())?;
+            let resolved = cfg.resolve(&model, Some(strata_robots::KUKA_LWR4_TOOL), None).map_err(|e| e.to_string())?;
             if let Some(fc) = &resolved.from_constraint {
                 match &estimator {
                     Some((id, _)) if *id == fc.estimator => {}

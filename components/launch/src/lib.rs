@@ -68,7 +68,7 @@ pub struct Args {
     pub rt_priority: Option<u8>,
     /// Pin every child to these CPUs (e.g. `1` or `0,2-3`).
     #[arg(long, value_name = "LIST")]
-    pub cpus: Option<strata_bus::realtime::CpuList>,
+    pub cpus: Option<strata_runtime::realtime::CpuList>,
     /// DIR/recording.mcap: `json` = every message raw (strata-bincode) and decoded as
     /// JSON (Foxglove plots it), `raw` = raw only, `off` = none.
     #[arg(long, value_name = "MODE", default_value = "json", value_parser = ["json", "raw", "off"])]
@@ -261,7 +261,7 @@ pub fn run(args: Args) -> ExitCode {
         Ok(e) => e,
         Err(e) => return fail(format!("cannot find the strata binary: {e}")),
     };
-    let stop = match strata_bus::stop_flag() {
+    let stop = match strata_runtime::stop_flag() {
         Ok(s) => s,
         Err(e) => return fail(e.to_string()),
     };

@@ -71,7 +71,7 @@ impl Tracker {
             _ => return Ok(None),
         };
         let q0 = node.q0.clone().unwrap_or_else(|| node.scene.suggested_q0().to_vec());
-        let model = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL))
+        let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
             .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
         let mount = sim.base_pose.isometry();
         let tool = mount * strata_core::kinematics::pose(&model, &q0, model.tip);

@@ -96,7 +96,7 @@ impl RunSeries {
             vec![Chart::new("Virtual joint velocity ‖q̇_v‖ (Command)", "time (s)", "‖q̇_v‖ (rad/s)", vec![Line::new("‖q̇_v‖", self.qdot_v_norm())])],
             SIZE,
         )?;
-        let limits = strata_core::RobotModel::from_urdf_str(strata_core::KUKA_LWR4_URDF, None, Some(strata_core::KUKA_LWR4_TOOL))
+        let limits = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
             .map(|m| m.limits())
             .unwrap_or_default();
         let n = self.q.first().map(|(_, q)| q.len()).unwrap_or(0);

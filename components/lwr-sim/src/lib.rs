@@ -274,7 +274,7 @@ fn from_pose(pose: &Pose) -> Isometry3<f64> {
 impl LwrSim {
     /// The LWR-IV of deploy/robots/kuka_lwr4.urdf at configuration `q0`, at rest.
     pub fn new(config: SimConfig, q0: &[f64]) -> Result<Self, SimError> {
-        Self::from_urdf(strata_core::KUKA_LWR4_URDF, strata_core::KUKA_LWR4_TOOL, config, q0)
+        Self::from_urdf(strata_robots::KUKA_LWR4_URDF, strata_robots::KUKA_LWR4_TOOL, config, q0)
     }
 
     /// Any serial revolute arm from a URDF string; `tool` names the tool link.

@@ -20,9 +20,10 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
-use strata_bus::{stop_flag, BusArgs, Exit, Received, Role};
+use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
 use strata_core::{JointLimits, RobotModel};
+use strata_runtime::{stop_flag, BusArgs, Exit};
 use strata_schemas::{Command, ContactTruth, Matrix, Model, ObjectJointTruth, Pose, State, Truth};
 
 /// Options of `strata lwr-sim`.
@@ -49,6 +50,15 @@ pub struct Args {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NodeConfig {
+    /// The robot's URDF file; a relative path is taken from the directory of the config
+    /// file (the deploy file's, under `strata run`). Default: the LWR-IV Strata ships
+    /// (deploy/robots/kuka_lwr4.urdf, embedded in the binary).
+    #[serde(default)]
+    pub urdf: Option<PathBuf>,
+    /// The tool link of that URDF, whose pose, Jacobian and wrench State reports (default:
+    /// the URDF's deepest link).
+    #[serde(default)]
+    pub tool_link: Option<String>,
     /// Initial joint positions, rad (default: the scene's suggested start).
     #[serde(default)]
     pub q0: Option<Vec<f64>>,
@@ -77,6 +87,8 @@ fn default_max_step() -> f64 {
 impl Default for NodeConfig {
     fn default() -> Self {
         NodeConfig {
+            urdf: None,
+            tool_link: None,
             q0: None,
             watchdog: default_watchdog(),
             max_step_rad: default_max_step(),
@@ -98,6 +110,23 @@ impl NodeConfig {
         toml::from_str::<NodeConfig>(text).map_err(|e| toml_error(text, &e))
     }
 
+    /// The robot this hardware is: its URDF text (read from `urdf`, relative to `dir`, or
+    /// the bundled LWR-IV) and its tool link. The error names the file.
+    pub fn robot(&self, dir: &std::path::Path) -> Result<RobotDescription, String> {
+        match &self.urdf {
+            None => Ok(RobotDescription {
+                urdf: strata_robots::KUKA_LWR4_URDF.to_owned(),
+                source: strata_robots::KUKA_LWR4_FILE.to_owned(),
+                tool_link: self.tool_link.clone(),
+            }),
+            Some(file) => {
+                let path = if file.is_absolute() { file.clone() } else { dir.join(file) };
+                let urdf = std::fs::read_to_string(&path).map_err(|e| format!("urdf {}: {e}", path.display()))?;
+                Ok(RobotDescription { urdf, source: path.display().to_string(), tool_link: self.tool_link.clone() })
+            }
+        }
+    }
+
     /// The simulator configuration: `[controller]` with `[scene]` as its scene. Parsing
     /// already checked every field with its line; `[controller]` must not hold a scene.
     pub fn sim_config(&self) -> Result<SimConfig, String> {
@@ -107,6 +136,24 @@ impl NodeConfig {
         let mut config = self.controller.clone();
         config.scene = self.scene.clone();
         Ok(config)
+    }
+}
+
+/// A robot as the hardware's config names it (see [`NodeConfig::robot`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobotDescription {
+    /// The URDF text.
+    pub urdf: String,
+    /// Where it came from (a path, or the bundled file's name), for messages.
+    pub source: String,
+    /// The tool link; `None` = the URDF's deepest link.
+    pub tool_link: Option<String>,
+}
+
+impl RobotDescription {
+    /// The kinematic model of the chain from the URDF's root to the tool link.
+    pub fn model(&self) -> Result<RobotModel, String> {
+        RobotModel::from_urdf_str(&self.urdf, None, self.tool_link.as_deref()).map_err(|e| format!("{}: {e}", self.source))
     }
 }
 
@@ -233,7 +280,11 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let q0 = config.q0.clone().unwrap_or_else(|| sim_config.scene.suggested_q0().to_vec());
-    let mut sim = LwrSim::new(sim_config, &q0).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
+    let config_dir = args.config.as_ref().and_then(|p| p.parent()).map(|p| p.to_path_buf()).unwrap_or_default();
+    let robot = config.robot(&config_dir).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
+    let robot_model = robot.model().map_err(|e| Exit::Input(format!("{source}: {e}")))?;
+    let tool_link = robot_model.frames[robot_model.tip].name.clone();
+    let mut sim = LwrSim::from_urdf(&robot.urdf, &tool_link, sim_config, &q0).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
     let stop = stop_flag()?;
 
     let bus = args.bus.open()?;
@@ -243,7 +294,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let period = sim.config().period();
     let model_message = Model {
         robot: args.bus.robot.clone(),
-        urdf: strata_core::KUKA_LWR4_URDF.to_owned(),
+        urdf: robot.urdf.clone(),
         base_link: model.root_link.clone(),
         tool_link: model.frames[model.tip].name.clone(),
         joint_names: model.joint_names(),

@@ -38,7 +38,7 @@ use std::ops::Range;
 use strata_core::{Base, DesiredIn, Feedback, Gain, RobotModel, Subspace, TaskKind, TaskSpec, Term, Trajectory};
 use toml::{Spanned, Value};
 
-pub use strata_bus::ConfigError;
+pub use strata_runtime::ConfigError;
 
 /// Where σ_d of a wrench task comes from when an estimator supplies it.
 #[derive(Debug, Clone, PartialEq)]
@@ -132,16 +132,9 @@ pub struct RawConfig {
     pub priority: u32,
 }
 
-use strata_bus::line_of;
+use strata_runtime::line_of;
 
-/// A number, integer or float.
-fn number(v: &Value) -> Option<f64> {
-    match v {
-        Value::Integer(i) => Some(*i as f64),
-        Value::Float(f) => Some(*f),
-        _ => None,
-    }
-}
+use strata_runtime::toml_number as number;
 
 fn type_name(v: &Value) -> &'static str {
     match v {

@@ -27,8 +27,9 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use strata_bus::{stop_flag, BusArgs, Exit, Role};
+use strata_bus::Role;
 use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskSpec};
+use strata_runtime::{stop_flag, BusArgs, Exit};
 use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 
 /// Options of `strata task`.
@@ -322,7 +323,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model_msg = bus.wait_for_model(args.model_timeout, &stop)?;
+    let model_msg = strata_runtime::wait_for_model(&bus, args.model_timeout, &stop)?;
     let model = robot_model(&model_msg)?;
     let TaskConfig { id, spec, from_constraint } = raw
         .resolve(&model, Some(&model_msg.tool_link), args.id.as_deref())

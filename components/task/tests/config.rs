@@ -3,7 +3,8 @@
 
 use nalgebra::{DMatrix, DVector};
 use std::path::PathBuf;
-use strata_core::{paper, DesiredIn, Feedback, Gain, RobotModel, Subspace, TaskKind, TaskSpec, Trajectory, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::{paper, DesiredIn, Feedback, Gain, RobotModel, Subspace, TaskKind, TaskSpec, Trajectory};
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 use strata_task::config::{read, RawConfig};
 
 fn model() -> RobotModel {

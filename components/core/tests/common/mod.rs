@@ -3,7 +3,8 @@
 #![allow(dead_code)]
 
 use nalgebra::{DMatrix, DVector};
-use strata_core::{RobotModel, KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_core::RobotModel;
+use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 
 /// A tiny deterministic generator; tests must not depend on the run.
 pub struct Rng(u64);
