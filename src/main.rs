@@ -55,13 +55,9 @@ impl std::fmt::Display for InputError {
 fn component_exit(role: &str, result: Result<(), strata_runtime::Exit>) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(strata_runtime::Exit::Input(message)) => {
-            eprintln!("strata {role}: {message}");
-            ExitCode::from(2)
-        }
-        Err(strata_runtime::Exit::Failure(message)) => {
-            eprintln!("strata {role}: {message}");
-            ExitCode::from(1)
+        Err(exit) => {
+            eprintln!("strata {role}: {exit}");
+            ExitCode::from(exit.status())
         }
     }
 }

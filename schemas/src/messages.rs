@@ -69,6 +69,22 @@ impl Matrix {
     }
 }
 
+#[cfg(feature = "nalgebra")]
+impl Matrix {
+    /// The wire form of a dense matrix (row-major); dimensions past `u32::MAX` are not
+    /// representable and panic.
+    pub fn from_dmatrix(m: &nalgebra::DMatrix<f64>) -> Matrix {
+        let dim = |n: usize| u32::try_from(n).expect("a matrix dimension fits in u32");
+        Matrix { rows: dim(m.nrows()), cols: dim(m.ncols()), data: m.transpose().as_slice().to_vec() }
+    }
+
+    /// The dense matrix of a wire matrix. `data` must hold `rows × cols` numbers (checked
+    /// by [`Matrix::check`] on receipt); a shorter one panics.
+    pub fn to_dmatrix(&self) -> nalgebra::DMatrix<f64> {
+        nalgebra::DMatrix::from_row_slice(self.rows as usize, self.cols as usize, &self.data)
+    }
+}
+
 /// A rigid pose in the world frame.
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct Pose {
@@ -354,6 +370,17 @@ pub struct Model {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[cfg(feature = "nalgebra")]
+    #[test]
+    fn a_dense_matrix_goes_to_the_wire_row_major_and_back() {
+        let m = nalgebra::DMatrix::from_row_slice(2, 3, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        let wire = Matrix::from_dmatrix(&m);
+        assert_eq!((wire.rows, wire.cols), (2, 3));
+        assert_eq!(wire.data, vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "row-major: element (r, c) at r·cols + c");
+        assert_eq!(wire.get(1, 0), Some(m[(1, 0)]));
+        assert_eq!(wire.to_dmatrix(), m);
+    }
 
     #[cfg(feature = "nalgebra")]
     #[test]

@@ -117,10 +117,7 @@ fn open(role: &str, t: &Target) -> Result<Bus, ExitCode> {
     }
     bus.open().map_err(|e| {
         eprintln!("strata {role}: no running set: {e}");
-        match e {
-            strata_runtime::Exit::Input(_) => ExitCode::from(2),
-            strata_runtime::Exit::Failure(_) => ExitCode::from(1),
-        }
+        ExitCode::from(e.status())
     })
 }
 

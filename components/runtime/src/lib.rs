@@ -49,20 +49,35 @@ pub fn line_of(text: &str, offset: usize) -> usize {
     text[..offset.min(text.len())].bytes().filter(|&b| b == b'\n').count() + 1
 }
 
-/// How a component ends when it cannot go on: bad input (exit status 2) or a failure
-/// while running (exit status 1). The message names what was wrong.
+/// How a command ends when it cannot go on. The binary maps each kind to one exit
+/// status ([`Exit::status`]) and prints the message, which names what was wrong.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Exit {
-    /// A bad config file, option or value.
+    /// A bad config file, option or value: nothing was started (status 2).
     Input(String),
-    /// The bus or the component failed while running.
+    /// The bus or the component failed while running (status 1).
     Failure(String),
+    /// Stopped by SIGINT or SIGTERM before the work was done (status 130, the shell's
+    /// 128 + SIGINT). A node that is stopped this way ends with `Ok`: running until
+    /// stopped is its job; this is for commands with an end of their own (`strata run`).
+    Interrupted(String),
+}
+
+impl Exit {
+    /// The process exit status of this ending.
+    pub fn status(&self) -> u8 {
+        match self {
+            Exit::Input(_) => 2,
+            Exit::Failure(_) => 1,
+            Exit::Interrupted(_) => 130,
+        }
+    }
 }
 
 impl fmt::Display for Exit {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            Exit::Input(m) | Exit::Failure(m) => f.write_str(m),
+            Exit::Input(m) | Exit::Failure(m) | Exit::Interrupted(m) => f.write_str(m),
         }
     }
 }
