@@ -49,7 +49,7 @@ fn non_finite_hint(text: &str, error: &serde_json::Error) -> &'static str {
     let at: String = line.chars().skip(error.column().saturating_sub(2)).take(10).collect();
     if ["NaN", "Infinity", "-Infinity", "nan", "inf", "-inf"]
         .iter()
-        .any(|t| at.trim_start_matches(|c: char| c == ',' || c == '[' || c == ' ').starts_with(t))
+        .any(|t| at.trim_start_matches([',', '[', ' ']).starts_with(t))
     {
         " (JSON has no NaN or Infinity: every number must be finite)"
     } else {

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every test of Strata: the Rust workspace (unit, property, closed-loop and end-to-end
-# tests) and the pure-Python codec. Installs what it needs on a fresh machine: a Python
+# Every test of Strata: formatting, the Rust workspace (unit, property, closed-loop and
+# end-to-end tests), lints, and the pure-Python codec. Installs what it needs on a fresh machine: a Python
 # venv in .venv with schemas/python/requirements.txt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -33,6 +33,17 @@ fi
 export PATH="$PWD/.venv/bin:$PATH"
 python3 --version
 
+# rustfmt and clippy come with the toolchain; say so plainly if this one lacks them.
+for tool in rustfmt clippy; do
+  if ! cargo "${tool/rustfmt/fmt}" --version >/dev/null 2>&1; then
+    rustup component add "$tool" || { echo "error: cargo $tool is missing and could not be installed" >&2; exit 1; }
+  fi
+done
+
+# Formatting first: it needs no build and fails in a second.
+step "cargo fmt --all --check"
+cargo fmt --all --check
+
 step "cargo test --workspace"
 cargo test --workspace --locked
 
@@ -41,6 +52,10 @@ cargo test --workspace --locked
 # `cargo build` the workspace would be compiled and linked a second time, at opt-level 0).
 step "benchmarks build (cargo test --benches --no-run)"
 cargo test --workspace --locked --benches --no-run
+
+# Lints on every target (tests, benches, examples) of every crate; a warning fails.
+step "cargo clippy --workspace --all-targets -- -D warnings"
+cargo clippy --workspace --all-targets --locked -- -D warnings
 
 step "python codec (schemas/python)"
 python3 -m unittest discover -s schemas/python

@@ -12,7 +12,7 @@ use strata_core::linalg::pinv;
 use strata_core::{HierarchyOptions, Level, Method, TaskRows};
 
 fn config() -> Config {
-    Config { cases: 300, rng_seed: RngSeed::Fixed(0x5713_a7a), failure_persistence: None, ..Config::default() }
+    Config { cases: 300, rng_seed: RngSeed::Fixed(0x0571_3a7a), failure_persistence: None, ..Config::default() }
 }
 
 /// A random m × n matrix with singular values in [0.5, 3]: well conditioned by construction.

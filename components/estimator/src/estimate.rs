@@ -40,9 +40,17 @@ pub struct CircleFit {
     pub rms: f64,
 }
 
-/// Centroid and the eigen-decomposition of the scatter matrix (per point), eigenvalues
-/// ascending.
-fn principal_axes(points: &[Vector3<f64>]) -> Option<(Vector3<f64>, [f64; 3], [Vector3<f64>; 3])> {
+/// The centroid of a point set and the eigen-decomposition of its scatter matrix (per
+/// point), eigenvalues ascending.
+struct PrincipalAxes {
+    centroid: Vector3<f64>,
+    /// Eigenvalues, ascending, clamped at 0.
+    variances: [f64; 3],
+    /// Unit eigenvectors, in the order of `variances`.
+    axes: [Vector3<f64>; 3],
+}
+
+fn principal_axes(points: &[Vector3<f64>]) -> Option<PrincipalAxes> {
     if points.len() < 2 || points.iter().any(|p| !p.iter().all(|x| x.is_finite())) {
         return None;
     }
@@ -59,12 +67,12 @@ fn principal_axes(points: &[Vector3<f64>]) -> Option<(Vector3<f64>, [f64; 3], [V
     idx.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
     let vals = idx.map(|i| e.eigenvalues[i].max(0.0));
     let vecs = idx.map(|i| e.eigenvectors.column(i).into_owned().normalize());
-    Some((c, vals, vecs))
+    Some(PrincipalAxes { centroid: c, variances: vals, axes: vecs })
 }
 
 /// The least-squares line through `points` (at least 2, not all equal).
 pub fn fit_line(points: &[Vector3<f64>]) -> Option<LineFit> {
-    let (centroid, vals, vecs) = principal_axes(points)?;
+    let PrincipalAxes { centroid, variances: vals, axes: vecs } = principal_axes(points)?;
     if !(vals[2] > 1e-18) {
         return None; // all points (numerically) equal: no direction
     }
@@ -79,7 +87,7 @@ pub fn fit_circle(points: &[Vector3<f64>]) -> Option<CircleFit> {
     if points.len() < 3 {
         return None;
     }
-    let (c, vals, vecs) = principal_axes(points)?;
+    let PrincipalAxes { centroid: c, variances: vals, axes: vecs } = principal_axes(points)?;
     if !(vals[1] > 1e-16) {
         return None; // collinear: the plane (and the circle) is undefined
     }

@@ -276,11 +276,22 @@ pub struct Door {
     pub grasp: Grasp,
 }
 
+/// A door's hinge in the world: see [`Door::hinge`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Hinge {
+    /// A point on the hinge axis.
+    pub point: Vector3<f64>,
+    /// The axis, oriented so that opening is a positive rotation.
+    pub axis: Vector3<f64>,
+    /// Unit vector from the hinge towards the handle.
+    pub towards_handle: Vector3<f64>,
+}
+
 impl Door {
     /// The hinge for a handle at `handle` (world) and a base rotation `rot`: a point on
     /// the axis, the axis oriented so that opening (the handle towards base −x) is a
     /// positive rotation, and the unit vector from the hinge towards the handle.
-    pub fn hinge(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<(Vector3<f64>, Vector3<f64>, Vector3<f64>), SimError> {
+    pub fn hinge(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<Hinge, SimError> {
         let axis = rot * unit(self.hinge_axis, "hinge_axis")?;
         let y = rot * Vector3::y();
         let side = match self.hinge_side {
@@ -296,7 +307,7 @@ impl Door {
         if ax.cross(&towards).dot(&(rot * Vector3::x())) > 0.0 {
             ax = -ax;
         }
-        Ok((hinge, ax, towards))
+        Ok(Hinge { point: hinge, axis: ax, towards_handle: towards })
     }
 }
 
@@ -346,7 +357,7 @@ impl SceneConfig {
     pub fn mechanism(&self, mount: &Isometry3<f64>, tool_at_q0: &Vector3<f64>) -> Result<Option<Mechanism>, SimError> {
         Ok(match self {
             SceneConfig::Door(d) => {
-                let (hinge, axis, _) = d.hinge(&mount.rotation, tool_at_q0)?;
+                let Hinge { point: hinge, axis, .. } = d.hinge(&mount.rotation, tool_at_q0)?;
                 Some(Mechanism::Revolute { hinge, axis, handle: *tool_at_q0 })
             }
             SceneConfig::Drawer(d) => Some(Mechanism::Prismatic { axis: mount.rotation * unit(d.axis, "axis")?, handle: *tool_at_q0 }),
@@ -713,7 +724,7 @@ impl Scene {
                 let tool_pose = pose_of(world, tool);
                 check_handle(d.handle_position, mount, &tool_pose)?;
                 let handle = tool_pose.translation.vector;
-                let (hinge, ax, towards) = d.hinge(&rot, &handle)?;
+                let Hinge { point: hinge, axis: ax, towards_handle: towards } = d.hinge(&rot, &handle)?;
                 let frame = nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
                 let door_pose = Isometry3::from_parts(Translation3::from(hinge), UnitQuaternion::from_rotation_matrix(&frame));
                 // A uniform leaf from hinge to handle: COM at r/2, I about the hinge m r²/3.
