@@ -1,4 +1,5 @@
-//! `strata kin`: the kinematics contract of DESIGN §6.
+//! `strata kin`: pose, Jacobian and gravity torques of a URDF chain as JSON
+//! (docs/ARCHITECTURE.md §9).
 
 use crate::InputError;
 use serde_json::json;

@@ -1,4 +1,4 @@
-//! `strata`: one binary, one subcommand per role (DESIGN §6), so that a deploy script can
+//! `strata`: one binary, one subcommand per role (docs/ARCHITECTURE.md §9), so that a deploy script can
 //! start every component by hand.
 
 mod kin;

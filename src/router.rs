@@ -1,5 +1,6 @@
-//! `strata router`: zenoh's own router, in-process (DESIGN §2: one router, every component
-//! a client of it).
+//! `strata router`: zenoh's own router, in-process: the one router of a set, which
+//! carries discovery, liveliness, queries and every sample not linked directly
+//! (docs/ARCHITECTURE.md §5).
 
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;

@@ -1,4 +1,5 @@
-//! `strata solve`: the combination contract of DESIGN §6, JSON in and out.
+//! `strata solve`: one combination (eq. 26/27), JSON in and out, no network
+//! (docs/ARCHITECTURE.md §9).
 
 use crate::InputError;
 use nalgebra::{DMatrix, DVector};

@@ -1,4 +1,4 @@
-//! `strata solve` and `strata kin` as a user runs them (DESIGN §6): the binary, JSON in
+//! `strata solve` and `strata kin` as a user runs them (docs/ARCHITECTURE.md §9): the binary, JSON in
 //! and out, checked against computations done here — least squares and the hierarchy's
 //! closed form for solve, the standard DH model, finite differences and a hand-derived
 //! planar arm for kin — and their refusals of bad input.

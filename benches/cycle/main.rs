@@ -1,4 +1,4 @@
-//! Cycle benchmark (issue 4, item 6): live sets of 1, 4, 16 and 64 task processes around
+//! Cycle benchmark: live sets of 1, 4, 16 and 64 task processes around
 //! a router, `strata lwr-sim` and `strata combiner`, at 500 Hz and 1 kHz in realtime mode,
 //! and the same sets in lockstep mode; the raw zenoh round trip through the router as the
 //! baseline.
@@ -7,8 +7,9 @@
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
 //! [--no-probe] [--trace-misses N] [--platform-only S] [--goals]`
 //!
-//! `--goals`: issue 4's goals — 4 tasks at 500 Hz for 60 s, realtime, mesh, with
-//! `--rt-compare`/`--cpus` as given — and a verdict for each.
+//! `--goals`: the realtime goals of a 4-task set — p99 State → Command ≤ 600 µs and no
+//! deadline miss in 60 s at 500 Hz, realtime, mesh, with `--rt-compare`/`--cpus` as given —
+//! and a verdict for each.
 //!
 //! `--rt-priority P` runs every process (router, hardware, combiner, tasks) under
 //! SCHED_FIFO at P (`--rt-priority` of each role); `--rt-compare P` runs every set twice in
@@ -69,7 +70,7 @@ struct Opts {
     trace_misses: usize,
     /// Only watch the machine for this many seconds (no sets).
     platform_only: Option<f64>,
-    /// Check issue 4's goals and say whether each is met.
+    /// Check the 4-task realtime goals (p99 ≤ 600 µs, no miss) and say whether each is met.
     goals: bool,
 }
 

@@ -398,7 +398,9 @@ impl TaskSpec {
     }
 }
 
-/// The pose error of DESIGN §5: [p_d − p; rotation vector of R_d Rᵀ], world frame.
+/// The pose error [p_d − p; rotation vector of R_d Rᵀ], world frame: the rotation vector
+/// rather than fixed-angle differences, which are singular (section III-A leaves the
+/// orientation representation open).
 pub fn pose_error(desired: &Isometry3<f64>, actual: &Isometry3<f64>) -> DVector<f64> {
     let dp = desired.translation.vector - actual.translation.vector;
     let dr = (desired.rotation * actual.rotation.inverse()).scaled_axis();

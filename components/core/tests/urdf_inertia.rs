@@ -1,5 +1,7 @@
-//! Checks deploy/robots/kuka_lwr4.urdf against the KUKA LWR-IV figures of
-//! DESIGN.md §7. The test reads the file with urdf-rs directly, so it does
+//! Checks deploy/robots/kuka_lwr4.urdf against the published KUKA LWR-IV figures whose
+//! sources deploy/robots/README.md lists (kinematics: the CentroEPiaggio kuka-lwr
+//! description and dqrobotics' DH; limits: KUKA's data; masses and COMs: the kuka-isir
+//! rtt_lwr description). The test reads the file with urdf-rs directly, so it does
 //! not depend on strata-core's own model code. All expected numbers are
 //! written out here on their own, not copied from the URDF.
 
@@ -18,7 +20,7 @@ fn deg(x: f64) -> f64 {
     x.to_radians()
 }
 
-// ---- expected figures (DESIGN.md §7) --------------------------------------
+// ---- expected figures (the sources of deploy/robots/README.md) -------------
 
 const JOINTS: [&str; 7] = ["lwr_joint_1", "lwr_joint_2", "lwr_joint_3", "lwr_joint_4", "lwr_joint_5", "lwr_joint_6", "lwr_joint_7"];
 const LINKS: [&str; 8] = ["lwr_base_link", "lwr_link_1", "lwr_link_2", "lwr_link_3", "lwr_link_4", "lwr_link_5", "lwr_link_6", "lwr_link_7"];
