@@ -116,6 +116,19 @@ class DecodeErrors(unittest.TestCase):
         data = struct.pack("<HBQ", 1, int(ss.Kind.Model), 1 << 40) + b"lwr"
         self.assertReason("too_long", ss.Model, data)
 
+    def test_length_past_the_end_within_the_limit_is_truncated(self):
+        # The string's 8-byte length prefix counts towards the limit: up to
+        # MAX_BODY_BYTES - 8 the length is within it and, with 3 bytes left,
+        # truncated; one more is too_long, the payload being just as short.
+        def model(n):
+            return struct.pack("<HBQ", ss.SCHEMA_VERSION, int(ss.Kind.Model), n) + b"lwr"
+        for n in (4, 1000, ss.MAX_BODY_BYTES - 8):
+            with self.subTest(length=n):
+                self.assertReason("truncated", ss.Model, model(n))
+        for n in (ss.MAX_BODY_BYTES - 7, ss.MAX_BODY_BYTES, (1 << 64) - 1):
+            with self.subTest(length=n):
+                self.assertReason("too_long", ss.Model, model(n))
+
     def test_invalid_utf8(self):
         model = ss.decode(ss.Model, (GOLDEN / "model.bin").read_bytes())
         data = bytearray(ss.encode(model))

@@ -4,7 +4,7 @@
 
 mod samples;
 
-use strata_schemas::{DecodeError, Kind, HEADER_LEN};
+use strata_schemas::{decode, Command, DecodeError, Kind, Model, HEADER_LEN, MAX_BODY_BYTES, SCHEMA_VERSION};
 
 /// xorshift64*: deterministic, dependency-free, good enough to spray bytes.
 struct Rng(u64);
@@ -105,4 +105,35 @@ fn huge_prefixes_in_every_position_are_refused_quickly() {
             }
         }
     }
+}
+
+/// A payload of `kind` whose body is the u64 `prefix` and then `tail`.
+fn with_prefix(kind: Kind, prefix: u64, tail: &[u8]) -> Vec<u8> {
+    let mut bytes = SCHEMA_VERSION.to_le_bytes().to_vec();
+    bytes.push(kind as u8);
+    bytes.extend_from_slice(&prefix.to_le_bytes());
+    bytes.extend_from_slice(tail);
+    bytes
+}
+
+#[test]
+fn a_length_past_the_end_but_within_the_limit_is_truncated() {
+    // Model starts with a string: its 8-byte length prefix counts towards the 64 MiB, so
+    // a length up to MAX_BODY_BYTES - 8 is within the limit and, with 3 bytes left,
+    // Truncated; one more is TooLong, although the payload is just as short.
+    let string = |len: usize| decode::<Model>(&with_prefix(Kind::Model, len as u64, b"lwr"));
+    for len in [4, 1000, MAX_BODY_BYTES - 8] {
+        assert_eq!(string(len), Err(DecodeError::Truncated { needed: len - 3 }), "string length {len}");
+    }
+    for len in [MAX_BODY_BYTES - 7, MAX_BODY_BYTES, usize::MAX] {
+        assert_eq!(string(len), Err(DecodeError::TooLong { declared: None }), "string length {len}");
+    }
+    // A sequence count is refused above 64 MiB / 8 elements; up to that, a count past the
+    // end runs out of elements: Truncated. (Command: seq 41, then q_v's count, no element.)
+    let sequence = |count: u64| decode::<Command>(&with_prefix(Kind::Command, 41, &count.to_le_bytes()));
+    let max_count = (MAX_BODY_BYTES / 8) as u64;
+    for count in [1, 1000, max_count] {
+        assert_eq!(sequence(count), Err(DecodeError::Truncated { needed: 8 }), "count {count}");
+    }
+    assert_eq!(sequence(max_count + 1), Err(DecodeError::TooLong { declared: Some(max_count + 1) }));
 }
