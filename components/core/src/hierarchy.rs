@@ -164,6 +164,47 @@ pub fn stack_levels(n: usize, tasks: &[TaskRows]) -> Result<Vec<Level>, StackErr
         .collect())
 }
 
+/// How many of each task's directions can act: the rank of A_i N, where N is the
+/// projector onto the nullspace of every level *above* the task's own (eq. 25/26; tasks
+/// of equal priority share a level and do not take freedom from each other). 0 means the
+/// task has no effect: with eq. 26 its N A_i⁺ is zero.
+///
+/// One entry per task, in input order. Ranks use `tolerance` as the solver does: a
+/// singular value of A_i N counts if it exceeds the threshold for the task's own,
+/// unprojected ‖A_i‖_F, and the higher levels' directions are the same basis the solver
+/// builds, level by level. Joint-limit locking is not considered (all joints free).
+pub fn projected_ranks(n: usize, tasks: &[TaskRows], tolerance: RankTolerance) -> Result<Vec<usize>, StackError> {
+    let levels = stack_levels(n, tasks)?;
+    let mut ranks = vec![0; tasks.len()];
+    // Orthonormal basis of the row space of all higher levels (n × k).
+    let mut basis = DMatrix::<f64>::zeros(n, 0);
+    // (A N)ᵀ = N Aᵀ: the rows with the higher levels' directions removed.
+    let projected = |basis: &DMatrix<f64>, a: &DMatrix<f64>| {
+        let a_t = a.transpose();
+        if basis.ncols() == 0 {
+            a_t
+        } else {
+            &a_t - basis * basis.tr_mul(&a_t)
+        }
+    };
+    for level in &levels {
+        if basis.ncols() == n {
+            break; // nothing left for this level or any below it
+        }
+        for (rank, task) in ranks.iter_mut().zip(tasks).filter(|(_, t)| t.priority == level.priority) {
+            if task.a.nrows() > 0 {
+                *rank = PseudoInverse::of_transpose(projected(&basis, &task.a), tolerance.threshold(task.a.norm()), 0.0).rank();
+            }
+        }
+        if level.a.nrows() > 0 {
+            let directions = PseudoInverse::of_transpose(projected(&basis, &level.a), tolerance.threshold(level.a.norm()), 0.0).row_space();
+            let k = basis.ncols();
+            basis = DMatrix::from_fn(n, k + directions.ncols(), |r, c| if c < k { basis[(r, c)] } else { directions[(r, c - k)] });
+        }
+    }
+    Ok(ranks)
+}
+
 /// What the combination did at one level.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LevelReport {

@@ -6,13 +6,13 @@ use common::{lwr, Rng};
 use nalgebra::{DMatrix, DVector};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
-use strata_core::hierarchy::{combine, solve, stack_levels, LimitState};
+use strata_core::hierarchy::{combine, projected_ranks, solve, stack_levels, LimitState, StackError};
 use strata_core::kinematics::{forward_kinematics, jacobian};
-use strata_core::linalg::pinv;
+use strata_core::linalg::{pinv, RankTolerance};
 use strata_core::{HierarchyOptions, Level, Method, TaskRows};
 
 fn config() -> Config {
-    Config { cases: 300, rng_seed: RngSeed::Fixed(0x5713_a7a), failure_persistence: None, ..Config::default() }
+    Config { cases: 300, rng_seed: RngSeed::Fixed(0x0571_3a7a), failure_persistence: None, ..Config::default() }
 }
 
 /// A random m × n matrix with singular values in [0.5, 3]: well conditioned by construction.
@@ -245,4 +245,132 @@ fn damping_makes_qdot_v_continuous_through_a_singular_configuration() {
     assert!(damped_jump < 0.01, "damped q̇_v jumps by {damped_jump} rad/s per 50 µrad of elbow");
     assert!(undamped_jump > 100.0 * damped_jump, "undamped jump {undamped_jump}, damped {damped_jump}");
     assert!(damped_peak < 5.0 && undamped_peak > 10.0 * damped_peak, "peaks {undamped_peak} vs {damped_peak}");
+}
+
+// ---- projected_ranks: each task's rank after projection onto the nullspace of the levels above
+
+/// Independent evidence for a task's rank after projection: the projector of eq. 25,
+/// N = Z Zᵀ with Z a kernel basis of the stacked higher rows from nalgebra's SVD (not the
+/// solver's Jacobi SVD), and the rank of A N counted from nalgebra's singular values with
+/// the same tolerance as the solver (relative to ‖A‖_F).
+fn rank_after_explicit_projection(above: &[&DMatrix<f64>], a: &DMatrix<f64>) -> usize {
+    let n = a.ncols();
+    let rows: usize = above.iter().map(|x| x.nrows()).sum();
+    // Pad with zero rows to at least n × n, so the SVD's V is the full n × n basis.
+    let mut x = DMatrix::zeros(rows.max(n), n);
+    let mut r = 0;
+    for m in above {
+        x.rows_mut(r, m.nrows()).copy_from(m);
+        r += m.nrows();
+    }
+    let svd = x.clone().svd(false, true);
+    let v_t = svd.v_t.expect("asked for V");
+    let cut = RankTolerance::default().threshold(x.norm());
+    let kernel: Vec<usize> = (0..n).filter(|&k| svd.singular_values[k] <= cut).collect();
+    let z = v_t.transpose().select_columns(kernel.iter());
+    let projector = &z * z.transpose();
+    let projected = a * projector;
+    let cut = RankTolerance::default().threshold(a.norm());
+    projected.svd(false, false).singular_values.iter().filter(|&&s| s > cut).count()
+}
+
+fn task(priority: u32, a: DMatrix<f64>) -> TaskRows {
+    let m = a.nrows();
+    TaskRows { priority, a, lambda: DVector::zeros(m) }
+}
+
+/// Rows selecting `joints` of n: the matrix of a joint-position task.
+fn selection(n: usize, joints: &[usize]) -> DMatrix<f64> {
+    DMatrix::from_fn(joints.len(), n, |r, c| if joints[r] == c { 1.0 } else { 0.0 })
+}
+
+fn ranks(n: usize, tasks: &[TaskRows]) -> Vec<usize> {
+    projected_ranks(n, tasks, RankTolerance::default()).unwrap()
+}
+
+#[test]
+fn a_task_under_a_full_rank_level_has_no_freedom() {
+    // The README's old example: a joint-torque task on joint 6 at priority 4 under the
+    // full-rank priority-3 joint position task (7 rows).
+    let tasks = [task(3, selection(7, &[0, 1, 2, 3, 4, 5, 6])), task(4, selection(7, &[6]))];
+    assert_eq!(ranks(7, &tasks), vec![7, 0]);
+    assert_eq!(rank_after_explicit_projection(&[&tasks[0].a], &tasks[1].a), 0);
+    // Anything further down has none either; above the full-rank level, it keeps its own.
+    let tasks = [task(3, DMatrix::identity(7, 7)), task(4, selection(7, &[6])), task(9, selection(7, &[0, 1])), task(2, selection(7, &[6]))];
+    assert_eq!(ranks(7, &tasks), vec![6, 0, 0, 1]);
+}
+
+#[test]
+fn a_task_orthogonal_to_the_levels_above_keeps_its_own_rank() {
+    // Joints 0–2 above; below, 3 rows of rank 2 on joints 3–6 only.
+    let below = DMatrix::from_row_slice(3, 7, &[0., 0., 0., 1., 2., 0., 0., 0., 0., 0., 0., 0., 1., -1., 0., 0., 0., 2., 4., 0., 0.]);
+    let tasks = [task(1, selection(7, &[0, 1, 2])), task(2, below)];
+    assert_eq!(ranks(7, &tasks), vec![3, 2]);
+    assert_eq!(rank_after_explicit_projection(&[&tasks[0].a], &tasks[1].a), 2);
+}
+
+#[test]
+fn a_partially_overlapping_task_keeps_the_difference() {
+    // Above: e1, e2. Below: e2, e3, e4 (rank 3, one direction shared) → 2.
+    let tasks = [task(1, selection(5, &[0, 1])), task(2, selection(5, &[1, 2, 3]))];
+    assert_eq!(ranks(5, &tasks), vec![2, 2]);
+    // The same with the shared direction tilted: above spans e1 and (e2 + e3)/√2.
+    let s = std::f64::consts::FRAC_1_SQRT_2;
+    let above = DMatrix::from_row_slice(2, 5, &[1., 0., 0., 0., 0., 0., s, s, 0., 0.]);
+    let tasks = [task(1, above), task(2, selection(5, &[1, 2, 3]))];
+    assert_eq!(ranks(5, &tasks), vec![2, 2]);
+    assert_eq!(rank_after_explicit_projection(&[&tasks[0].a], &tasks[1].a), 2);
+}
+
+#[test]
+fn tasks_of_equal_priority_do_not_take_freedom_from_each_other() {
+    // Two tasks on joint 0 at priority 1 each keep rank 1; a third on joint 0 below has none.
+    let tasks = [task(1, selection(3, &[0])), task(2, selection(3, &[0, 1])), task(1, selection(3, &[0])), task(3, selection(3, &[0]))];
+    assert_eq!(ranks(3, &tasks), vec![1, 1, 1, 0]);
+    // Members of one level keep their own rank where they overlap; the levels below lose
+    // the level's union.
+    let tasks = [task(1, selection(3, &[0])), task(1, selection(3, &[0, 1])), task(2, selection(3, &[1, 2]))];
+    assert_eq!(ranks(3, &tasks), vec![1, 2, 1]);
+}
+
+#[test]
+fn projected_ranks_refuse_what_the_solver_refuses() {
+    assert!(matches!(projected_ranks(7, &[task(0, selection(7, &[0]))], RankTolerance::default()), Err(StackError::PriorityZero { task: 0 })));
+    assert!(matches!(projected_ranks(6, &[task(1, selection(7, &[0]))], RankTolerance::default()), Err(StackError::Columns { task: 0, .. })));
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    #[test]
+    fn projected_ranks_match_an_explicit_nullspace_projector(seed in any::<u64>(), n in 2usize..9, count in 1usize..6) {
+        let mut rng = Rng::new(seed);
+        // Random tasks, some sharing a priority, some rank-deficient (a repeated row).
+        let tasks: Vec<TaskRows> = (0..count)
+            .map(|_| {
+                let priority = 1 + (rng.next_u64() % 3) as u32;
+                let m = 1 + rng.next_u64() as usize % n;
+                let mut a = conditioned(&mut rng, m, n);
+                if m > 1 && rng.next_u64() % 3 == 0 {
+                    let first = a.row(0).into_owned();
+                    a.row_mut(m - 1).copy_from(&(first * 2.0));
+                }
+                task(priority, a)
+            })
+            .collect();
+        let got = projected_ranks(n, &tasks, RankTolerance::default()).unwrap();
+        for (i, t) in tasks.iter().enumerate() {
+            let above: Vec<&DMatrix<f64>> = tasks.iter().filter(|u| u.priority < t.priority).map(|u| &u.a).collect();
+            let expected = rank_after_explicit_projection(&above, &t.a);
+            prop_assert_eq!(got[i], expected, "task {} (priority {}) of {:?}", i, t.priority, tasks.iter().map(|t| (t.priority, t.a.nrows())).collect::<Vec<_>>());
+        }
+        // A level of one task claims what its task can: the solver's eq. 27 rank agrees.
+        let solved = solve(&stack_levels(n, &tasks).unwrap(), n, &[], None, None, &options(Method::Eq27));
+        for report in &solved.levels {
+            let members: Vec<usize> = (0..count).filter(|&i| tasks[i].priority == report.priority).collect();
+            if members.len() == 1 {
+                prop_assert_eq!(report.rank, got[members[0]]);
+            }
+        }
+    }
 }
