@@ -1,4 +1,4 @@
-"""Pure-Python codec for Strata's wire format (schema version 1).
+"""Pure-Python codec for Strata's wire format (schema version 2).
 
 Standard library only; Python 3.9+. This module is an independent
 implementation of the byte-level spec in ``schemas/README.md``; the tests
@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 #: Version of the wire format; the first two bytes (u16 LE) of every payload.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 #: Header bytes in front of every body: u16 version, u8 kind.
 HEADER_LEN = 3
 #: The most body bytes a decoder accounts for; larger lengths are refused.
@@ -478,6 +478,7 @@ class TaskStatus:
     task_id: str = _w(_S)
     priority: int = _w(_U32)
     rows: int = _w(_U32)
+    projected_rank: int = _w(_U32)
     age_cycles: int = _w(_U32)
     residual: float = _w(_F)
     error_norm: float = _w(_F)

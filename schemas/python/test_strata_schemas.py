@@ -64,7 +64,7 @@ class GoldenFiles(unittest.TestCase):
     def test_command_layout_by_hand(self):
         data = ss.encode(small_command())
         want = (
-            struct.pack("<HB", 1, 2)
+            struct.pack("<HB", 2, 2)
             + struct.pack("<Q", 41)
             + struct.pack("<Qdd", 2, 0.25, -1.5)
             + struct.pack("<Qdd", 2, 0.0, -0.125)
@@ -96,8 +96,9 @@ class DecodeErrors(unittest.TestCase):
 
     def test_wrong_version(self):
         data = ss.encode(small_command())
-        msg = self.assertReason("wrong_version", ss.Command, b"\x02\x00" + data[2:])
-        self.assertIn("2", msg)
+        # Version 1, the layout before TaskStatus.projected_rank, is refused.
+        msg = self.assertReason("wrong_version", ss.Command, b"\x01\x00" + data[2:])
+        self.assertIn("schema version 1, expected 2", msg)
 
     def test_trailing_bytes(self):
         data = ss.encode(small_command())
@@ -113,7 +114,7 @@ class DecodeErrors(unittest.TestCase):
         self.assertReason("truncated", ss.Command, head + struct.pack("<Q", ss.MAX_SEQ_LEN))
 
     def test_over_long_string_prefix(self):
-        data = struct.pack("<HBQ", 1, int(ss.Kind.Model), 1 << 40) + b"lwr"
+        data = struct.pack("<HBQ", ss.SCHEMA_VERSION, int(ss.Kind.Model), 1 << 40) + b"lwr"
         self.assertReason("too_long", ss.Model, data)
 
     def test_length_past_the_end_within_the_limit_is_truncated(self):
@@ -145,7 +146,7 @@ class DecodeErrors(unittest.TestCase):
 
     def test_not_a_message_type(self):
         with self.assertRaises(TypeError):
-            ss.decode(ss.Pose, b"\x01\x00\x01")
+            ss.decode(ss.Pose, b"\x02\x00\x01")
         with self.assertRaises(TypeError):
             ss.encode(ss.Pose.identity())
 
@@ -179,7 +180,7 @@ class Robustness(unittest.TestCase):
         rng = random.Random(1234)
         for _ in range(3000):
             body = bytes(rng.getrandbits(8) for _ in range(rng.randrange(120)))
-            data = struct.pack("<HB", 1, rng.randrange(1, 8)) + body
+            data = struct.pack("<HB", ss.SCHEMA_VERSION, rng.randrange(1, 8)) + body
             for cls in ss.MESSAGE_TYPES.values():
                 try:
                     msg = ss.decode(cls, data)

@@ -240,7 +240,7 @@ mod tests {
     fn command_bytes_are_exactly_the_documented_layout() {
         let got = encode(&command());
         let want = concat!(
-            "0100",             // version 1, u16 LE
+            "0200",             // version 2, u16 LE
             "02",               // Kind::Command
             "0201000000000000", // seq u64 LE
             "0200000000000000", // q_v length, u64
@@ -274,7 +274,7 @@ mod tests {
             radius: 0.0,
         };
         let b = encode(&c);
-        assert_eq!(&b[..3], &[1, 0, 4]);
+        assert_eq!(&b[..3], &[2, 0, 4]);
         assert_eq!(&b[3..11], &1u64.to_le_bytes());
         // String: u64 byte count, then UTF-8 bytes.
         assert_eq!(&b[11..21], &[2, 0, 0, 0, 0, 0, 0, 0, 0xc3, 0xa9]);
@@ -294,9 +294,12 @@ mod tests {
         assert_eq!(decode::<Command>(&[]), Err(DecodeError::MissingHeader { len: 0 }));
         assert_eq!(decode::<Command>(&good[..2]), Err(DecodeError::MissingHeader { len: 2 }));
 
-        let mut v2 = good.clone();
-        v2[0] = 2;
-        assert_eq!(decode::<Command>(&v2), Err(DecodeError::WrongVersion { found: 2, expected: 1 }));
+        // Version 1 (before TaskStatus.projected_rank) and a future version 3 are refused.
+        for version in [1, 3] {
+            let mut other = good.clone();
+            other[0] = version;
+            assert_eq!(decode::<Command>(&other), Err(DecodeError::WrongVersion { found: version.into(), expected: 2 }));
+        }
 
         let err = decode::<Contribution>(&good).unwrap_err();
         assert_eq!(err, DecodeError::WrongKind { found: 2, expected: Kind::Contribution });
@@ -337,7 +340,7 @@ mod tests {
     #[test]
     fn over_long_string_prefix_is_refused_up_front() {
         // Model starts with the `robot` string.
-        let mut b = vec![1, 0, Kind::Model as u8];
+        let mut b = vec![2, 0, Kind::Model as u8];
         b.extend_from_slice(&(1u64 << 40).to_le_bytes());
         b.extend_from_slice(b"lwr");
         let err = decode::<Model>(&b).unwrap_err();

@@ -258,6 +258,9 @@ pub struct TaskStatus {
     pub priority: u32,
     /// Number of rows (m) it contributed.
     pub rows: u32,
+    /// Rank of its rows after projection onto the nullspace of every higher level (eq.
+    /// 26): how many of its directions can act; 0 = it has no effect.
+    pub projected_rank: u32,
     /// How many cycles old its newest contribution was.
     pub age_cycles: u32,
     /// ‖A_i q̇_v − λ_i‖ after combination.

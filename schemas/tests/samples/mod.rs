@@ -199,8 +199,8 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 compute_ns: 35_250,
                 deadline_misses: 3,
                 tasks: vec![
-                    TaskStatus { task_id: "tool-pose".into(), priority: 1, rows: 6, age_cycles: 0, residual: 1.2e-12, error_norm: 0.004 },
-                    TaskStatus { task_id: "Türgriff-λ".into(), priority: 2, rows: 2, age_cycles: 1, residual: 0.031, error_norm: 0.0123 },
+                    TaskStatus { task_id: "tool-pose".into(), priority: 1, rows: 6, projected_rank: 6, age_cycles: 0, residual: 1.2e-12, error_norm: 0.004 },
+                    TaskStatus { task_id: "Türgriff-λ".into(), priority: 2, rows: 2, projected_rank: 1, age_cycles: 1, residual: 0.031, error_norm: 0.0123 },
                 ],
                 rejected_total: 5,
                 rejected: vec![
