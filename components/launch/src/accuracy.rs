@@ -1,4 +1,4 @@
-//! Accuracy metrics of a run against ground truth (issue 5, metrics.json): the true tool
+//! Accuracy metrics of a run against ground truth (metrics.json): the true tool
 //! pose (Truth) against the σ_d of the set's first pose task, the commanded q̇_v, and the
 //! measured q against the joint limits.
 //!
@@ -31,7 +31,6 @@ use std::sync::{Arc, Mutex};
 use strata_bus::{Bus, BusError, Subscription};
 use strata_core::tasks::pose_error;
 use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec};
-use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
 use strata_schemas::{Command, Contribution, State, Truth};
 
 use crate::deploy::Deploy;
@@ -49,7 +48,7 @@ struct PoseReference {
 
 /// What the accuracy metrics accumulate (one per run).
 pub struct Accuracy {
-    model: RobotModel,
+    model: Arc<RobotModel>,
     limits: Vec<JointLimits>,
     /// World → robot base (Truth is in the world, tasks in the base frame).
     base_inv: Isometry3<f64>,
@@ -86,10 +85,10 @@ pub struct Accuracy {
 }
 
 impl Accuracy {
-    /// For `set`: the bundled LWR model (what lwr-sim runs), the base pose of its
+    /// For `set`: its robot model (what the hardware runs), the base pose of its
     /// `[hardware]` and the first (highest-priority) pose task, if any.
     pub fn new(set: &Deploy, duration_s: f64) -> Accuracy {
-        let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).expect("the bundled URDF parses");
+        let model = set.model.clone();
         let base_inv = strata_lwr_sim::node::NodeConfig::parse(&set.hardware_text)
             .ok()
             .and_then(|c| c.sim_config().ok())
@@ -99,7 +98,7 @@ impl Accuracy {
         for t in &set.tasks {
             // The deploy file was checked at load; a task that does not resolve has no σ_d.
             let Ok(raw) = strata_task::config::RawConfig::parse("deploy", &t.text) else { continue };
-            let Ok(tc) = raw.resolve(&model, Some(KUKA_LWR4_TOOL), Some(&t.id)) else { continue };
+            let Ok(tc) = raw.resolve(&model, None, Some(&t.id)) else { continue };
             if matches!(tc.spec.kind, TaskKind::Pose { .. }) && reference.as_ref().is_none_or(|(p, _)| tc.spec.priority < *p) {
                 reference = Some((tc.spec.priority, PoseReference { id: tc.id, spec: tc.spec, start: None, recent: Default::default() }));
             }
@@ -209,7 +208,7 @@ impl Accuracy {
         let start = *self.tool_start.get_or_insert(p);
         self.tool_max_displacement = self.tool_max_displacement.max((p - start).norm());
         let settled = t.time >= self.settle_s - 1e-9;
-        let f: f64 = t.contacts.iter().map(|c| c.force[0]).sum();
+        let f = crate::monitor::contact_force_x(t);
         if self.first_contact_s.is_none() && f > 0.0 {
             self.first_contact_s = Some(t.time);
         }
@@ -259,6 +258,14 @@ impl Accuracy {
         if ori_rows > 0 {
             self.ori_max = self.ori_max.max(ori.sqrt().to_degrees());
             self.ori_n += 1;
+        }
+    }
+
+    /// The metrics for metrics.json.
+    pub fn metrics(&self) -> serde_json::Map<String, serde_json::Value> {
+        match self.json() {
+            serde_json::Value::Object(m) => m,
+            _ => unreachable!("json! of an object literal"),
         }
     }
 
@@ -320,6 +327,7 @@ pub fn subscribe(bus: &Bus, accuracy: &Arc<Mutex<Accuracy>>) -> Result<Vec<Subsc
 mod tests {
     use super::*;
     use strata_core::kinematics::{forward_kinematics, frame_pose};
+    use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
     use strata_schemas::{ContactTruth, Matrix, Pose};
 
     const SET: &str = r#"name = "t"

@@ -1,26 +1,35 @@
-//! `strata add-task FILE.toml [--id ID]` and `strata remove-task ID` (DESIGN §6): change
-//! the task set of a running `strata run`.
+//! `strata add-task FILE.toml [--id ID]` and `strata remove-task ID` (docs/ARCHITECTURE.md
+//! §6, §9): change the task set of a running `strata run`.
 //!
 //! `strata run` serves two queryables while the set runs:
 //! - `strata/{robot}/launch/add-task`, payload JSON `{"file", "text", "id"}`: the task
 //!   file is checked exactly as a deploy file's `[[task]]` (same parser, resolved against
-//!   the bundled LWR-IV), written to `DIR/config/<id>.toml` and started as one more
+//!   the set's robot model), written to `DIR/config/<id>.toml` and started as one more
 //!   managed child `task-<id>` (stopped at the end of the run like the others). In
 //!   lockstep the combiner awaits a task that has just appeared only up to its
 //!   `--lockstep-timeout-ms`, so a newcomer joins without stalling the cycle.
 //! - `strata/{robot}/launch/remove-task`, payload: the id: SIGTERM to that child; the
 //!   combiner sees its liveliness token go.
 //!
-//! The commands find the set with `--run DIR` (the `DIR/endpoint` that `strata run`
-//! writes) or the usual `--connect ENDPOINT`. Exit status: 0 done; 2 bad input (a task
+//! The commands find the set with `--run DIR` (the `DIR/endpoint` and `DIR/robot` that
+//! `strata run` writes; `--robot` other than the default `lwr` overrides DIR/robot) or the
+//! usual `--connect ENDPOINT` and `--robot NAME`. `strata add-task` checks the file against
+//! the Model the running set's hardware serves before it asks the launcher. Exit status: 0 done; 2 bad input (a task
 //! file error names file:line: key, an unknown or duplicate id); 1 no running set answered.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::mpsc::{channel, Sender};
+use std::sync::Arc;
 use std::time::Duration;
 use strata_bus::{Bus, Service};
+use strata_core::RobotModel;
 use strata_runtime::BusArgs;
+
+/// `DIR/robot`: the robot name of the run in DIR.
+pub fn robot_file(dir: &Path) -> PathBuf {
+    dir.join("robot")
+}
 
 /// How long the launcher may take to answer a request.
 const ANSWER: Duration = Duration::from_secs(15);
@@ -65,23 +74,24 @@ pub struct RemoveArgs {
     pub target: Target,
 }
 
-/// Checks a task file as `strata run` checks a deploy file's task; returns its id.
-pub fn check_task(file: &str, text: &str, id: Option<&str>) -> Result<String, String> {
+/// Checks a task file as `strata run` checks a deploy file's task, against `model`
+/// (`tool_link`: the frame of a task that names none; `None` = the model's tip); returns
+/// its id.
+pub fn check_task(file: &str, text: &str, id: Option<&str>, model: &RobotModel, tool_link: Option<&str>) -> Result<String, String> {
     let cfg = strata_task::RawConfig::parse(file, text).map_err(|e| e.to_string())?;
-    let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
-        .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
-    let resolved = cfg.resolve(&model, Some(strata_robots::KUKA_LWR4_TOOL), id).map_err(|e| e.to_string())?;
+    let resolved = cfg.resolve(model, tool_link, id).map_err(|e| e.to_string())?;
     Ok(resolved.id)
 }
 
 /// Declares the two queryables; requests go to `tx` (the run's main loop answers them).
-pub fn serve(bus: &Bus, tx: Sender<Request>) -> Result<Vec<Service>, strata_bus::BusError> {
+/// Task files are checked against `model`, the set's robot.
+pub fn serve(bus: &Bus, tx: Sender<Request>, model: Arc<RobotModel>) -> Result<Vec<Service>, strata_bus::BusError> {
     let keys = bus.keys().clone();
     let add_tx = std::sync::Mutex::new(tx.clone());
     let add = bus.serve_text(&keys.launch("add-task"), move |payload| {
         let v: serde_json::Value = serde_json::from_str(payload).map_err(|e| format!("add-task: malformed request: {e}"))?;
         let (file, text) = (v["file"].as_str().unwrap_or("task"), v["text"].as_str().unwrap_or(""));
-        let id = check_task(file, text, v["id"].as_str())?;
+        let id = check_task(file, text, v["id"].as_str(), &model, None)?;
         let (reply, answer) = channel();
         add_tx
             .lock()
@@ -114,6 +124,13 @@ fn open(role: &str, t: &Target) -> Result<Bus, ExitCode> {
                 return Err(ExitCode::from(1));
             }
         }
+        // The run's robot, unless --robot names another than the default. (A run older
+        // than DIR/robot is the default's.)
+        if bus.robot == crate::deploy::DEFAULT_ROBOT {
+            if let Ok(name) = std::fs::read_to_string(robot_file(dir)) {
+                bus.robot = name.trim().to_owned();
+            }
+        }
     }
     bus.open().map_err(|e| {
         eprintln!("strata {role}: no running set: {e}");
@@ -121,11 +138,7 @@ fn open(role: &str, t: &Target) -> Result<Bus, ExitCode> {
     })
 }
 
-fn ask(role: &str, t: &Target, request: &str, payload: &str) -> ExitCode {
-    let bus = match open(role, t) {
-        Ok(b) => b,
-        Err(c) => return c,
-    };
+fn ask(role: &str, bus: &Bus, request: &str, payload: &str) -> ExitCode {
     let key = bus.keys().launch(request);
     match bus.query_text(&key, payload, ANSWER) {
         Ok(Some(Ok(text))) => {
@@ -157,13 +170,45 @@ pub fn add_task(args: AddArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    // Checked here first, so a bad file is reported without any set running.
-    if let Err(e) = check_task(&file, &text, args.id.as_deref()) {
+    // Parsed here first, so a malformed file is reported without any set running.
+    if let Err(e) = strata_task::RawConfig::parse(&file, &text) {
+        eprintln!("strata add-task: {e}");
+        return ExitCode::from(2);
+    }
+    let bus = match open("add-task", &args.target) {
+        Ok(b) => b,
+        Err(c) => return c,
+    };
+    // Then against the running set's robot, as its task process will resolve it.
+    let key = bus.keys().model();
+    let model = match bus.query::<strata_schemas::Model>(&key, ANSWER) {
+        Ok(Some(Ok(m))) => m,
+        Ok(Some(Err(e))) => {
+            eprintln!("strata add-task: the Model on {key} does not decode: {e}");
+            return ExitCode::from(1);
+        }
+        Ok(None) => {
+            eprintln!("strata add-task: no running set answered on {key} (start one with `strata run`; connect with --run DIR or --connect ENDPOINT)");
+            return ExitCode::from(1);
+        }
+        Err(e) => {
+            eprintln!("strata add-task: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let robot = match strata_task::node::robot_model(&model) {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("strata add-task: {e}");
+            return ExitCode::from(e.status());
+        }
+    };
+    if let Err(e) = check_task(&file, &text, args.id.as_deref(), &robot, Some(&model.tool_link)) {
         eprintln!("strata add-task: {e}");
         return ExitCode::from(2);
     }
     let payload = serde_json::json!({"file": file, "text": text, "id": args.id}).to_string();
-    ask("add-task", &args.target, "add-task", &payload)
+    ask("add-task", &bus, "add-task", &payload)
 }
 
 /// `strata remove-task`.
@@ -172,5 +217,8 @@ pub fn remove_task(args: RemoveArgs) -> ExitCode {
         eprintln!("strata remove-task: {}: {e}", args.id);
         return ExitCode::from(2);
     }
-    ask("remove-task", &args.target, "remove-task", &args.id)
+    match open("remove-task", &args.target) {
+        Ok(bus) => ask("remove-task", &bus, "remove-task", &args.id),
+        Err(c) => c,
+    }
 }

@@ -2,10 +2,12 @@
 //!
 //! ```toml
 //! name = "surface_tracking"
+//! robot = "lwr"                  # optional; the {robot} of every key expression
 //! duration_s = 20.0
 //! settle_s = 2.0                 # metrics on contact force start here (simulated s)
 //!
 //! [hardware]                     # exactly a `strata lwr-sim --config` file
+//! urdf = "robots/my_arm.urdf"    # optional, relative to this file; default the bundled LWR-IV
 //! q0 = [..]
 //! [hardware.controller]
 //! [hardware.scene]
@@ -28,9 +30,18 @@
 //! with their line numbers kept (other lines blanked) and checked by the component's own
 //! parser, so every error names the deploy file, the line and the key. A task that takes
 //! σ_d `from_constraint` must name the set's estimator.
+//!
+//! The robot is the hardware's: `[hardware] urdf` and `tool_link`
+//! ([`strata_lwr_sim::node::NodeConfig::robot`]); its model is built once here and every
+//! task is resolved against it, so that dimension and frame errors show before anything
+//! starts. A relative `urdf` is written into the cut-out hardware config as an absolute
+//! path (that config lives in another directory); nothing else of the text changes.
 
 use serde::Deserialize;
 use std::path::Path;
+use std::sync::Arc;
+use strata_core::RobotModel;
+use strata_lwr_sim::node::RobotDescription;
 use strata_task::RawConfig;
 use toml::{Spanned, Value};
 
@@ -38,6 +49,12 @@ use toml::{Spanned, Value};
 #[derive(Debug, Clone)]
 pub struct Deploy {
     pub name: String,
+    /// The robot name (`robot`, default `lwr`): the {robot} of every key expression.
+    pub robot_name: String,
+    /// The hardware's robot: URDF text, where it came from, tool link.
+    pub robot: RobotDescription,
+    /// The kinematic model of `robot`, built once for every collector.
+    pub model: Arc<RobotModel>,
     pub duration_s: f64,
     pub settle_s: f64,
     /// The `[hardware]` section as a `strata lwr-sim --config` file.
@@ -68,6 +85,8 @@ pub struct DeployTask {
 #[serde(deny_unknown_fields)]
 struct RawDeploy {
     name: Spanned<String>,
+    #[serde(default)]
+    robot: Option<Spanned<String>>,
     duration_s: Spanned<f64>,
     #[serde(default)]
     settle_s: Option<Spanned<f64>>,
@@ -98,100 +117,44 @@ struct RawCombiner {
 
 use strata_runtime::line_of;
 
-/// A table header line: (array?, dotted name, the rest of the line after the brackets).
-fn header(line: &str) -> Option<(bool, String, String)> {
-    let t = line.trim_start();
-    let (array, body) = if let Some(b) = t.strip_prefix("[[") {
-        (true, b)
-    } else if let Some(b) = t.strip_prefix('[') {
-        (false, b)
-    } else {
-        return None;
-    };
-    let close = if array { "]]" } else { "]" };
-    let end = body.find(close)?;
-    let name: String = body[..end].split('.').map(|p| p.trim()).collect::<Vec<_>>().join(".");
-    let first = name.chars().next()?;
-    if !(first.is_ascii_alphabetic() || first == '_') || !name.chars().all(|c| c.is_ascii_alphanumeric() || "_-.".contains(c)) {
-        return None;
+mod sections;
+use sections::sections;
+
+/// The robot name when a deploy file gives none.
+pub const DEFAULT_ROBOT: &str = "lwr";
+
+/// The line number (1-based) of `key = ..` before the first table header of a cut-out
+/// section (its own header is blank there, its sub-tables are `[scene]` …).
+fn root_key_line(text: &str, key: &str) -> Option<usize> {
+    for (i, l) in text.lines().enumerate() {
+        let t = l.trim_start();
+        if t.starts_with('[') {
+            return None;
+        }
+        if !t.starts_with('#') && t.split_once('=').is_some_and(|(k, _)| k.trim() == key) {
+            return Some(i + 1);
+        }
     }
-    Some((array, name, body[end + close.len()..].to_owned()))
+    None
 }
 
-/// Which section a line belongs to.
-#[derive(Clone, Copy, PartialEq)]
-enum Owner {
-    Root,
-    Hardware,
-    Estimator,
-    Task(usize),
-}
-
-/// The `[hardware]` and `[[task]]` sections: each as (text with the file's line numbers,
-/// other lines blank; the same as a stand-alone file).
-/// (text with the deploy file's line numbers, stand-alone text) of one section.
-type Section = (String, String);
-
-fn sections(text: &str) -> (Option<Section>, Option<Section>, Vec<Section>) {
-    let lines: Vec<&str> = text.lines().collect();
-    let mut owner = Owner::Root;
-    let mut owners = Vec::with_capacity(lines.len());
-    let mut rewritten: Vec<Option<String>> = Vec::with_capacity(lines.len());
-    let mut tasks = 0;
-    let mut hardware = false;
-    let mut estimator = false;
-    for l in &lines {
-        let mut new = None;
-        if let Some((array, name, rest)) = header(l) {
-            let wrap = |n: &str| if array { format!("[[{n}]]{rest}") } else { format!("[{n}]{rest}") };
-            if name == "hardware" && !array {
-                owner = Owner::Hardware;
-                hardware = true;
-                new = Some(String::new());
-            } else if let Some(sub) = name.strip_prefix("hardware.") {
-                owner = Owner::Hardware;
-                hardware = true;
-                new = Some(wrap(sub));
-            } else if name == "estimator" && !array {
-                owner = Owner::Estimator;
-                estimator = true;
-                new = Some(String::new());
-            } else if let (Some(sub), false) = (name.strip_prefix("estimator."), array) {
-                owner = Owner::Estimator;
-                estimator = true;
-                new = Some(format!("[{sub}]{rest}"));
-            } else if name == "task" && array {
-                owner = Owner::Task(tasks);
-                tasks += 1;
-                new = Some(String::new());
-            } else if let (Some(sub), Owner::Task(_)) = (name.strip_prefix("task."), owner) {
-                new = Some(wrap(sub));
-            } else {
-                owner = Owner::Root;
+/// `text` (a stand-alone section) with its root `urdf = ..` line replaced by
+/// `urdf = "<absolute>"`; every other line byte for byte as it was, the line count too.
+fn with_absolute_urdf(text: &str, absolute: &Path) -> Option<String> {
+    let line = root_key_line(text, "urdf")?;
+    let value = toml::Value::String(absolute.display().to_string()).to_string();
+    let mut out = String::with_capacity(text.len() + value.len());
+    for (i, l) in text.split_inclusive('\n').enumerate() {
+        if i + 1 == line {
+            out.push_str(&format!("urdf = {value}"));
+            if l.ends_with('\n') {
+                out.push('\n');
             }
+        } else {
+            out.push_str(l);
         }
-        owners.push(owner);
-        rewritten.push(new);
     }
-    let build = |who: Owner| {
-        let mut padded = String::new();
-        let mut plain = String::new();
-        for (i, l) in lines.iter().enumerate() {
-            if owners[i] == who {
-                let line = rewritten[i].clone().unwrap_or_else(|| l.to_string());
-                padded.push_str(&line);
-                if rewritten[i].as_deref() != Some("") {
-                    plain.push_str(&line);
-                    plain.push('\n');
-                }
-            }
-            padded.push('\n');
-        }
-        (padded, plain.trim_start_matches('\n').to_owned())
-    };
-    let hw = hardware.then(|| build(Owner::Hardware));
-    let est = estimator.then(|| build(Owner::Estimator));
-    (hw, est, (0..tasks).map(|i| build(Owner::Task(i))).collect())
+    Some(out)
 }
 
 /// σ_d along base x of a wrench task whose subspace contains x.
@@ -231,6 +194,13 @@ impl Deploy {
         })?;
         let name = raw.name.get_ref().clone();
         strata_bus::keys::check_id(&name).map_err(|e| at(raw.name.span(), "name", &e))?;
+        let robot_name = match &raw.robot {
+            Some(r) => {
+                strata_bus::keys::check_id(r.get_ref()).map_err(|e| at(r.span(), "robot", &e))?;
+                r.get_ref().clone()
+            }
+            None => DEFAULT_ROBOT.to_owned(),
+        };
         let duration_s = *raw.duration_s.get_ref();
         if !(duration_s.is_finite() && duration_s > 0.0) {
             return Err(at(raw.duration_s.span(), "duration_s", "expected a positive number of seconds"));
@@ -259,9 +229,18 @@ impl Deploy {
             None => 0.3,
         };
         let (hw, est, task_sections) = sections(text);
-        let (hw_padded, hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
+        let (hw_padded, mut hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
         let node = strata_lwr_sim::node::NodeConfig::parse(&hw_padded).map_err(|e| format!("{file}{e}"))?;
         node.sim_config().map_err(|e| format!("{file}: hardware{e}"))?;
+        let dir = Path::new(file).parent().unwrap_or(Path::new(""));
+        let urdf_at = || root_key_line(&hw_padded, "urdf").map(|l| format!("{file}:{l}")).unwrap_or_else(|| file.to_owned());
+        let robot = node.robot(dir).map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
+        let model = robot.model().map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
+        if let Some(urdf) = node.urdf.as_ref().filter(|u| u.is_relative()) {
+            let absolute = std::fs::canonicalize(dir.join(urdf)).map_err(|e| format!("{}: hardware.urdf: {}: {e}", urdf_at(), urdf.display()))?;
+            hardware_text = with_absolute_urdf(&hardware_text, &absolute)
+                .ok_or_else(|| format!("{}: hardware.urdf: write it as a key of [hardware] (urdf = \"...\")", urdf_at()))?;
+        }
         let contact_scene = node.scene != strata_lwr_sim::SceneConfig::FreeSpace;
         if task_sections.len() != raw.task.len() {
             return Err(format!("{file}: task: write every task as a [[task]] table (with [task.subspace], [task.desired] …), not inline"));
@@ -269,10 +248,6 @@ impl Deploy {
         if raw.task.is_empty() {
             return Err(format!("{file}: task: a set needs at least one [[task]]"));
         }
-        // The simulator always runs the bundled LWR-IV: resolve every task against it, so
-        // that dimension and frame errors also show before anything starts.
-        let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
-            .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
         let estimator = match &est {
             Some((padded, plain)) => {
                 let c = strata_estimator::config::Config::parse(file, padded).map_err(|e| e.to_string())?;
@@ -283,7 +258,7 @@ impl Deploy {
         let mut tasks: Vec<DeployTask> = Vec::new();
         for (padded, plain) in &task_sections {
             let cfg = RawConfig::parse(file, padded).map_err(|e| e.to_string())?;
-            let resolved = cfg.resolve(&model, Some(strata_robots::KUKA_LWR4_TOOL), None).map_err(|e| e.to_string())?;
+            let resolved = cfg.resolve(&model, None, None).map_err(|e| e.to_string())?;
             if let Some(fc) = &resolved.from_constraint {
                 match &estimator {
                     Some((id, _)) if *id == fc.estimator => {}
@@ -299,7 +274,22 @@ impl Deploy {
             tasks.push(DeployTask { id: cfg.id.clone(), priority: cfg.priority, text: plain.clone() });
         }
         let force_target_n = raw.task.iter().find_map(force_target);
-        Ok(Deploy { name, duration_s, settle_s, hardware_text, method, max_age, blend_s, tasks, force_target_n, contact_scene, estimator })
+        Ok(Deploy {
+            name,
+            robot_name,
+            robot,
+            model: Arc::new(model),
+            duration_s,
+            settle_s,
+            hardware_text,
+            method,
+            max_age,
+            blend_s,
+            tasks,
+            force_target_n,
+            contact_scene,
+            estimator,
+        })
     }
 }
 
@@ -369,5 +359,38 @@ mod tests {
         let bad = SET.replace("q0 =", "qq0 =");
         let e = Deploy::parse("s.toml", &bad).unwrap_err();
         assert!(e.starts_with("s.toml:5:") && e.contains("qq0"), "{e}");
+    }
+
+    #[test]
+    fn the_robot_name_defaults_to_lwr_and_is_checked() {
+        assert_eq!(Deploy::parse("s.toml", SET).unwrap().robot_name, "lwr");
+        let named = format!("robot = \"arm2\"\n{SET}");
+        assert_eq!(Deploy::parse("s.toml", &named).unwrap().robot_name, "arm2");
+        let e = Deploy::parse("s.toml", &format!("robot = \"a/b\"\n{SET}")).unwrap_err();
+        assert!(e.starts_with("s.toml:1: robot:"), "{e}");
+    }
+
+    /// Without `urdf` the cut-out hardware config is the section's text as it was; with a
+    /// relative one, only that line changes, to the absolute path.
+    #[test]
+    fn a_relative_urdf_becomes_absolute_in_the_hardware_config() {
+        let plain = "q0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2, 0.0]\n[scene]\nkind = \"flexible_surface\"\n\n";
+        let d = Deploy::parse("s.toml", SET).unwrap();
+        assert_eq!(d.hardware_text, plain);
+        assert_eq!(d.robot.source, strata_robots::KUKA_LWR4_FILE);
+        let dir = std::env::temp_dir().join(format!("strata-deploy-urdf-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("arms")).unwrap();
+        std::fs::write(dir.join("arms/a.urdf"), strata_robots::KUKA_LWR4_URDF).unwrap();
+        let file = dir.join("s.toml").display().to_string();
+        let set = SET.replace("[hardware]\n", "[hardware]\nurdf = \"arms/a.urdf\"  # a copy\n");
+        let d = Deploy::parse(&file, &set).unwrap();
+        let absolute = std::fs::canonicalize(dir.join("arms/a.urdf")).unwrap();
+        assert_eq!(d.hardware_text, format!("urdf = \"{}\"\n{plain}", absolute.display()));
+        assert_eq!(d.model.dof(), 7);
+        let node = strata_lwr_sim::node::NodeConfig::parse(&d.hardware_text).unwrap();
+        assert_eq!(node.urdf.as_deref(), Some(absolute.as_path()));
+        let e = Deploy::parse(&file, &set.replace("arms/a.urdf", "arms/none.urdf")).unwrap_err();
+        assert!(e.starts_with(&format!("{file}:5: hardware.urdf:")) && e.contains("arms/none.urdf"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

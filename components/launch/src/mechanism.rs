@@ -1,4 +1,4 @@
-//! Door and drawer figures of `strata run` (issue 6, Table VI): how far the mechanism
+//! Door and drawer figures of `strata run` (Table VI): how far the mechanism
 //! opened, how well the estimator's d matched the true allowed direction, and the
 //! internal force — the grasp force orthogonal to the true allowed direction.
 //!
@@ -14,7 +14,7 @@ use strata_lwr_sim::scene::Mechanism;
 use strata_lwr_sim::SceneConfig;
 use strata_schemas::{Constraint, State, Truth};
 
-/// The opening the issue asks for: 60° for a door, 0.25 m for a drawer.
+/// The opening a run must reach: 60° for a door, 0.25 m for a drawer.
 pub const DOOR_GOAL_DEG: f64 = 60.0;
 pub const DRAWER_GOAL_M: f64 = 0.25;
 /// The estimate error counts after this much handle travel (m).
@@ -61,8 +61,8 @@ pub struct Row {
 
 impl Tracker {
     /// A tracker for a set whose scene is a door or a drawer (`None` otherwise).
-    /// `hardware_text` is the set's `[hardware]` section.
-    pub fn for_set(hardware_text: &str, estimator: Option<String>, duration: f64) -> Result<Option<Tracker>, String> {
+    /// `hardware_text` is the set's `[hardware]` section, `model` its robot's model.
+    pub fn for_set(hardware_text: &str, model: &strata_core::RobotModel, estimator: Option<String>, duration: f64) -> Result<Option<Tracker>, String> {
         let node = strata_lwr_sim::node::NodeConfig::parse(hardware_text)?;
         let sim = node.sim_config()?;
         let (object, revolute) = match &node.scene {
@@ -71,10 +71,8 @@ impl Tracker {
             _ => return Ok(None),
         };
         let q0 = node.q0.clone().unwrap_or_else(|| node.scene.suggested_q0().to_vec());
-        let model = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
-            .map_err(|e| format!("the bundled LWR-IV URDF: {e}"))?;
         let mount = sim.base_pose.isometry();
-        let tool = mount * strata_core::kinematics::pose(&model, &q0, model.tip);
+        let tool = mount * strata_core::kinematics::pose(model, &q0, model.tip);
         let Some(mechanism) = node.scene.mechanism(&mount, &tool.translation.vector).map_err(|e| e.to_string())? else {
             return Ok(None);
         };

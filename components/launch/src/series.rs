@@ -58,8 +58,9 @@ impl RunSeries {
     }
 
     /// Writes `force.png` (contact scenes), `task_errors.png`, `qdot_v.png` and
-    /// `joints.png` into `dir`; returns the files written.
-    pub fn write_plots(&self, dir: &Path, force_target_n: Option<f64>, contact: bool) -> Result<Vec<PathBuf>, String> {
+    /// `joints.png` (with the joint limits of `model`) into `dir`; returns the files
+    /// written.
+    pub fn write_plots(&self, dir: &Path, model: &strata_core::RobotModel, force_target_n: Option<f64>, contact: bool) -> Result<Vec<PathBuf>, String> {
         let mut written = Vec::new();
         let t1 = self.duration_s;
         let mut put = |name: &str, charts: Vec<Chart>, size: (u32, u32)| -> Result<(), String> {
@@ -96,9 +97,7 @@ impl RunSeries {
             vec![Chart::new("Virtual joint velocity ‖q̇_v‖ (Command)", "time (s)", "‖q̇_v‖ (rad/s)", vec![Line::new("‖q̇_v‖", self.qdot_v_norm())])],
             SIZE,
         )?;
-        let limits = strata_core::RobotModel::from_urdf_str(strata_robots::KUKA_LWR4_URDF, None, Some(strata_robots::KUKA_LWR4_TOOL))
-            .map(|m| m.limits())
-            .unwrap_or_default();
+        let limits = model.limits();
         let n = self.q.first().map(|(_, q)| q.len()).unwrap_or(0);
         let charts: Vec<Chart> = (0..n)
             .map(|j| {

@@ -1,0 +1,253 @@
+//! What the launcher's own subscriptions see: the progress line's time, cycles, tasks and
+//! contact force; the States (run length, settling, refused commands); the combiner's
+//! Status; the task contributions' error norms; the force statistics. The bus closures
+//! only forward into [`Monitor`], whose methods do the arithmetic.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
+use strata_bus::{Bus, BusError, Role, Subscription};
+use strata_schemas::{Contribution, State, Status, Truth};
+
+/// The contact force along base x of a Truth: the sum over the scene's objects of the
+/// force on each (the `force_*` metrics, the progress line, first contact).
+pub fn contact_force_x(t: &Truth) -> f64 {
+    t.contacts.iter().map(|c| c.force[0]).sum()
+}
+
+/// The contact force along base x over the measured window (after settling, up to the
+/// end of the run).
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct ForceStats {
+    /// Σ (f − σ_d)² (only when the set has a force target).
+    pub sq: f64,
+    pub sum: f64,
+    pub n: u64,
+    /// Samples with f > 0.
+    pub positive: u64,
+    pub min: f64,
+    pub max: f64,
+}
+
+impl ForceStats {
+    /// One sample `f`, against `target` if the set has one.
+    pub fn add(&mut self, f: f64, target: Option<f64>) {
+        if let Some(target) = target {
+            self.sq += (f - target) * (f - target);
+        }
+        self.sum += f;
+        self.n += 1;
+        if f > 0.0 {
+            self.positive += 1;
+        }
+        if self.n == 1 {
+            (self.min, self.max) = (f, f);
+        }
+        self.min = self.min.min(f);
+        self.max = self.max.max(f);
+    }
+}
+
+/// Per task: its priority and the error norm of every contribution, by the seq of the
+/// State it answers.
+pub type TaskErrors = BTreeMap<String, (u32, BTreeMap<u64, f64>)>;
+
+/// What the launcher's own subscriptions saw.
+#[derive(Debug, Default)]
+pub struct Monitor {
+    /// Run length (simulated s) and settling time; the force target of the set.
+    duration: f64,
+    settle: f64,
+    force_target: Option<f64>,
+    pub time: f64,
+    pub states: u64,
+    pub hardware_rejected: u64,
+    pub status: Option<Status>,
+    pub alive: BTreeSet<String>,
+    /// Contact force along base x of the newest Truth.
+    pub contact_force_x: f64,
+    pub force: ForceStats,
+    /// seq of the first State at or past the end / the settling time.
+    pub end_seq: Option<u64>,
+    pub settle_seq: Option<u64>,
+    /// States with time ≤ duration.
+    pub ticks: u64,
+    pub contributions: TaskErrors,
+    /// Newest State and Truth seq seen (a repeated seq is counted once).
+    last_state_seq: Option<u64>,
+    last_truth_seq: Option<u64>,
+}
+
+impl Monitor {
+    /// For a run of `duration` s whose metrics start at `settle` s; `force_target`: σ_d
+    /// of the set's force task along base x, if any.
+    pub fn new(duration: f64, settle: f64, force_target: Option<f64>) -> Monitor {
+        Monitor { duration, settle, force_target, ..Default::default() }
+    }
+
+    pub fn on_state(&mut self, st: &State) {
+        self.time = self.time.max(st.time);
+        self.states += 1;
+        if self.last_state_seq.is_some_and(|s| st.seq <= s) {
+            return;
+        }
+        self.last_state_seq = Some(st.seq);
+        if st.time <= self.duration + 1e-9 {
+            self.ticks += 1;
+        }
+        if self.end_seq.is_none() && st.time >= self.duration - 1e-9 {
+            self.end_seq = Some(st.seq);
+        }
+        if self.settle_seq.is_none() && st.time >= self.settle - 1e-9 {
+            self.settle_seq = Some(st.seq);
+        }
+        if st.flags & State::COMMAND_REJECTED != 0 {
+            self.hardware_rejected += 1;
+        }
+    }
+
+    pub fn on_status(&mut self, st: Status) {
+        self.status = Some(st);
+    }
+
+    pub fn on_truth(&mut self, t: &Truth) {
+        let f = contact_force_x(t);
+        if self.last_truth_seq.is_some_and(|s| t.seq <= s) {
+            return;
+        }
+        self.last_truth_seq = Some(t.seq);
+        self.contact_force_x = f;
+        if t.time >= self.settle && t.time <= self.duration + 1e-9 {
+            self.force.add(f, self.force_target);
+        }
+    }
+
+    pub fn on_contribution(&mut self, c: &Contribution) {
+        let e = self.contributions.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
+        e.0 = c.priority;
+        e.1.insert(c.state_seq, c.error_norm);
+    }
+
+    pub fn on_alive(&mut self, id: String, alive: bool) {
+        if alive {
+            self.alive.insert(id);
+        } else {
+            self.alive.remove(&id);
+        }
+    }
+
+    /// (cycles, deadline misses) of the newest Status.
+    pub fn cycles(&self) -> (u64, u64) {
+        self.status.as_ref().map(|s| (s.cycles, s.deadline_misses)).unwrap_or((0, 0))
+    }
+
+    /// The progress line.
+    pub fn progress_line(&self) -> String {
+        let (cycles, misses) = self.cycles();
+        format!(
+            "t {:6.2}/{:.2} s  cycles {cycles}  tasks {}  deadline misses {misses}  contact {:6.2} N",
+            self.time.min(self.duration),
+            self.duration,
+            self.alive.len(),
+            self.contact_force_x
+        )
+    }
+}
+
+/// Subscribes `monitor` to State, Status, Truth, every task's Contribution and the tasks'
+/// liveliness.
+pub fn subscribe(bus: &Bus, monitor: &Arc<Mutex<Monitor>>) -> Result<Vec<Subscription>, BusError> {
+    let m = monitor.clone();
+    let states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| {
+        if let Ok(st) = r.message {
+            m.lock().unwrap().on_state(&st);
+        }
+    });
+    let m = monitor.clone();
+    let status = bus.subscribe::<Status, _>(&bus.keys().status(), move |r| {
+        if let Ok(st) = r.message {
+            m.lock().unwrap().on_status(st);
+        }
+    });
+    let m = monitor.clone();
+    let truths = bus.subscribe::<Truth, _>(&bus.keys().truth(), move |r| {
+        if let Ok(t) = r.message {
+            m.lock().unwrap().on_truth(&t);
+        }
+    });
+    let m = monitor.clone();
+    let contributions = bus.subscribe::<Contribution, _>(&bus.keys().all_tasks(), move |r| {
+        if let Ok(c) = r.message {
+            m.lock().unwrap().on_contribution(&c);
+        }
+    });
+    let m = monitor.clone();
+    let alive = bus.watch_alive(Some(Role::Task), move |l| m.lock().unwrap().on_alive(l.id, l.alive));
+    [states, status, truths, contributions, alive].into_iter().collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Isometry3 as Isometry;
+    use strata_schemas::{ContactTruth, Pose};
+
+    fn truth(seq: u64, time: f64, forces: &[f64]) -> Truth {
+        Truth {
+            seq,
+            time,
+            tool_pose: Pose::from_isometry(&Isometry::identity()),
+            contacts: forces
+                .iter()
+                .map(|f| ContactTruth { object: "o".into(), force: [*f, 9.0, 9.0], torque: [0.0; 3] })
+                .collect(),
+            objects: vec![],
+        }
+    }
+
+    #[test]
+    fn the_contact_force_sums_x_over_the_objects() {
+        assert_eq!(contact_force_x(&truth(0, 0.0, &[1.5, -0.5, 2.0])), 3.0);
+        assert_eq!(contact_force_x(&truth(0, 0.0, &[])), 0.0);
+    }
+
+    /// Force statistics count Truths from settle_s to the end, each seq once.
+    #[test]
+    fn force_statistics_over_the_settled_window() {
+        let mut m = Monitor::new(1.0, 0.5, Some(8.0));
+        for (seq, time, f) in [(0, 0.2, 100.0), (1, 0.5, 6.0), (2, 0.75, 10.0), (2, 0.75, 50.0), (3, 1.0, -1.0), (4, 1.2, 70.0)] {
+            m.on_truth(&truth(seq, time, &[f]));
+        }
+        let s = &m.force;
+        assert_eq!((s.n, s.positive, s.min, s.max), (3, 2, -1.0, 10.0));
+        assert_eq!(s.sum, 15.0);
+        assert_eq!(s.sq, 4.0 + 4.0 + 81.0);
+        assert_eq!(m.contact_force_x, 70.0, "the newest Truth, also after the end");
+    }
+
+    #[test]
+    fn states_mark_settling_the_end_and_refused_commands() {
+        use strata_schemas::Matrix;
+        let st = |seq: u64, time: f64, flags: u32| State {
+            seq,
+            time,
+            command_seq: 0,
+            q: vec![],
+            qdot: vec![],
+            q_v: vec![],
+            tau_measured: vec![],
+            wrench: [0.0; 6],
+            tool_pose: Pose::from_isometry(&Isometry::identity()),
+            tool_pose_virtual: Pose::from_isometry(&Isometry::identity()),
+            jacobian: Matrix { rows: 0, cols: 0, data: vec![] },
+            jacobian_virtual: Matrix { rows: 0, cols: 0, data: vec![] },
+            flags,
+        };
+        let mut m = Monitor::new(1.0, 0.5, None);
+        for (seq, time, flags) in [(1, 0.25, 0), (2, 0.5, State::COMMAND_REJECTED), (2, 0.5, 0), (3, 1.0, 0), (4, 1.25, 0)] {
+            m.on_state(&st(seq, time, flags));
+        }
+        assert_eq!((m.states, m.ticks, m.settle_seq, m.end_seq, m.hardware_rejected), (5, 3, Some(2), Some(3), 1));
+        assert_eq!(m.time, 1.25);
+        assert!(m.progress_line().starts_with("t   1.00/1.00 s  cycles 0  tasks 0"), "{}", m.progress_line());
+    }
+}
