@@ -65,7 +65,7 @@ fn the_python_weak_joint_task_unloads_joint_6_and_leaves_the_pose_task_alone() {
 
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/python/weak_joint_task.py");
     let python = Command::new("python3")
-        .args([script, "--connect", &set.endpoint, "--id", "weak_joint", "--priority", "2", "--joint", "6"])
+        .args([script, "--connect", &set.endpoint, "--id", "weak_joint", "--priority", "2", "--joint", "6", "--lockstep"])
         .stdout(Stdio::null())
         .spawn()
         .unwrap_or_else(|e| panic!("cannot run python3 {script}: {e} (tests/run_all.sh installs it in .venv)"));

@@ -34,9 +34,12 @@ class WeakJointTaskTest(unittest.TestCase):
         ss.encode(c)  # a valid message
 
     def test_arguments_are_checked(self):
-        for bad in (["--priority", "0"], ["--gain", "-1"], ["--id", "a/b"]):
+        for bad in (["--priority", "0"], ["--gain", "-1"], ["--id", "a/b"], ["--id", ""], ["--id", "a\tb"], ["--id", "a@b"]):
             with self.assertRaises(SystemExit):
                 wj.parse_args(bad)
+        self.assertEqual(wj.parse_args(["--id", "Türgriff-λ_2.x"]).id, "Türgriff-λ_2.x")
+        self.assertFalse(wj.parse_args([]).lockstep)
+        self.assertTrue(wj.parse_args(["--lockstep"]).lockstep)
 
 
 if __name__ == "__main__":

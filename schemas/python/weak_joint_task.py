@@ -7,11 +7,14 @@ It keeps the static torque of one joint at σ_d (0 by default), as a joint torqu
     A = Sᵀ K = K_j e_jᵀ,   σ = K_j (q_v,j − q_j),   η = −K_j q̇_j,
     λ = Λ (σ_d − σ) − η.
 
-Every State on ``strata/{robot}/state`` is answered with a Contribution on
-``strata/{robot}/tasks/{id}`` stamped with the State's seq, and the task holds the
-liveliness token ``strata/{robot}/alive/task/{id}`` while it runs. K comes from the
-hardware's Model (``strata/{robot}/model``). Needs eclipse-zenoh 1.10.2 and this
-folder's ``strata_schemas``; nothing else.
+It follows "Writing a subtask in any language" in schemas/README.md step by step: K
+from the hardware's Model (``strata/{robot}/model``, queried until it answers), the
+liveliness token ``strata/{robot}/alive/task/{id}`` before the first Contribution, every
+State on ``strata/{robot}/state`` answered once on ``strata/{robot}/tasks/{id}`` with
+its seq (a repeated State gets the same bytes again: the answer is a function of the
+State alone), the publisher settings of realtime or, with ``--lockstep``, lockstep, and
+on SIGINT/SIGTERM: stop answering, then withdraw the token. Needs eclipse-zenoh 1.10.2
+and this folder's ``strata_schemas``; nothing else.
 
     python3 schemas/python/weak_joint_task.py --connect tcp/127.0.0.1:7447 --joint 6
 """
@@ -23,6 +26,7 @@ import os
 import signal
 import sys
 import threading
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -58,13 +62,15 @@ def parse_args(argv):
     p.add_argument("--joint", type=int, default=6, help="1-based joint number (Table VI: 6)")
     p.add_argument("--gain", type=float, default=1.0, help="Λ (Table VI: 1)")
     p.add_argument("--torque", type=float, default=0.0, help="σ_d in Nm (Table VI: 0)")
+    p.add_argument("--lockstep", action="store_true", help="publish without ever dropping (a lockstep set)")
+    p.add_argument("--model-timeout", type=float, default=30.0, help="how long to wait for the Model (s)")
     args = p.parse_args(argv)
     if args.priority < 1:
         p.error(f"--priority {args.priority}: 1 is the highest")
     if not (args.gain > 0 and math.isfinite(args.gain)):
         p.error(f"--gain {args.gain} is not a positive number")
-    if any(c in args.id for c in "/*$?#@ ") or not args.id:
-        p.error(f"--id {args.id!r} is not a key chunk")
+    if not args.id or any(c in "/*$?#@" or c.isspace() for c in args.id):
+        p.error(f"--id {args.id!r} is not a key chunk (empty, or holds one of / * $ ? # @ or whitespace)")
     return args
 
 
@@ -77,24 +83,38 @@ def main(argv=None):
     session = zenoh.open(config)
     root = f"strata/{args.robot}"
 
-    stiffness = None
-    for _ in range(100):
+    # The Model: a query of 0.5 s, 0.1 s apart, until one answers or the timeout passes.
+    model = None
+    deadline = time.monotonic() + args.model_timeout
+    while model is None:
         for reply in session.get(f"{root}/model", timeout=0.5):
             if reply.ok is not None:
-                model = ss.decode(ss.Model, reply.ok.payload.to_bytes())
-                stiffness = list(model.stiffness)
+                try:
+                    model = ss.decode(ss.Model, reply.ok.payload.to_bytes())
+                except ss.DecodeError as e:
+                    print(f"weak_joint_task: the Model on {root}/model does not decode: {e}", file=sys.stderr)
+                    return 1
                 break
-        if stiffness is not None:
-            break
-    if stiffness is None:
-        print(f"weak_joint_task: no Model on {root}/model", file=sys.stderr)
-        return 1
+        if model is None:
+            if time.monotonic() > deadline:
+                print(f"weak_joint_task: no Model on {root}/model within {args.model_timeout} s", file=sys.stderr)
+                return 1
+            time.sleep(0.1)
+    stiffness = list(model.stiffness)
     joint = args.joint - 1
     if not 0 <= joint < len(stiffness):
         print(f"weak_joint_task: --joint {args.joint} is not a joint of this {len(stiffness)}-joint robot", file=sys.stderr)
         return 2
 
-    publisher = session.declare_publisher(f"{root}/tasks/{args.id}", express=True)
+    # Reliable (zenoh's default), express, real-time priority; Drop in realtime (a late
+    # answer is worthless), Block in lockstep (every answer is waited for).
+    publisher = session.declare_publisher(
+        f"{root}/tasks/{args.id}",
+        express=True,
+        priority=zenoh.Priority.REAL_TIME,
+        congestion_control=zenoh.CongestionControl.BLOCK if args.lockstep else zenoh.CongestionControl.DROP,
+    )
+    # The token first, then the answers.
     token = session.liveliness().declare_token(f"{root}/alive/task/{args.id}")
 
     def on_state(sample):
@@ -112,6 +132,7 @@ def main(argv=None):
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     stop.wait()
+    # Leave: stop answering, then withdraw the token.
     subscriber.undeclare()
     token.undeclare()
     session.close()

@@ -10,4 +10,4 @@
 pub mod machine;
 pub mod node;
 
-pub use machine::{Combiner, Config, Cycle, Refusal};
+pub use machine::{Combined, Combiner, Config, Refusal};

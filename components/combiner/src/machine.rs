@@ -48,9 +48,9 @@
 //! A State whose seq is lower than the previous one means the hardware started over: the
 //! machine forgets every contribution and q_v (which restarts from that State's q).
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DVector;
 use std::collections::BTreeMap;
-use strata_core::hierarchy::{integrate, LimitState, MAX_MAGNITUDE};
+use strata_core::hierarchy::{integrate, projected_ranks, LimitState, StackError, MAX_MAGNITUDE};
 use strata_core::{solve, stack_levels, HierarchyOptions, JointLimits, Method, TaskRows};
 use strata_schemas::{Command, Contribution, Invalid, Rejection, State, Status, TaskStatus};
 
@@ -97,9 +97,9 @@ impl std::fmt::Display for Refusal {
     }
 }
 
-/// What one cycle produced.
+/// What one cycle produced: the combined Command and the changes of the live set.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Cycle {
+pub struct Combined {
     /// The command for the hardware (seq = the State's seq).
     pub command: Command,
     /// The live tasks of this cycle, by id.
@@ -152,7 +152,10 @@ pub struct Combiner {
     cycles: u64,
     last_seq: Option<u64>,
     live: Vec<String>,
+    /// Diagnostics of the latest cycle's tasks; `projected_rank` is filled in by
+    /// [`Combiner::status`] from `report_rows` (same order).
     report: Vec<TaskStatus>,
+    report_rows: Vec<TaskRows>,
     rejections: BTreeMap<(String, &'static str), (String, u64)>,
     rejected_total: u64,
     deadline_misses: u64,
@@ -189,6 +192,7 @@ impl Combiner {
             last_seq: None,
             live: Vec::new(),
             report: Vec::new(),
+            report_rows: Vec::new(),
             rejections: BTreeMap::new(),
             rejected_total: 0,
             deadline_misses: 0,
@@ -317,37 +321,36 @@ impl Combiner {
         }
     }
 
-    fn rows(&self, set: &SetKey) -> Vec<TaskRows> {
+    /// The newest contribution of each task of `set` that has one, with its id.
+    fn rows<'s>(&self, set: &'s SetKey) -> (Vec<&'s str>, Vec<TaskRows>) {
         set.iter()
             .filter_map(|(id, _)| {
                 let c = self.tasks.get(id)?.latest.as_ref()?;
-                Some(TaskRows {
-                    priority: c.priority,
-                    a: DMatrix::from_row_slice(c.a.rows as usize, c.a.cols as usize, &c.a.data),
-                    lambda: DVector::from_column_slice(&c.lambda),
-                })
+                Some((id.as_str(), TaskRows { priority: c.priority, a: c.a.to_dmatrix(), lambda: DVector::from_column_slice(&c.lambda) }))
             })
-            .collect()
+            .unzip()
     }
 
-    fn solve_set(&self, set: &SetKey, q_v: &[f64]) -> DVector<f64> {
+    /// Eq. 26/27 for one task set. Contributions are checked on arrival against everything
+    /// `stack_levels` refuses, so an error here means a checked input slipped through: it
+    /// is returned (the cycle is refused and logged), never replaced by a zero velocity.
+    fn solve_set(&self, set: &SetKey, q_v: &[f64]) -> Result<DVector<f64>, String> {
         let n = self.dof();
-        let rows = self.rows(set);
+        let (ids, rows) = self.rows(set);
         if rows.is_empty() {
-            return DVector::zeros(n);
+            return Ok(DVector::zeros(n));
         }
-        let levels = match stack_levels(n, &rows) {
-            Ok(l) => l,
-            Err(_) => return DVector::zeros(n), // cannot happen: inputs are checked on arrival
-        };
+        let levels =
+            stack_levels(n, &rows).map_err(|e: StackError| format!("task {}: {} (a contribution passed the checks on arrival)", ids[e.task()], e.reason()))?;
         let options = HierarchyOptions { method: self.config.method, damping: self.config.damping, ..Default::default() };
         let limits = LimitState { q_v, limits: &self.limits, margin: self.config.limit_margin };
-        solve(&levels, n, &[], Some(limits), Some(&self.velocity), &options).qdot_v
+        Ok(solve(&levels, n, &[], Some(limits), Some(&self.velocity), &options).qdot_v)
     }
 
     /// One cycle for `state`: the Command answering it. A State with the wrong number of
-    /// joints or a non-finite q is refused (no command).
-    pub fn cycle(&mut self, state: &State) -> Result<Cycle, String> {
+    /// joints or a non-finite q is refused (no command), and so is a cycle whose task stack
+    /// cannot be combined (which the checks on arrival rule out).
+    pub fn cycle(&mut self, state: &State) -> Result<Combined, String> {
         let n = self.dof();
         if state.q.len() != n {
             return Err(format!("State {}: q has {} entries, the robot {n} joints", state.seq, state.q.len()));
@@ -418,13 +421,23 @@ impl Combiner {
         }
         let mut qdot = DVector::zeros(n);
         let mut solved = 0;
+        let mut refused = None;
         for (phase, w) in phases.iter().zip(&weights) {
             if *w > 0.0 {
-                qdot += self.solve_set(&phase.set, &q_v) * *w;
+                match self.solve_set(&phase.set, &q_v) {
+                    Ok(step) => qdot += step * *w,
+                    Err(e) => {
+                        refused = Some(e);
+                        break;
+                    }
+                }
                 solved += 1;
             }
         }
         self.phases = phases;
+        if let Some(e) = refused {
+            return Err(format!("State {k}: {e}"));
+        }
 
         // Safety: finite, within the velocity limits, q_v within the position limits.
         if !qdot.iter().all(|v| v.is_finite()) {
@@ -438,22 +451,24 @@ impl Combiner {
 
         // Diagnostics for the newest set, with the final q̇_v.
         let qdot_final = DVector::from_column_slice(&qdot_v);
-        self.report = set
+        (self.report, self.report_rows) = set
             .iter()
             .filter_map(|(id, _)| {
                 let c = self.tasks.get(id)?.latest.as_ref()?;
-                let a = DMatrix::from_row_slice(c.a.rows as usize, c.a.cols as usize, &c.a.data);
-                let residual = (a * &qdot_final - DVector::from_column_slice(&c.lambda)).norm();
-                Some(TaskStatus {
+                let rows = TaskRows { priority: c.priority, a: c.a.to_dmatrix(), lambda: DVector::from_column_slice(&c.lambda) };
+                let residual = (&rows.a * &qdot_final - &rows.lambda).norm();
+                let status = TaskStatus {
                     task_id: id.clone(),
                     priority: c.priority,
                     rows: c.a.rows,
+                    projected_rank: 0,
                     age_cycles: k.saturating_sub(c.state_seq).min(u32::MAX as u64) as u32,
                     residual,
                     error_norm: c.error_norm,
-                })
+                };
+                Some((status, rows))
             })
-            .collect();
+            .unzip();
         // Forget removed tasks no phase needs any more.
         let needed: Vec<String> = self.phases.iter().flat_map(|p| p.set.iter().map(|(id, _)| id.clone())).collect();
         self.tasks.retain(|id, e| !(e.gone && e.left_at + 1000 < k && !needed.contains(id)));
@@ -461,19 +476,31 @@ impl Combiner {
         self.live = live.clone();
         self.cycles += 1;
         self.q_v = Some(next.clone());
-        Ok(Cycle { command: Command { seq: k, q_v: next, qdot_v }, live, joined, left, phases: solved, missed })
+        Ok(Combined { command: Command { seq: k, q_v: next, qdot_v }, live, joined, left, phases: solved, missed })
     }
 
     /// Diagnostics: the tasks of the latest cycle and every refusal so far. Timing fields
     /// (`latency_ns`, `compute_ns`) are left 0 for the node to fill in.
+    ///
+    /// Each task's `projected_rank` (how many of its directions can act after projection
+    /// onto the nullspace of the higher levels, eq. 26) is computed here, at the Status
+    /// rate, not in the cycle; joint-limit locking is not taken into account.
     pub fn status(&self, seq: u64) -> Status {
+        let mut tasks = self.report.clone();
+        // The rows were checked on arrival, so the stack is valid. Were it not, every cycle
+        // that solves it is refused and logged (`cycle`), and the ranks here stay 0.
+        if let Ok(ranks) = projected_ranks(self.dof(), &self.report_rows, HierarchyOptions::default().tolerance) {
+            for (task, rank) in tasks.iter_mut().zip(ranks) {
+                task.projected_rank = u32::try_from(rank).unwrap_or(u32::MAX);
+            }
+        }
         Status {
             seq,
             cycles: self.cycles,
             latency_ns: 0,
             compute_ns: 0,
             deadline_misses: self.deadline_misses,
-            tasks: self.report.clone(),
+            tasks,
             rejected_total: self.rejected_total,
             rejected: self
                 .rejections
@@ -481,5 +508,46 @@ impl Combiner {
                 .map(|((task, cat), (detail, count))| Rejection { task_id: task.clone(), reason: format!("{cat}: {detail}"), count: *count })
                 .collect(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use strata_schemas::{Matrix, Pose};
+
+    /// A stack the checks on arrival would have refused, put in by hand: the cycle is
+    /// refused with the task and the reason, not answered with a zero velocity.
+    #[test]
+    fn a_stack_that_cannot_be_combined_refuses_the_cycle() {
+        let limits = vec![JointLimits { lower: -1.0, upper: 1.0, velocity: 1.0, effort: 1.0 }; 2];
+        let mut c = Combiner::new(limits, 0.01, Config { blend_s: 0.0, ..Config::default() });
+        let bad = Contribution {
+            task_id: "bad".into(),
+            priority: 0,
+            state_seq: 0,
+            a: Matrix { rows: 1, cols: 2, data: vec![1.0, 0.0] },
+            lambda: vec![0.5],
+            error_norm: 0.0,
+        };
+        c.tasks.insert("bad".into(), Entry { latest: Some(bad), ..Entry::default() });
+        let state = State {
+            seq: 0,
+            time: 0.0,
+            command_seq: State::NO_COMMAND,
+            q: vec![0.0; 2],
+            qdot: vec![0.0; 2],
+            q_v: vec![0.0; 2],
+            tau_measured: vec![0.0; 2],
+            wrench: [0.0; 6],
+            tool_pose: Pose::IDENTITY,
+            tool_pose_virtual: Pose::IDENTITY,
+            jacobian: Matrix::zeros(6, 2),
+            jacobian_virtual: Matrix::zeros(6, 2),
+            flags: 0,
+        };
+        let err = c.cycle(&state).unwrap_err();
+        assert!(err.starts_with("State 0: task bad: priority 0"), "{err}");
+        assert_eq!(c.status(0).cycles, 0, "a refused cycle is not counted as combined");
     }
 }

@@ -377,3 +377,34 @@ fn after_a_hold_or_a_refusal_q_v_continues_from_what_the_hardware_applied() {
         assert!(step < 0.01, "flag {flag}: the command is {step} rad from the applied q_v");
     }
 }
+
+#[test]
+fn status_reports_each_tasks_rank_after_projection() {
+    // A joint-torque task on joint 6 (one row, index 5) at priority 4 under a full-rank
+    // priority-3 joint position task (7 rows): eq. 26 leaves it no direction (rank 0). At
+    // priority 2, above that task, its one direction acts and the position task keeps 6.
+    let target = [0.3, 0.2, 0.1, -0.8, 0.2, 0.4, -0.1];
+    for (priority, torque_rank, position_rank) in [(4, 0, 7), (2, 1, 6)] {
+        let mut c = Combiner::new(limits(), DT, Config::default());
+        let mut q = start_q();
+        for k in 0..3 {
+            c.contribution("joints", Ok(joint_task("joints", 3, k, &q, &ALL, &target, 2.0))).unwrap();
+            c.contribution("joint6", Ok(joint_task("joint6", priority, k, &q, &[5], &target, 1.0))).unwrap();
+            q = c.cycle(&state(k, &q)).unwrap().command.q_v;
+        }
+        let status = c.status(1);
+        let rank = |id: &str| status.tasks.iter().find(|t| t.task_id == id).map(|t| (t.rows, t.projected_rank));
+        assert_eq!(rank("joint6"), Some((1, torque_rank)), "joint-torque task at priority {priority}");
+        assert_eq!(rank("joints"), Some((7, position_rank)), "joint position task, torque task at priority {priority}");
+    }
+    // Tasks on separate joints at one level each keep their own rank.
+    let mut c = Combiner::new(limits(), DT, Config::default());
+    let q = start_q();
+    c.contribution("hold", Ok(joint_task("hold", 1, 0, &q, &[0, 3], &target, 2.0))).unwrap();
+    c.contribution("rest", Ok(joint_task("rest", 2, 0, &q, &[1, 2, 4, 5, 6], &target, 2.0))).unwrap();
+    c.cycle(&state(0, &q)).unwrap();
+    let ranks: Vec<(String, u32)> = c.status(0).tasks.iter().map(|t| (t.task_id.clone(), t.projected_rank)).collect();
+    assert_eq!(ranks, vec![("hold".to_string(), 2), ("rest".to_string(), 5)]);
+    // No task, no entry.
+    assert!(Combiner::new(limits(), DT, Config::default()).status(0).tasks.is_empty());
+}
