@@ -1,4 +1,4 @@
-//! Opening unknown doors and drawers (issue 6, Table VI, section VI-e) with `strata run
+//! Opening unknown doors and drawers (Table VI, section VI-e) with `strata run
 //! --lockstep`: router, simulated LWR-IV, the constraint estimator, the four Table VI
 //! tasks and the combiner as real processes. The figures come from the run's
 //! metrics.json and mechanism.csv, which the launcher computes from the simulator's

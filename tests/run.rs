@@ -129,3 +129,79 @@ fn crashing_child_is_named_and_fails_the_run() {
     assert_no_orphans(&out);
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `robot = NAME` reaches the launcher's session and every child: the run completes and
+/// every recorded topic is under `strata/NAME/`.
+#[test]
+fn another_robot_name_reaches_every_key_expression() {
+    let d = dir("arm2");
+    let out = d.join("out");
+    let o = out.to_str().unwrap();
+    let mut run = start_run(&d, &[&surface_tracking(), "--lockstep", "--duration", "1", "--set", "robot=arm2", "--no-plots", "--out", o]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
+    let err = stderr_of(&d);
+    assert_eq!(status.code(), Some(0), "{err}");
+    assert_no_orphans(&out);
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert!(m["cycles"].as_u64().unwrap() > 0, "{m}");
+    let topics: Vec<&String> = m["recording"]["topics"].as_object().expect("recording.topics").keys().collect();
+    assert!(topics.iter().any(|t| *t == "strata/arm2/state"), "{topics:?}");
+    for t in &topics {
+        assert!(t.starts_with("strata/arm2/") || t.starts_with("json/strata/arm2/"), "{t} is not the robot's: {topics:?}");
+        assert!(!t.contains("strata/lwr/"), "{t}");
+    }
+    assert_eq!(std::fs::read_to_string(out.join("robot")).unwrap().trim(), "arm2");
+    let sim_log = std::fs::read_to_string(out.join("logs/lwr-sim.log")).unwrap_or_default();
+    assert!(!sim_log.contains("panicked"), "{sim_log}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A copy of surface_tracking whose `[hardware]` names a URDF, in `d`.
+fn with_urdf(d: &Path, urdf: &str) -> PathBuf {
+    let text = std::fs::read_to_string(surface_tracking()).unwrap();
+    assert!(text.contains("\n[hardware]\n"), "surface_tracking.toml has a [hardware] line");
+    let file = d.join("set.toml");
+    std::fs::write(&file, text.replacen("\n[hardware]\n", &format!("\n[hardware]\nurdf = \"{urdf}\"\n"), 1)).unwrap();
+    file
+}
+
+/// `[hardware] urdf` relative to the deploy file: the run finds it, and the cut-out
+/// hardware config names it by its absolute path (it lives in DIR/config/).
+#[test]
+fn a_relative_urdf_is_found_beside_the_deploy_file() {
+    let d = dir("urdf");
+    std::fs::create_dir_all(d.join("arms")).unwrap();
+    let bundled = Path::new(env!("CARGO_MANIFEST_DIR")).join("deploy/robots/kuka_lwr4.urdf");
+    std::fs::copy(&bundled, d.join("arms/copy.urdf")).unwrap();
+    let file = with_urdf(&d, "arms/copy.urdf");
+    let out = d.join("out");
+    let mut run = start_run(&d, &[file.to_str().unwrap(), "--lockstep", "--duration", "0.5", "--record", "off", "--no-plots", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
+    let err = stderr_of(&d);
+    assert_eq!(status.code(), Some(0), "{err}");
+    assert_no_orphans(&out);
+    let hw = std::fs::read_to_string(out.join("config/hardware.toml")).unwrap();
+    let absolute = std::fs::canonicalize(d.join("arms/copy.urdf")).unwrap();
+    assert!(hw.starts_with(&format!("urdf = \"{}\"\n", absolute.display())), "{hw}");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert!(m["cycles"].as_u64().unwrap() > 0, "{m}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A `[hardware] urdf` that does not exist: status 2, naming the deploy file, its line and
+/// the path, before anything starts.
+#[test]
+fn a_missing_urdf_fails_before_starting_anything() {
+    let d = dir("nourdf");
+    let file = with_urdf(&d, "arms/missing.urdf");
+    let line = std::fs::read_to_string(&file).unwrap().lines().position(|l| l.starts_with("urdf =")).unwrap() + 1;
+    let out = d.join("out");
+    let mut run = start_run(&d, &[file.to_str().unwrap(), "--lockstep", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on a missing URDF");
+    let err = stderr_of(&d);
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("set.toml:{line}: hardware.urdf:")), "{err}");
+    assert!(err.contains("arms/missing.urdf"), "{err}");
+    assert!(!out.exists(), "something was started or written: {err}");
+    let _ = std::fs::remove_dir_all(&d);
+}

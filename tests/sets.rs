@@ -1,13 +1,16 @@
-//! The section VI sets end to end (issue 5): each test runs `strata run deploy/<set>.toml
+//! The section VI sets end to end: each test runs `strata run deploy/<set>.toml
 //! --lockstep` as a real process tree (router, lwr-sim, tasks, combiner) and asserts on
 //! its metrics.json, whose accuracy figures come from the simulator's ground truth
 //! (Truth), not from what the tasks believe. Lockstep runs are deterministic; durations
 //! are cut where the assertion allows, to keep the binary's wall time moderate.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+mod common;
+
+use common::{start_run, wait_or_kill};
 
 fn set_file(name: &str) -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -38,26 +41,9 @@ fn run_with(name: &str, duration: Option<f64>, overrides: &[&str]) -> serde_json
     for o in overrides {
         args.extend(["--set".into(), o.to_string()]);
     }
-    let err = std::fs::File::create(dir.join("run.err")).unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_strata"))
-        .arg("run")
-        .args(&args)
-        .stdout(Stdio::null())
-        .stderr(err)
-        .spawn()
-        .expect("strata run");
-    let deadline = Instant::now() + Duration::from_secs(600);
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!("{name}: strata run did not finish within 600 s");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut child = start_run(&dir, &args);
+    let status = wait_or_kill(&mut child, Duration::from_secs(600)).unwrap_or_else(|| panic!("{name}: strata run did not finish within 600 s"));
     let stderr = std::fs::read_to_string(dir.join("run.err")).unwrap_or_default();
     assert_eq!(status.code(), Some(0), "{name}: {stderr}");
     let text = std::fs::read_to_string(out.join("metrics.json")).unwrap_or_else(|e| panic!("{name}: metrics.json: {e}\n{stderr}"));

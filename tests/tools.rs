@@ -286,7 +286,7 @@ fn experiment(fig: &str, values: &str, duration: &str, key: &str) -> Vec<(f64, f
     let (w, _, colours) = png_facts(&d.join(format!("{fig}.png")));
     assert!(w == 1200 && colours > 20);
     for (x, _) in &table {
-        let runs = std::fs::read_dir(&d.join(fig)).unwrap().count();
+        let runs = std::fs::read_dir(d.join(fig)).unwrap().count();
         assert_eq!(runs, table.len(), "one run directory per point ({x})");
     }
     let _ = std::fs::remove_dir_all(&d);

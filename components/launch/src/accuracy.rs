@@ -403,11 +403,9 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         let start = frame_pose(&model, &forward_kinematics(&model, &Q0), model.tip);
         a.on_state(&state(0, 0.002, Q0));
         a.on_contribution(&answer("circle", 0));
-        let mut seq = 0;
-        for (t, dx, dy, dz, rz, rx) in
-            [(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)]
+        for (seq, (t, dx, dy, dz, rz, rx)) in
+            (1..).zip([(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)])
         {
-            seq += 1;
             // σ_d(t) by hand: the circle from the start, t counted from the first State.
             let w = std::f64::consts::TAU * 0.1 * (t - 0.002);
             let mut p = start.translation.vector;
