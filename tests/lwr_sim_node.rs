@@ -334,3 +334,68 @@ fn a_realtime_hardware_stalled_for_200_ms_resumes_on_its_period_instead_of_catch
     let log = set.proc(sim).log_text();
     assert!(log.contains("the schedule restarts from now"), "the restart is logged:\n{log}");
 }
+
+/// The Model served by a hardware whose config names its robot: `urdf` relative to the
+/// config file's directory, `tool_link`, and `--robot`.
+#[test]
+fn a_config_naming_a_relative_urdf_serves_that_text_its_tool_link_and_the_robot_name() {
+    let mut set = Set::start("lwr-sim-robot");
+    // A copy of the bundled URDF whose tool link sits 0.1 m beyond the flange, so that the
+    // served text can only come from the file; the config's tool link is the flange
+    // (lwr_link_7), not the copy's deepest link.
+    let fixed = "<child link=\"lwr_tool_link\"/>\n    <origin xyz=\"0 0 0\" rpy=\"0 0 0\"/>";
+    assert!(strata_robots::KUKA_LWR4_URDF.contains(fixed));
+    let urdf = strata_robots::KUKA_LWR4_URDF.replacen(fixed, "<child link=\"lwr_tool_link\"/>\n    <origin xyz=\"0 0 0.1\" rpy=\"0 0 0\"/>", 1);
+    assert_ne!(urdf, strata_robots::KUKA_LWR4_URDF);
+    std::fs::create_dir_all(set.dir.join("robots")).unwrap();
+    std::fs::write(set.dir.join("robots/copy.urdf"), &urdf).unwrap();
+    let config = set.file("hw.toml", "urdf = \"robots/copy.urdf\"\ntool_link = \"lwr_link_7\"\n");
+    let bus = strata_bus::Bus::open(&strata_bus::BusOptions::client("arm2", &set.endpoint)).unwrap();
+    let (_sub, rx) = states(&bus);
+    let _sim = lwr_sim(&mut set, &["--lockstep", "--robot", "arm2", "--config", &config]);
+    let state = recv(&rx, "State on strata/arm2/state", LONG);
+    // State's Jacobian is the one at lwr_link_7 (the flange), not at the copy's deepest link.
+    let flange = strata_core::RobotModel::from_urdf_str(&urdf, None, Some("lwr_link_7")).unwrap();
+    let tool = strata_core::RobotModel::from_urdf_str(&urdf, None, None).unwrap();
+    assert_eq!(tool.frames[tool.tip].name, "lwr_tool_link");
+    let at = |m: &strata_core::RobotModel| strata_core::kinematics::jacobian(m, &strata_core::kinematics::forward_kinematics(m, &state.q), m.tip);
+    let (j_flange, j_tool) = (at(&flange), at(&tool));
+    assert!((&j_flange - &j_tool).abs().max() > 1e-3, "the two tool links give different Jacobians");
+    for r in 0..6 {
+        for c in 0..7 {
+            assert!((state.jacobian.data[r * 7 + c] - j_flange[(r, c)]).abs() < 1e-12, "J[{r},{c}] is not the flange's");
+        }
+    }
+    let deadline = Instant::now() + LONG;
+    let served: Model = loop {
+        if let Some(m) = bus.query::<Model>(&bus.keys().model(), Duration::from_millis(500)).unwrap() {
+            break m.unwrap();
+        }
+        assert!(Instant::now() < deadline, "no Model reply on strata/arm2/model");
+    };
+    assert_eq!(served.robot, "arm2");
+    assert!(served.urdf == urdf, "the Model holds the configured file's text");
+    assert_eq!(served.tool_link, "lwr_link_7");
+    assert_eq!(served.base_link, "lwr_base_link");
+}
+
+#[test]
+fn a_config_naming_a_missing_urdf_or_an_unknown_tool_link_is_refused() {
+    let set = Set::start("lwr-sim-bad-robot");
+    std::fs::write(set.dir.join("copy.urdf"), strata_robots::KUKA_LWR4_URDF).unwrap();
+    let refused = |name: &str, text: &str| {
+        let path = set.file(name, text);
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_strata"))
+            .args(["lwr-sim", "--connect", "tcp/127.0.0.1:1", "--config", &path])
+            .output()
+            .unwrap();
+        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned(), path)
+    };
+    let (code, stderr, path) = refused("missing.toml", "urdf = \"robots/none.urdf\"\n");
+    assert_eq!(code, Some(2), "{stderr}");
+    let missing = set.dir.join("robots/none.urdf").display().to_string();
+    assert!(stderr.contains(&path) && stderr.contains(&missing), "names the config file and the URDF's path:\n{stderr}");
+    let (code, stderr, path) = refused("tool.toml", "urdf = \"copy.urdf\"\ntool_link = \"lwr_gripper\"\n");
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains(&path) && stderr.contains("lwr_gripper"), "names the config file and the tool link:\n{stderr}");
+}

@@ -1,5 +1,6 @@
-//! What happens without armature: DESIGN §7 says the explicit torque loop diverges on the
-//! light wrist. Prints, per armature value, whether a 0.05 rad step on every joint settles.
+//! What happens without armature: the explicit, sampled torque loop diverges on the light
+//! wrist (ω·T ≈ 4 at K = 400, 500 Hz; see `DEFAULT_ARMATURE`). Prints, per armature value,
+//! whether a 0.05 rad step on every joint settles.
 //! `cargo run --release -p strata-lwr-sim --example no_armature`
 use strata_lwr_sim::*;
 fn main() {

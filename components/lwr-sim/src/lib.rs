@@ -48,7 +48,7 @@ pub const LWR_DOF: usize = 7;
 /// * stability of the explicit, sampled loop: with B ≥ 0.05 kg m² the fastest joint mode
 ///   at K = 2000 Nm/rad stays below ω = √(K/B) = 200 rad/s, so ω·T ≤ 0.4 at 500 Hz
 ///   (T = 2 ms). Without armature the wrist (M̂₇₇ ≈ 1.1e-4 kg m² in this URDF) has ω·T ≈ 4 at K = 400 and
-///   the loop diverges (DESIGN §7).
+///   the loop diverges (`examples/no_armature.rs` shows it).
 pub const DEFAULT_ARMATURE: [f64; LWR_DOF] = [0.2, 0.2, 0.1, 0.1, 0.05, 0.05, 0.05];
 
 /// Default damping ratio ζ of the IFC, per joint.
@@ -272,7 +272,10 @@ fn from_pose(pose: &Pose) -> Isometry3<f64> {
 }
 
 impl LwrSim {
-    /// The LWR-IV of deploy/robots/kuka_lwr4.urdf at configuration `q0`, at rest.
+    /// The LWR-IV Strata ships (strata-robots: deploy/robots/kuka_lwr4.urdf, tool link
+    /// `lwr_tool_link`) at configuration `q0`, at rest. A convenience for tests, examples
+    /// and benches; the hardware node builds the robot its config names with
+    /// [`LwrSim::from_urdf`].
     pub fn new(config: SimConfig, q0: &[f64]) -> Result<Self, SimError> {
         Self::from_urdf(strata_robots::KUKA_LWR4_URDF, strata_robots::KUKA_LWR4_TOOL, config, q0)
     }
@@ -396,7 +399,7 @@ impl LwrSim {
         mb.forward_kinematics(&self.world.bodies, true);
         mb.update_rigid_bodies(&mut self.world.bodies, true);
         // One zero-length step lets rapier refresh world mass properties and contacts at
-        // the new pose without moving anything (DESIGN §7).
+        // the new pose without moving anything.
         let dt = self.world.integration_parameters.dt;
         self.world.integration_parameters.dt = 0.0;
         self.world.step();

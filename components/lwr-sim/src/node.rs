@@ -1,15 +1,15 @@
-//! `strata lwr-sim`: the simulated LWR as a hardware node on the bus (DESIGN §2–§4).
+//! `strata lwr-sim`: the simulated LWR as a hardware node on the bus (docs/ARCHITECTURE.md
+//! §2 The cycle, §3 Key expressions, §4 Messages).
 //!
 //! Every tick k it publishes State(k) and Truth(k); it applies the q_v of Command(k)
 //! at tick k + 1. In **lockstep** it steps only once Command(k) has arrived (and
-//! republishes State(k) while it waits, so a late combiner finds it); in **realtime**
-//! it ticks on the wall clock and applies the newest valid command that arrived before the
-//! tick. A tick that starts more than a period late (the machine stalled the process)
-//! restarts the schedule from now rather than catching up with a burst of ticks. Safety (§2): a
-//! command with the wrong n, a non-finite number, a target beyond the joint limits or a
-//! step beyond `max_step_rad` is refused, logged and counted, never applied; after
-//! `watchdog` ticks without a valid command the node holds its last q_v and says so in
-//! State (flag HOLD) until commands return.
+//! republishes State(k) every 50 ms while it waits, so a late combiner finds it); in
+//! **realtime** it ticks on the wall clock.
+//!
+//! The node is a shell: it receives, hands every Command to strata-hardware's
+//! [`HardwareRules`] (which Command the tick applies, refusal, the watchdog and HOLD, the
+//! State flags) and [`TickSchedule`] (the realtime deadlines and their restart after a
+//! stall), steps the simulator with the q_v the rules give, and publishes.
 //!
 //! All poses, Jacobians and wrenches in State are in the robot's base frame (the URDF
 //! root), the frame strata-core works in.
@@ -22,17 +22,20 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
-use strata_core::{JointLimits, RobotModel};
+use strata_core::RobotModel;
+use strata_hardware::{HardwareRules, RulesConfig, TickSchedule};
 use strata_runtime::{stop_flag, BusArgs, Exit};
 use strata_schemas::{Command, ContactTruth, Matrix, Model, ObjectJointTruth, Pose, State, Truth};
+
+pub use strata_hardware::{check_command, Refusal};
 
 /// Options of `strata lwr-sim`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     #[command(flatten)]
     pub bus: BusArgs,
-    /// Node config (TOML): q0, watchdog, max_step_rad, [controller] (SimConfig) and
-    /// [scene]. Defaults to the paper's setup in free space.
+    /// Node config (TOML): urdf, tool_link, q0, watchdog, max_step_rad, [controller]
+    /// (SimConfig) and [scene]. Defaults to the paper's setup in free space.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// Step only when the Command answering the last State has arrived (deterministic).
@@ -62,7 +65,8 @@ pub struct NodeConfig {
     /// Initial joint positions, rad (default: the scene's suggested start).
     #[serde(default)]
     pub q0: Option<Vec<f64>>,
-    /// Ticks without a valid command before the node holds (DESIGN §2 default 5).
+    /// Ticks without a valid command that are tolerated; one more and the node holds its q_v
+    /// (default 5: 10 ms at 500 Hz).
     #[serde(default = "default_watchdog")]
     pub watchdog: u32,
     /// Largest accepted |q_v(k+1) − q_v(k)| per joint, rad.
@@ -168,45 +172,6 @@ fn toml_error(text: &str, e: &toml::de::Error) -> String {
     }
 }
 
-/// Why a command was refused.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Refusal {
-    /// Structurally invalid (wrong n, non-finite).
-    Invalid(String),
-    /// A joint target outside its position limits.
-    BeyondLimit { joint: usize, value: f64 },
-    /// A step larger than the configured bound.
-    StepTooLarge { joint: usize, step: f64 },
-    /// Not the answer to a State this node published.
-    WrongSeq { seq: u64, expected: u64 },
-}
-
-impl std::fmt::Display for Refusal {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Refusal::Invalid(e) => write!(f, "{e}"),
-            Refusal::BeyondLimit { joint, value } => write!(f, "q_v[{joint}] = {value} is beyond the joint's position limits"),
-            Refusal::StepTooLarge { joint, step } => write!(f, "q_v[{joint}] moves by {step:.4} rad in one tick, beyond max_step_rad"),
-            Refusal::WrongSeq { seq, expected } => write!(f, "seq {seq} answers no State awaiting a command (expected {expected})"),
-        }
-    }
-}
-
-/// The safety check of a command against the joint limits and the last applied q_v.
-pub fn check_command(command: &Command, applied: &[f64], limits: &[JointLimits], max_step: f64) -> Result<(), Refusal> {
-    command.check(applied.len()).map_err(|e| Refusal::Invalid(e.to_string()))?;
-    for (j, (&target, lim)) in command.q_v.iter().zip(limits).enumerate() {
-        if target < lim.lower || target > lim.upper {
-            return Err(Refusal::BeyondLimit { joint: j, value: target });
-        }
-        let step = (target - applied[j]).abs();
-        if step > max_step {
-            return Err(Refusal::StepTooLarge { joint: j, step });
-        }
-    }
-    Ok(())
-}
-
 /// The F/T wrench of a tick in the robot's base frame (the simulator reports it in the
 /// world; the moment is about the tool origin either way).
 fn wrench_in_base(world: [f64; 6], base: &nalgebra::Isometry3<f64>) -> [f64; 6] {
@@ -240,11 +205,6 @@ fn truth_message(sim: &LwrSim, seq: u64) -> Truth {
 fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, flags: u32, wrench: [f64; 6]) -> State {
     let at_q = forward_kinematics(model, &step.q);
     let at_qv = forward_kinematics(model, &step.q_v);
-    let matrix = |m: nalgebra::DMatrix<f64>| Matrix {
-        rows: m.nrows() as u32,
-        cols: m.ncols() as u32,
-        data: m.transpose().as_slice().to_vec(), // row-major
-    };
     State {
         seq,
         time: step.time,
@@ -256,8 +216,8 @@ fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, fl
         wrench,
         tool_pose: Pose::from_isometry(&frame_pose(model, &at_q, model.tip)),
         tool_pose_virtual: Pose::from_isometry(&frame_pose(model, &at_qv, model.tip)),
-        jacobian: matrix(jacobian(model, &at_q, model.tip)),
-        jacobian_virtual: matrix(jacobian(model, &at_qv, model.tip)),
+        jacobian: Matrix::from_dmatrix(&jacobian(model, &at_q, model.tip)),
+        jacobian_virtual: Matrix::from_dmatrix(&jacobian(model, &at_qv, model.tip)),
         flags,
     }
 }
@@ -290,7 +250,6 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let bus = args.bus.open()?;
     let keys = bus.keys().clone();
     let model = sim.model().clone();
-    let limits = model.limits();
     let period = sim.config().period();
     let model_message = Model {
         robot: args.bus.robot.clone(),
@@ -323,49 +282,28 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
     eprintln!("strata lwr-sim: {mode} at {} Hz on {}, {} joints", sim.config().rate_hz, keys.state(), model.dof());
 
-    // The tick that produced the current state; State(seq) describes it.
+    // The tick that produced the current state; State(seq) describes it. What the tick
+    // applies, refuses and flags is the rules' decision; the loop moves messages and keeps time.
     let mut last = sim.step(&q0);
-    let mut seq: u64 = 0;
-    let mut applied = q0.clone();
-    let mut command_seq = u64::MAX;
-    let mut since_command: u32 = 0;
-    let mut rejected_total: u64 = 0;
-    let mut rejected_last = false;
+    let mut rules =
+        HardwareRules::new(RulesConfig { limits: model.limits(), watchdog: config.watchdog, max_step_rad: config.max_step_rad, lockstep: args.lockstep }, &q0);
     let ticks_total = args.duration.map(|d| (d / period).round() as u64);
-    let period_d = Duration::from_secs_f64(period);
-    // When Command(seq) is due: the start of the next tick.
-    let mut deadline = Instant::now();
-    let mut late_restarts: u64 = 0;
+    let mut schedule = TickSchedule::new(Instant::now(), Duration::from_secs_f64(period));
 
     loop {
-        if stop.load(Ordering::SeqCst) || ticks_total.is_some_and(|t| seq >= t) {
+        if stop.load(Ordering::SeqCst) || ticks_total.is_some_and(|t| rules.seq() >= t) {
             break;
         }
-        let hold = since_command > config.watchdog;
-        let mut flags = 0;
-        if hold {
-            flags |= State::HOLD;
-        }
-        if rejected_last {
-            flags |= State::COMMAND_REJECTED;
-        }
-        if last.saturated.iter().any(|&s| s) {
-            flags |= State::TORQUE_SATURATED;
-        }
-        if last.q.iter().zip(&limits).any(|(q, l)| *q <= l.lower || *q >= l.upper) {
-            flags |= State::AT_JOINT_LIMIT;
-        }
-        let state = state_message(&model, &last, seq, command_seq, flags, wrench_in_base(last.tool_wrench, &base));
+        let header = rules.state_header(&last.saturated, &last.q);
+        let state = state_message(&model, &last, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
         state_pub.put(&state)?;
-        truth_pub.put(&truth_message(&sim, seq))?;
-        rejected_last = false;
+        truth_pub.put(&truth_message(&sim, header.seq))?;
 
         // Wait for Command(seq): forever in lockstep (republishing), until the next tick in
         // realtime.
-        deadline += period_d;
-        let mut next: Option<Vec<f64>> = None;
+        let deadline = schedule.next_deadline();
         let mut republish = Instant::now() + Duration::from_millis(50);
-        'wait: loop {
+        loop {
             let received = {
                 let (queue, arrived) = &*inbox;
                 let mut queue = queue.lock().expect("inbox");
@@ -381,30 +319,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 std::mem::take(&mut *queue)
             };
             for received in received {
-                let verdict = match received.message {
-                    Err(e) => Err(Refusal::Invalid(format!("payload does not decode: {e}"))),
-                    Ok(cmd) if cmd.seq > seq || (args.lockstep && cmd.seq != seq) => {
-                        if cmd.seq < seq {
-                            continue; // a late answer to an older State: superseded, not an error
-                        }
-                        Err(Refusal::WrongSeq { seq: cmd.seq, expected: seq })
-                    }
-                    Ok(cmd) => check_command(&cmd, &applied, &limits, config.max_step_rad).map(|()| cmd),
-                };
-                match verdict {
-                    Ok(cmd) => {
-                        command_seq = cmd.seq;
-                        next = Some(cmd.q_v);
-                    }
-                    Err(refusal) => {
-                        rejected_total += 1;
-                        rejected_last = true;
-                        eprintln!("strata lwr-sim: refused a command ({refusal}); {rejected_total} refused so far");
-                    }
+                if let Some(line) = rules.command(received.message).log_line() {
+                    eprintln!("strata lwr-sim: {line}");
                 }
             }
-            if !args.lockstep || next.is_some() {
-                break 'wait;
+            if !args.lockstep || rules.has_command() {
+                break;
             }
             if stop.load(Ordering::SeqCst) {
                 return Ok(());
@@ -414,41 +334,25 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 republish = Instant::now() + Duration::from_millis(50);
             }
         }
-        // A tick that starts more than a period late (the machine stalled this process)
-        // starts the schedule over from now instead of catching up with a burst of ticks
-        // that no controller could answer in time: the simulated world pauses with it.
-        if !args.lockstep && Instant::now() > deadline + period_d {
-            late_restarts += 1;
-            if late_restarts <= 5 || late_restarts % 100 == 0 {
-                eprintln!(
-                    "strata lwr-sim: tick {} started {:.1} ms late; the schedule restarts from now ({late_restarts} so far)",
-                    seq + 1,
-                    (Instant::now() - deadline).as_secs_f64() * 1e3
-                );
-            }
-            deadline = Instant::now();
-        }
-        match next {
-            Some(q_v) => {
-                if since_command > config.watchdog {
-                    eprintln!("strata lwr-sim: commands are back after {since_command} ticks; resuming");
-                }
-                since_command = 0;
-                applied = q_v;
-            }
-            None => {
-                since_command += 1;
-                if since_command == config.watchdog + 1 {
-                    eprintln!("strata lwr-sim: no valid command for {} ticks: holding q_v", config.watchdog);
+        if !args.lockstep {
+            if let Some(late) = schedule.start_tick(Instant::now(), rules.seq() + 1) {
+                if late.logged() {
+                    eprintln!("strata lwr-sim: {late}");
                 }
             }
         }
-        last = sim.step(&applied);
-        seq += 1;
+        let applied = rules.end_tick();
+        if let Some(event) = applied.watchdog {
+            eprintln!("strata lwr-sim: {event}");
+        }
+        last = sim.step(applied.q_v);
     }
     eprintln!(
-        "strata lwr-sim: stopped after {seq} ticks ({:.3} s simulated); {rejected_total} commands refused; the schedule restarted {late_restarts} times",
-        last.time
+        "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; the schedule restarted {} times",
+        rules.seq(),
+        last.time,
+        rules.refused_total(),
+        schedule.restarts()
     );
     Ok(())
 }
