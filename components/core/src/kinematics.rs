@@ -162,23 +162,6 @@ pub fn potential_energy(model: &RobotModel, placements: &Placements, gravity: &V
         .sum()
 }
 
-/// Kinematics of one frame at one configuration, what a task needs of the robot.
-#[derive(Debug, Clone)]
-pub struct FrameState {
-    /// World pose of the frame.
-    pub pose: Isometry3<f64>,
-    /// Geometric Jacobian, 6×n.
-    pub jacobian: DMatrix<f64>,
-}
-
-impl FrameState {
-    /// Pose and Jacobian of `frame` at configuration `q`.
-    pub fn compute(model: &RobotModel, q: &[f64], frame: FrameId) -> Self {
-        let placements = forward_kinematics(model, q);
-        FrameState { pose: frame_pose(model, &placements, frame), jacobian: jacobian(model, &placements, frame) }
-    }
-}
-
 /// Joint-space inertia matrix M(q) = Σ_b m_b J_b,vᵀ J_b,v + J_b,ωᵀ I_b J_b,ω, with J_b the
 /// Jacobian of body b's centre of mass and I_b its inertia in world axes; ½ q̇ᵀ M q̇ is
 /// the kinetic energy.
