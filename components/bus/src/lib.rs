@@ -1,15 +1,17 @@
 //! # strata-bus
 //!
-//! Strata's zenoh layer, and the only crate that knows zenoh: opening a session from a
-//! config file or an endpoint, the key expressions of the contract (DESIGN §3), typed
-//! publishers and subscribers that speak [`strata_schemas`] payloads, liveliness tokens
-//! and the model queryable. It knows nothing of the math.
+//! Strata's zenoh layer, and the only crate that knows zenoh: opening (and closing) a
+//! session from a config file or an endpoint, the key expressions of the contract
+//! (docs/ARCHITECTURE.md §3), typed publishers and subscribers that speak
+//! [`strata_schemas`] payloads, liveliness tokens, the model queryable and the launcher's
+//! text queryables. It knows nothing of the math, nor of processes: command-line options,
+//! signals, scheduling and how a node runs live in strata-runtime.
 //!
-//! Topology: one zenoh router (`strata router`), every component a client of it. On
-//! loopback with multicast scouting off, peers neither find nor relay for each other, so
-//! the router is where all traffic meets — unless components are linked directly as peers
-//! (`--listen` / several `--connect`, what `strata run --topology mesh` does for the
-//! cycle's hardware, tasks and combiner).
+//! Topology (docs/ARCHITECTURE.md §5): one zenoh router (`strata router`), every component
+//! a client of it. On loopback with multicast scouting off, peers neither find nor relay
+//! for each other, so the router is where all traffic meets — unless components are linked
+//! directly as peers (`--listen` / several `--connect`, what `strata run --topology mesh`
+//! does for the cycle's hardware, tasks and combiner).
 
 pub mod keys;
 
@@ -344,6 +346,13 @@ impl Bus {
     /// The zenoh session, for what this crate does not wrap.
     pub fn session(&self) -> &zenoh::Session {
         &self.session
+    }
+
+    /// Closes the session: every declaration still alive (publishers, subscriptions,
+    /// tokens) is undeclared. Dropping the last handle closes it too; this says when, and
+    /// reports a failure.
+    pub fn close(self) -> Result<(), BusError> {
+        self.session.close().wait().map_err(zenoh_error)
     }
 }
 

@@ -1,13 +1,26 @@
 //! # strata-runtime
 //!
 //! What every node of Strata shares around the bus, so that each role's shell is thin
-//! and all of them behave alike: the command-line session options ([`BusArgs`]), the stop
-//! flag set by SIGINT/SIGTERM, realtime scheduling ([`realtime`]), how a node ends
-//! ([`Exit`], mapped to one exit status by the binary), config-file errors that name the
-//! file and line ([`ConfigError`]), and waiting for the hardware's Model. strata-bus stays
-//! the one crate that knows zenoh; this crate knows processes.
+//! and all of them behave alike. strata-bus is the one crate that knows zenoh; this one
+//! knows processes and the node's side of the cycle:
+//!
+//! - [`node::NodeShell`]: the one concurrency pattern of the callback-driven nodes (task,
+//!   estimator, combiner): inputs answered in the zenoh callback that brought them, timed
+//!   work on the main thread, a clean end (docs/ARCHITECTURE.md §2, §8).
+//! - [`answered::Answered`]: the one rule for a State repeated by a lockstep hardware
+//!   (answered again, byte for byte).
+//! - The command-line session options ([`BusArgs`]), the stop flag set by SIGINT/SIGTERM
+//!   ([`stop_flag`]), realtime scheduling ([`realtime`], [`apply_scheduling`]).
+//! - How a node ends ([`Exit`], one exit status per kind), config-file errors that name
+//!   the file and line ([`ConfigError`], [`line_of`], [`toml_number`]), and waiting for
+//!   the hardware's Model ([`wait_for_model`]).
 
+pub mod answered;
+pub mod node;
 pub mod realtime;
+
+pub use answered::{Answer, Answered, Older};
+pub use node::NodeShell;
 
 use std::fmt;
 use std::path::PathBuf;
@@ -82,6 +95,13 @@ impl fmt::Display for Exit {
     }
 }
 
+/// A bad config file is bad input: nothing was started (exit 2).
+impl From<ConfigError> for Exit {
+    fn from(e: ConfigError) -> Self {
+        Exit::Input(e.to_string())
+    }
+}
+
 impl From<BusError> for Exit {
     fn from(e: BusError) -> Self {
         match e {
@@ -117,7 +137,7 @@ pub struct BusArgs {
     pub rt_priority: Option<u8>,
     /// Pin this process's threads to these CPUs (e.g. `1` or `0,2-3`). Together with
     /// `--rt-priority`, put every process of the cycle on the same CPU: wake-ups then
-    /// stay on one CPU (see strata_bus::realtime). Default: any CPU.
+    /// stay on one CPU (see strata_runtime::realtime). Default: any CPU.
     #[arg(long, value_name = "LIST")]
     pub cpus: Option<realtime::CpuList>,
 }
