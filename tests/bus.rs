@@ -180,3 +180,17 @@ fn a_component_whose_listen_port_is_taken_goes_on_through_the_router() {
     let got = put_until_received(|| publisher.put(&CommandMsg { seq: 5, q_v: vec![0.0], qdot_v: vec![0.0] }).unwrap(), &rx, "a sample through the router");
     assert_eq!(got, 5);
 }
+
+#[test]
+fn closing_a_session_withdraws_its_tokens() {
+    let router = Set::start("bus-close");
+    let watcher = router.client();
+    let (tx, rx) = mpsc::channel();
+    let _watch = watcher.watch_alive(Some(Role::Estimator), move |l| tx.send(l).unwrap()).unwrap();
+    let component = router.client();
+    let _token = component.alive_token(Role::Estimator, "door").unwrap();
+    assert!(wait_for(&rx, "token").alive);
+    component.close().expect("closes");
+    let gone = wait_for(&rx, "withdrawal at close");
+    assert_eq!((gone.id.as_str(), gone.alive), ("door", false), "the token is withdrawn by the close, though not dropped");
+}

@@ -1,4 +1,5 @@
-//! The key expressions of DESIGN §3 — the one place they are spelled.
+//! The key expressions of the contract (docs/ARCHITECTURE.md §3) — the one place they are
+//! spelled.
 
 use std::fmt;
 

@@ -7,25 +7,24 @@
 //!
 //! Every State k opens a cycle. It is combined as soon as every awaited task (see
 //! [`crate::machine::Combiner::waiting_for`]) has contributed for k — inside the zenoh
-//! callback that brought the last contribution, so the cycle's path has no hop to another
-//! thread (each costs a context switch, and those, not the math, dominate a component's
-//! CPU) — or, by the main thread, when the wait ends: `--deadline-ms` after the State arrived in realtime mode (default ¾ of a tick),
+//! callback that brought the last contribution ([`strata_runtime::NodeShell`]), so the
+//! cycle's path has no hop to another thread (each costs a context switch, and those, not
+//! the math, dominate a component's CPU) — or, by the main thread, when the wait ends: `--deadline-ms` after the State arrived in realtime mode (default ¾ of a tick),
 //! `--lockstep-timeout-ms` in lockstep mode (a task that misses it is not waited for
 //! again until it answers; a hung task thus costs one timeout, then ages out after
 //! `max_age`, or after `max_stall` when no task answers at all). In realtime mode a newer State replaces one not yet combined (counted as a
 //! deadline miss). A State already answered (the lockstep hardware republishes State(k)
-//! while it waits) is answered again with the same Command.
+//! while it waits) is answered again with the same Command ([`strata_runtime::Answered`]);
+//! an older one is a hardware that started over, combined anew.
 //!
 //! Status goes out on `strata/{robot}/status` at `--status-hz` (default 20) of wall time.
 
 use crate::machine::{Combiner, Config};
 use std::collections::BTreeMap;
-use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{Liveliness, Publisher, Role};
 use strata_core::{Method, RobotModel};
-use strata_runtime::{stop_flag, BusArgs, Exit};
+use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
 use strata_schemas::{Command, Contribution, State, Status};
 
 /// Options of `strata combiner`.
@@ -104,7 +103,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         return Err(Exit::Input(format!("--damping {} is not a non-negative number", args.damping)));
     }
     if !(args.status_hz >= 10.0 && args.status_hz.is_finite()) {
-        return Err(Exit::Input(format!("--status-hz {} is below 10 (DESIGN §4)", args.status_hz)));
+        return Err(Exit::Input(format!("--status-hz {} is below 10 (Status at 10 Hz at least: docs/ARCHITECTURE.md §4)", args.status_hz)));
     }
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
@@ -124,39 +123,40 @@ pub fn run(args: Args) -> Result<(), Exit> {
         Duration::from_secs_f64(args.deadline_ms.map_or(0.75 * dt, |ms| ms.max(0.0) / 1e3))
     };
 
-    let cycle = Arc::new(Mutex::new(Cycle {
+    let responder = Responder {
         machine,
         commands: bus.publisher_for::<Command>(&bus.keys().command(), args.lockstep)?,
         lockstep: args.lockstep,
         expect: args.expect.clone(),
         wait,
         pending: None,
-        last: None,
+        answered: Answered::new(Older::StartOver),
         last_arrival: None,
         skipped: 0,
         latency_ns: 0,
         compute_ns: 0,
         refusals: RefusalLog::default(),
-        failed: None,
-    }));
-    let c = cycle.clone();
-    let _alive = bus.watch_alive(Some(Role::Task), move |l| c.lock().expect("cycle").alive(l))?;
-    let keys = bus.keys().clone();
-    let c = cycle.clone();
-    let _tasks = bus.subscribe::<Contribution, _>(&keys.all_tasks(), move |r| {
-        let Some(id) = keys.task_id_of(&r.key) else { return };
-        c.lock().expect("cycle").contribution(id, r.message.map_err(|e| e.to_string()));
+    };
+    let mut shell = NodeShell::new(bus, stop, responder);
+    shell.watch_alive(Some(Role::Task), |r, l| r.alive(l))?;
+    let keys = shell.keys().clone();
+    shell.subscribe::<Contribution, _>(&keys.all_tasks(), move |r, m| {
+        let Some(id) = keys.task_id_of(&m.key) else { return Ok(()) };
+        r.contribution(id, m.message.map_err(|e| e.to_string()))
     })?;
     // Let the liveliness history arrive before the first State, so that tasks already
     // running are waited for from the first cycle.
     std::thread::sleep(Duration::from_millis(300));
-    let c = cycle.clone();
-    let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| match r.message {
-        Ok(s) => c.lock().expect("cycle").state(Box::new(s), Instant::now()),
-        Err(e) => eprintln!("strata combiner: a State payload does not decode: {e}"),
+    let key = shell.keys().state();
+    shell.subscribe::<State, _>(&key, |r, m| match m.message {
+        Ok(s) => r.state(Box::new(s), Instant::now()),
+        Err(e) => {
+            eprintln!("strata combiner: a State payload does not decode: {e}");
+            Ok(())
+        }
     })?;
-    let statuses = bus.publisher_for::<Status>(&bus.keys().status(), args.lockstep)?;
-    let _token = bus.alive_token(Role::Combiner, &args.id)?;
+    let statuses = shell.bus().publisher_for::<Status>(&shell.keys().status(), args.lockstep)?;
+    shell.declare_alive(Role::Combiner, &args.id)?;
     eprintln!(
         "strata combiner {}: {} joints at {} Hz, {:?}, max_age {}, max_stall {}, blend {} s, {}",
         args.id,
@@ -177,46 +177,39 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let status_period = Duration::from_secs_f64(1.0 / args.status_hz);
     let mut next_status = Instant::now();
     let mut status_seq = 0u64;
-    while !stop.load(Ordering::SeqCst) {
-        let wake = {
-            let mut c = cycle.lock().expect("cycle");
-            if let Some(e) = c.failed.take() {
-                return Err(e);
+    let combiner = shell.run_until_stopped(|c| {
+        c.combine_if_due()?;
+        let now = Instant::now();
+        if now >= next_status {
+            let mut status = c.machine.status(status_seq);
+            status.latency_ns = c.latency_ns;
+            status.compute_ns = c.compute_ns;
+            status.deadline_misses += c.skipped;
+            statuses.put(&status)?;
+            status_seq += 1;
+            next_status += status_period;
+            if next_status < now {
+                next_status = now + status_period;
             }
-            c.combine_if_due();
-            let now = Instant::now();
-            if now >= next_status {
-                let mut status = c.machine.status(status_seq);
-                status.latency_ns = c.latency_ns;
-                status.compute_ns = c.compute_ns;
-                status.deadline_misses += c.skipped;
-                statuses.put(&status)?;
-                status_seq += 1;
-                next_status += status_period;
-                if next_status < now {
-                    next_status = now + status_period;
-                }
-            }
-            let wake = match (&c.pending, c.last_arrival) {
-                (Some((_, arrived)), _) if *arrived + wait > now => *arrived + wait,
-                // Past its wait and still pending: the first State, waiting for every
-                // `--expect`ed task; look again in a millisecond.
-                (Some(_), _) => now + Duration::from_millis(1),
-                (None, Some(last)) if now.duration_since(last) < 10 * tick => (last + tick + wait).max(now + tick / 4),
-                (None, _) => now + Duration::from_millis(10),
-            };
-            wake.min(next_status)
+        }
+        let wake = match (&c.pending, c.last_arrival) {
+            (Some((_, arrived)), _) if *arrived + wait > now => *arrived + wait,
+            // Past its wait and still pending: the first State, waiting for every
+            // `--expect`ed task; look again in a millisecond.
+            (Some(_), _) => now + Duration::from_millis(1),
+            (None, Some(last)) if now.duration_since(last) < 10 * tick => (last + tick + wait).max(now + tick / 4),
+            (None, _) => now + Duration::from_millis(10),
         };
-        std::thread::sleep(wake.saturating_duration_since(Instant::now()));
-    }
-    let cycles = cycle.lock().expect("cycle").machine.status(0).cycles;
+        Ok(wake.min(next_status))
+    })?;
+    let cycles = combiner.machine.status(0).cycles;
     eprintln!("strata combiner {}: stopped after {cycles} cycles", args.id);
     Ok(())
 }
 
 /// The node's state between the zenoh callbacks (State, contributions, liveliness) and the
-/// main thread (timeouts, Status).
-struct Cycle {
+/// main thread (timeouts, Status): the state of its [`NodeShell`].
+struct Responder {
     machine: Combiner,
     commands: Publisher<Command>,
     lockstep: bool,
@@ -225,35 +218,25 @@ struct Cycle {
     wait: Duration,
     /// The State being waited on, and when it arrived.
     pending: Option<(Box<State>, Instant)>,
-    /// The last Command sent (a repeated State gets it again).
-    last: Option<Command>,
+    /// The last State answered and its Command (a repeated State gets it again).
+    answered: Answered<Command>,
     last_arrival: Option<Instant>,
     /// States replaced before they were answered (deadline misses).
     skipped: u64,
     latency_ns: u64,
     compute_ns: u64,
     refusals: RefusalLog,
-    /// A publish failed: the node stops with this.
-    failed: Option<Exit>,
 }
 
-impl Cycle {
-    fn publish(&mut self, command: &Command) {
-        if let Err(e) = self.commands.put(command) {
-            self.failed.get_or_insert(e.into());
-        }
-    }
-
-    fn state(&mut self, state: Box<State>, arrived: Instant) {
+impl Responder {
+    fn state(&mut self, state: Box<State>, arrived: Instant) -> Result<(), Exit> {
         self.last_arrival = Some(arrived);
-        if self.last.as_ref().is_some_and(|c| c.seq == state.seq) {
+        if let Some(c) = self.answered.repeat(state.seq) {
             // The hardware repeats a State we answered: repeat the answer.
-            let c = self.last.clone().expect("checked");
-            self.publish(&c);
-            return;
+            return self.commands.put(c).map_err(Exit::from);
         }
         if self.pending.as_ref().is_some_and(|(p, _)| p.seq == state.seq) {
-            return; // a repeat of the State being waited on
+            return Ok(()); // a repeat of the State being waited on
         }
         if let Some((old, _)) = &self.pending {
             if self.lockstep {
@@ -262,38 +245,38 @@ impl Cycle {
             self.skipped += 1;
         }
         self.pending = Some((state, arrived));
-        self.combine_if_due();
+        self.combine_if_due()
     }
 
-    fn contribution(&mut self, id: &str, payload: Result<Contribution, String>) {
+    fn contribution(&mut self, id: &str, payload: Result<Contribution, String>) -> Result<(), Exit> {
         if let Err(refusal) = self.machine.contribution(id, payload) {
             self.refusals.log(&refusal);
         }
-        self.combine_if_due();
+        self.combine_if_due()
     }
 
-    fn alive(&mut self, l: Liveliness) {
+    fn alive(&mut self, l: Liveliness) -> Result<(), Exit> {
         eprintln!("strata combiner: task {} {}", l.id, if l.alive { "alive" } else { "gone (liveliness)" });
         self.machine.alive(&l.id, l.alive);
-        self.combine_if_due();
+        self.combine_if_due()
     }
 
     /// Combines the pending State when nobody is awaited any more or its wait is over; the
     /// first State waits for every `--expect`ed task without a time limit.
-    fn combine_if_due(&mut self) {
+    fn combine_if_due(&mut self) -> Result<(), Exit> {
         let due = self.pending.as_ref().is_some_and(|(s, arrived)| {
-            let expected = self.last.is_some() || self.expect.iter().all(|id| self.machine.has_answered(id, s.seq));
+            let expected = self.answered.last().is_some() || self.expect.iter().all(|id| self.machine.has_answered(id, s.seq));
             expected && (!self.machine.is_waiting(s.seq) || arrived.elapsed() >= self.wait)
         });
         if !due {
-            return;
+            return Ok(());
         }
         let (state, arrived) = self.pending.take().expect("due implies pending");
         let started = Instant::now();
         match self.machine.cycle(&state) {
             Ok(cycle) => {
                 self.compute_ns = ns(started.elapsed());
-                self.publish(&cycle.command);
+                let sent = self.commands.put(&cycle.command);
                 self.latency_ns = ns(arrived.elapsed());
                 for id in &cycle.joined {
                     eprintln!("strata combiner: task {id} joined at State {}", state.seq);
@@ -301,9 +284,13 @@ impl Cycle {
                 for id in &cycle.left {
                     eprintln!("strata combiner: task {id} left at State {}", state.seq);
                 }
-                self.last = Some(cycle.command);
+                self.answered.record(state.seq, cycle.command);
+                sent.map_err(Exit::from)
             }
-            Err(e) => eprintln!("strata combiner: refused {e}"),
+            Err(e) => {
+                eprintln!("strata combiner: refused {e}");
+                Ok(())
+            }
         }
     }
 }

@@ -4,23 +4,27 @@
 //! hardware's Model for the base pose, subscribe to State, then declare
 //! `strata/{robot}/alive/estimator/{id}`.
 //!
-//! Every State, in seq order and none skipped (a queue is worked off in order, so that
-//! the estimate is the same function of the State sequence in every run): the tool
-//! position at q, mapped to the world with the Model's base pose, goes into the
-//! [`Estimator`]; the estimate is published as a Constraint (world frame) on
-//! `strata/{robot}/constraint/{id}` with `seq` = the State's seq, so that a task can tell
-//! which cycle an estimate answers. A repeated State (a lockstep hardware waiting) gets the
-//! same Constraint again.
+//! Every State, in seq order and none skipped (so that the estimate is the same function
+//! of the State sequence in every run): the tool position at q, mapped to the world with
+//! the Model's base pose, goes into the [`Estimator`]; the estimate is published as a
+//! Constraint (world frame) on `strata/{robot}/constraint/{id}` with `seq` = the State's
+//! seq, so that a task can tell which cycle an estimate answers. Each State is handled in
+//! the zenoh callback that brought it ([`strata_runtime::NodeShell`]; zenoh hands one
+//! publisher's samples over in order, one at a time). A repeated State (a lockstep
+//! hardware waiting) gets the same Constraint again, byte for byte; a State older than the
+//! last one answered gets none ([`strata_runtime::Answered`]).
+//!
+//! With `--lockstep` the Constraint publisher never drops (the put waits when the link is
+//! congested), like every publisher of a lockstep set: a task waits for the Constraint of
+//! each State, and a dropped one would cost it `--constraint-wait`.
 
 use crate::config::Config;
 use crate::estimate::{Estimate, Estimator, Kind};
 use nalgebra::Vector3;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
-use std::sync::mpsc;
-use std::time::Duration;
-use strata_bus::Role;
-use strata_runtime::{stop_flag, BusArgs, Exit};
+use std::time::{Duration, Instant};
+use strata_bus::{Publisher, Role};
+use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
 use strata_schemas::{Constraint, ConstraintKind, State};
 
 /// Options of `strata estimator`.
@@ -37,6 +41,11 @@ pub struct Args {
     /// How long to wait for the hardware's Model (s).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub model_timeout: f64,
+    /// Lockstep run: publish every Constraint losslessly (a congested link makes the put
+    /// wait instead of dropping it), as every role of a lockstep set does (`strata run
+    /// --lockstep` sets it).
+    #[arg(long)]
+    pub lockstep: bool,
 }
 
 /// The Constraint message of an estimate.
@@ -59,9 +68,50 @@ pub fn constraint(seq: u64, id: &str, e: &Estimate) -> Constraint {
     }
 }
 
+/// The estimator's side of the cycle: the state of its [`NodeShell`].
+struct Responder {
+    id: String,
+    /// Robot base in the world.
+    base: nalgebra::Isometry3<f64>,
+    estimator: Estimator,
+    publisher: Publisher<Constraint>,
+    /// The kind of the last estimate (its changes are logged).
+    last_kind: Kind,
+    /// The last State answered and its Constraint.
+    answered: Answered<Constraint>,
+}
+
+impl Responder {
+    fn state(&mut self, s: &State) -> Result<(), Exit> {
+        let (id, base, estimator, last_kind) = (&self.id, &self.base, &mut self.estimator, &mut self.last_kind);
+        let answer = self.answered.answer(s.seq, || {
+            let p = base * nalgebra::Point3::from(s.tool_pose.position);
+            let e = *estimator.update(p.coords);
+            if e.kind != *last_kind {
+                eprintln!(
+                    "strata estimator {id}: State {}: now {:?} (d = [{:.3}, {:.3}, {:.3}], confidence {:.2}{})",
+                    s.seq,
+                    e.kind,
+                    e.direction.x,
+                    e.direction.y,
+                    e.direction.z,
+                    e.confidence,
+                    if e.kind == Kind::Revolute { format!(", radius {:.3} m", e.radius) } else { String::new() }
+                );
+                *last_kind = e.kind;
+            }
+            Some(constraint(s.seq, id, &e))
+        });
+        match answer.message() {
+            Some(c) => self.publisher.put(c).map_err(Exit::from),
+            None => Ok(()),
+        }
+    }
+}
+
 /// Runs the node until SIGINT/SIGTERM.
 pub fn run(args: Args) -> Result<(), Exit> {
-    let mut config = Config::read(&args.config).map_err(|e| Exit::Input(e.to_string()))?;
+    let mut config = Config::read(&args.config)?;
     if let Some(id) = &args.id {
         strata_bus::keys::check_id(id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
         config.id = id.clone();
@@ -73,60 +123,67 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mut cfg = config.estimator.clone();
     // The guess is written in the robot base frame; the estimate lives in the world.
     cfg.initial_direction = base.rotation * cfg.initial_direction;
-    let mut estimator = Estimator::new(cfg);
     let id = config.id.clone();
     let key = bus.keys().constraint(&id);
-    let publisher = bus.publisher::<Constraint>(&key)?;
-    let (tx, rx) = mpsc::channel::<Box<State>>();
-    let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| match r.message {
-        Ok(s) => {
-            let _ = tx.send(Box::new(s));
+    let responder = Responder {
+        id: id.clone(),
+        base,
+        estimator: Estimator::new(cfg),
+        publisher: bus.publisher_for::<Constraint>(&key, args.lockstep)?,
+        last_kind: Kind::Unknown,
+        answered: Answered::new(Older::Ignore),
+    };
+    let mut shell = NodeShell::new(bus, stop, responder);
+    let states = shell.keys().state();
+    shell.subscribe::<State, _>(&states, |r, m| match m.message {
+        Ok(s) => r.state(&s),
+        Err(e) => {
+            eprintln!("strata estimator: a State payload does not decode: {e}");
+            Ok(())
         }
-        Err(e) => eprintln!("strata estimator: a State payload does not decode: {e}"),
     })?;
-    let _token = bus.alive_token(Role::Estimator, &id)?;
+    shell.declare_alive(Role::Estimator, &id)?;
     eprintln!("strata estimator {id}: publishing on {key}");
 
-    let mut last: Option<Constraint> = None;
-    let mut last_kind = Kind::Unknown;
-    while !stop.load(Ordering::SeqCst) {
-        let first = match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(s) => s,
-            Err(mpsc::RecvTimeoutError::Timeout) => continue,
-            Err(mpsc::RecvTimeoutError::Disconnected) => break,
-        };
-        let mut states = vec![first];
-        states.extend(rx.try_iter());
-        states.sort_by_key(|s| s.seq);
-        for s in states {
-            match &last {
-                Some(c) if s.seq < c.seq => continue,
-                Some(c) if s.seq == c.seq => {
-                    publisher.put(c)?;
-                    continue;
-                }
-                _ => {}
-            }
-            let p = base * nalgebra::Point3::from(s.tool_pose.position);
-            let e = *estimator.update(p.coords);
-            if e.kind != last_kind {
-                eprintln!(
-                    "strata estimator {id}: State {}: now {:?} (d = [{:.3}, {:.3}, {:.3}], confidence {:.2}{})",
-                    s.seq,
-                    e.kind,
-                    e.direction.x,
-                    e.direction.y,
-                    e.direction.z,
-                    e.confidence,
-                    if e.kind == Kind::Revolute { format!(", radius {:.3} m", e.radius) } else { String::new() }
-                );
-                last_kind = e.kind;
-            }
-            let c = constraint(s.seq, &id, &e);
-            publisher.put(&c)?;
-            last = Some(c);
-        }
-    }
+    // Nothing is timed: the main thread only watches the stop flag.
+    shell.run_until_stopped(|_| Ok(Instant::now() + Duration::from_millis(100)))?;
     eprintln!("strata estimator {id}: stopped");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::{CommandFactory, Parser};
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: Args,
+    }
+
+    #[test]
+    fn lockstep_is_a_flag_off_by_default_and_documented() {
+        let parse = |extra: &[&str]| Cli::try_parse_from(["estimator", "--config", "e.toml"].iter().chain(extra)).expect("parses").args;
+        assert!(!parse(&[]).lockstep);
+        assert!(parse(&["--lockstep"]).lockstep);
+        let help = Cli::command().render_long_help().to_string();
+        assert!(help.contains("--lockstep") && help.contains("losslessly"), "{help}");
+    }
+
+    #[test]
+    fn a_constraint_carries_the_estimate_and_the_state_seq() {
+        let e = Estimate {
+            kind: Kind::Revolute,
+            direction: Vector3::new(0.0, 1.0, 0.0),
+            confidence: 0.75,
+            axis_point: Vector3::new(1.0, 2.0, 3.0),
+            axis_direction: Vector3::new(0.0, 0.0, 1.0),
+            radius: 0.4,
+        };
+        let c = constraint(17, "door", &e);
+        assert_eq!((c.seq, c.estimator_id.as_str(), c.kind), (17, "door", ConstraintKind::Revolute));
+        assert_eq!((c.direction, c.axis_point, c.axis_direction), ([0.0, 1.0, 0.0], [1.0, 2.0, 3.0], [0.0, 0.0, 1.0]));
+        assert_eq!((c.confidence, c.radius), (0.75, 0.4));
+    }
 }

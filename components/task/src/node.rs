@@ -9,8 +9,10 @@
 //! in the State (measured wrench and torques for `feedback = "measured"`), at
 //! t = State.time − time of the first State seen; published as a Contribution stamped with
 //! the State's seq. The answer is computed in the zenoh callback that received the State
-//! (a thread hop costs a context switch per cycle, and those, not the math, are most of a
-//! task's CPU); a repeated State gets the same answer again.
+//! ([`strata_runtime::NodeShell`]: a thread hop costs a context switch per cycle, and
+//! those, not the math, are most of a task's CPU); a repeated State gets the same answer
+//! again, byte for byte ([`strata_runtime::Answered`]), and an older one (the hardware
+//! started over) a new one.
 //!
 //! `from_constraint` (Table VI): σ_d = magnitude·d with d from the newest Constraint whose
 //! seq (the State it answers) is at most the State's seq, turned from the world into the
@@ -23,13 +25,12 @@
 //! arrives again.
 
 use crate::config::{self, TaskConfig};
+use std::fmt;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::Role;
 use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskSpec};
-use strata_runtime::{stop_flag, BusArgs, Exit};
+use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
 use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 
 /// Options of `strata task`.
@@ -157,22 +158,41 @@ impl Impedance {
     }
 }
 
+/// Why a State gets no Contribution.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StateError {
+    /// q, q̇ or q_v does not have one entry per joint of the robot.
+    JointCount { seq: u64, q: usize, qdot: usize, q_v: usize, dof: usize },
+    /// q, q̇ or q_v holds a NaN or an infinity.
+    NonFinite { seq: u64 },
+    /// The Contribution computed fails its own check (a non-finite A or λ).
+    Unusable { seq: u64, reason: String },
+}
+
+impl fmt::Display for StateError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StateError::JointCount { seq, q, qdot, q_v, dof } => {
+                write!(f, "State {seq}: joint vectors of length {q}/{qdot}/{q_v}, the robot has {dof} joints")
+            }
+            StateError::NonFinite { seq } => write!(f, "State {seq}: a non-finite joint value"),
+            StateError::Unusable { seq, reason } => write!(f, "State {seq}: computed an unusable contribution: {reason}"),
+        }
+    }
+}
+
+impl std::error::Error for StateError {}
+
 /// A task's answer to one State, or why it cannot give one.
 /// `ifc` holds K and D from the hardware's Model (D is read by `feedback = "model_damped"` only).
-pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, ifc: &Impedance, state: &State, t: f64) -> Result<Contribution, String> {
+pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, ifc: &Impedance, state: &State, t: f64) -> Result<Contribution, StateError> {
     let n = model.dof();
     if state.q.len() != n || state.qdot.len() != n || state.q_v.len() != n {
-        return Err(format!(
-            "State {}: joint vectors of length {}/{}/{}, the robot has {n} joints",
-            state.seq,
-            state.q.len(),
-            state.qdot.len(),
-            state.q_v.len()
-        ));
+        return Err(StateError::JointCount { seq: state.seq, q: state.q.len(), qdot: state.qdot.len(), q_v: state.q_v.len(), dof: n });
     }
     let finite = |v: &[f64]| v.iter().all(|x| x.is_finite());
     if !finite(&state.q) || !finite(&state.qdot) || !finite(&state.q_v) {
-        return Err(format!("State {}: a non-finite joint value", state.seq));
+        return Err(StateError::NonFinite { seq: state.seq });
     }
     let torque_ok = state.tau_measured.len() == n;
     let robot = RobotState {
@@ -185,28 +205,21 @@ pub fn contribution(task: &mut Task, id: &str, model: &RobotModel, ifc: &Impedan
         measured_torque: torque_ok.then_some(&state.tau_measured[..]),
     };
     let out = task.evaluate(model, &robot, t);
-    let (m, cols) = out.a.shape();
-    let mut data = Vec::with_capacity(m * cols);
-    for r in 0..m {
-        for c in 0..cols {
-            data.push(out.a[(r, c)]);
-        }
-    }
     let c = Contribution {
         task_id: id.to_owned(),
         priority: task.spec.priority,
         state_seq: state.seq,
-        a: Matrix { rows: m as u32, cols: cols as u32, data },
+        a: Matrix::from_dmatrix(&out.a),
         lambda: out.lambda.iter().copied().collect(),
         error_norm: out.error.norm(),
     };
-    c.check().map_err(|e| format!("State {}: computed an unusable contribution: {e}", state.seq))?;
+    c.check().map_err(|e| StateError::Unusable { seq: state.seq, reason: e.to_string() })?;
     Ok(c)
 }
 
-/// Everything a task needs to answer a State, shared by the zenoh callbacks (which answer
-/// at once, on zenoh's receiving thread: no hop to another thread on the cycle's path) and
-/// the main thread (which only handles the lockstep wait for a Constraint timing out).
+/// Everything a task needs to answer a State: the state of its [`NodeShell`], shared by
+/// the zenoh callbacks (which answer at once, on zenoh's receiving thread) and the main
+/// thread (which only handles the lockstep wait for a Constraint timing out).
 struct Responder {
     id: String,
     model: RobotModel,
@@ -218,58 +231,64 @@ struct Responder {
     constraint_wait: f64,
     source: Option<Source>,
     t0: Option<f64>,
-    last_error: Option<String>,
+    last_error: Option<StateError>,
     /// The newest State not answered yet (lockstep, waiting for its Constraint).
     pending: Option<Box<State>>,
     waiting_since: Option<Instant>,
-    /// A publish failed: the node stops with this.
-    failed: Option<Exit>,
+    /// The last State answered and its Contribution.
+    answered: Answered<Contribution>,
 }
 
 impl Responder {
-    fn state(&mut self, s: State) {
+    fn state(&mut self, s: State) -> Result<(), Exit> {
         // Each State is answered as it arrives (zenoh keeps one publisher's samples in
         // order; a lower seq than the last one is a hardware that started over). Only a
         // State still waiting for its Constraint is replaced by a newer one.
         if self.pending.as_ref().is_some_and(|p| s.seq < p.seq) {
-            return;
+            return Ok(());
+        }
+        // A lockstep hardware repeats State(k) while it waits; the answer is repeated too
+        // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
+        // which lets a combiner that started late find it.
+        if let Some(c) = self.answered.repeat(s.seq) {
+            return self.publisher.put(c).map_err(Exit::from);
         }
         self.pending = Some(Box::new(s));
-        self.answer();
+        self.answer()
     }
 
-    fn constraint(&mut self, c: Constraint) {
+    fn constraint(&mut self, c: Constraint) -> Result<(), Exit> {
         let cs = self.constraints.as_mut().expect("subscribed only with from_constraint");
         let d = c.direction;
         let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
         if !(norm.is_finite() && norm > 1e-9 && c.confidence.is_finite()) {
             eprintln!("strata task {}: refused Constraint {} from {}: direction {d:?} is not usable", self.id, c.seq, c.estimator_id);
-            return;
+            return Ok(());
         }
         let unit = [d[0] / norm, d[1] / norm, d[2] / norm];
         cs.insert(Constraint { direction: unit, ..c });
-        self.answer();
+        self.answer()
     }
 
-    fn estimator_alive(&mut self, alive: bool) {
+    fn estimator_alive(&mut self, alive: bool) -> Result<(), Exit> {
         let cs = self.constraints.as_mut().expect("watched only with from_constraint");
         if cs.alive != Some(alive) {
             eprintln!("strata task {}: estimator '{}' {}", self.id, cs.from.estimator, if alive { "is alive" } else { "is gone" });
         }
         cs.alive = Some(alive);
-        self.answer();
+        self.answer()
     }
 
     /// Answers the pending State unless, in lockstep, its Constraint is still awaited.
-    fn answer(&mut self) {
-        let Some(seq) = self.pending.as_ref().map(|s| s.seq) else { return };
+    fn answer(&mut self) -> Result<(), Exit> {
+        let Some(seq) = self.pending.as_ref().map(|s| s.seq) else { return Ok(()) };
         if let (Some(cs), true) = (self.constraints.as_mut(), self.lockstep) {
             // Deterministic: State k is answered with the Constraint of State k.
             if !cs.has(seq) && cs.alive != Some(false) && !cs.hung {
                 let since = *self.waiting_since.get_or_insert_with(Instant::now);
                 let limit = self.constraint_wait * if cs.alive.is_none() { 30.0 } else { 1.0 };
                 if since.elapsed().as_secs_f64() < limit {
-                    return;
+                    return Ok(());
                 }
                 eprintln!("strata task {}: no Constraint for State {seq} within {limit} s; σ_d = 0 until one arrives", self.id);
                 cs.hung = true;
@@ -294,30 +313,33 @@ impl Responder {
             self.source = Some(now);
             self.task.spec.desired.base = Base::Constant(desired);
         }
-        // A lockstep hardware repeats State(k) while it waits; the answer is repeated too
-        // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
-        // which lets a combiner that started late find it.
         let start = *self.t0.get_or_insert(state.time);
-        match contribution(&mut self.task, &self.id, &self.model, &self.ifc, &state, state.time - start) {
-            Ok(c) => {
-                self.last_error = None;
-                if let Err(e) = self.publisher.put(&c) {
-                    self.failed.get_or_insert(e.into());
+        let (task, id, model, ifc, last_error) = (&mut self.task, &self.id, &self.model, &self.ifc, &mut self.last_error);
+        let answer = self
+            .answered
+            .answer(state.seq, || match contribution(task, id, model, ifc, &state, state.time - start) {
+                Ok(c) => {
+                    *last_error = None;
+                    Some(c)
                 }
-            }
-            Err(e) => {
-                if self.last_error.as_deref() != Some(e.as_str()) {
-                    eprintln!("strata task {}: {e}", self.id);
+                Err(e) => {
+                    if last_error.as_ref() != Some(&e) {
+                        eprintln!("strata task {id}: {e}");
+                    }
+                    *last_error = Some(e);
+                    None
                 }
-                self.last_error = Some(e);
-            }
+            });
+        match answer.message() {
+            Some(c) => self.publisher.put(c).map_err(Exit::from),
+            None => Ok(()),
         }
     }
 }
 
 /// Runs the node until SIGINT/SIGTERM.
 pub fn run(args: Args) -> Result<(), Exit> {
-    let raw = config::read(&args.config).map_err(|e| Exit::Input(e.to_string()))?;
+    let raw = config::read(&args.config)?;
     if let Some(id) = &args.id {
         strata_bus::keys::check_id(id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     }
@@ -325,9 +347,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let bus = args.bus.open()?;
     let model_msg = strata_runtime::wait_for_model(&bus, args.model_timeout, &stop)?;
     let model = robot_model(&model_msg)?;
-    let TaskConfig { id, spec, from_constraint } = raw
-        .resolve(&model, Some(&model_msg.tool_link), args.id.as_deref())
-        .map_err(|e| Exit::Input(e.to_string()))?;
+    let TaskConfig { id, spec, from_constraint } = raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref())?;
 
     let ifc = Impedance::of(&model_msg, &spec)?;
     let to_base = model_msg.base_pose.rotation().inverse();
@@ -340,7 +360,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         to_base,
     });
     eprintln!("strata task {id}: priority {}, {} rows, publishing on {}", spec.priority, spec.subspace.rows(), bus.keys().task(&id));
-    let responder = Arc::new(Mutex::new(Responder {
+    let responder = Responder {
         id: id.clone(),
         model,
         ifc,
@@ -354,45 +374,36 @@ pub fn run(args: Args) -> Result<(), Exit> {
         last_error: None,
         pending: None,
         waiting_since: None,
-        failed: None,
-    }));
-    let _constraints = match &from_constraint {
-        Some(fc) => {
-            let r = responder.clone();
-            let sub = bus.subscribe::<Constraint, _>(&bus.keys().constraint(&fc.estimator), move |m| match m.message {
-                Ok(c) => r.lock().expect("responder").constraint(c),
-                Err(e) => eprintln!("strata task: a Constraint payload does not decode: {e}"),
-            })?;
-            let r = responder.clone();
-            let estimator = fc.estimator.clone();
-            let alive = bus.watch_alive(Some(Role::Estimator), move |l| {
-                if l.id == estimator {
-                    r.lock().expect("responder").estimator_alive(l.alive);
-                }
-            })?;
-            Some((sub, alive))
-        }
-        None => None,
+        answered: Answered::new(Older::StartOver),
     };
-    let r = responder.clone();
-    let _states = bus.subscribe::<State, _>(&bus.keys().state(), move |m| match m.message {
-        Ok(s) => r.lock().expect("responder").state(s),
-        Err(e) => eprintln!("strata task: a State payload does not decode: {e}"),
-    })?;
-    let _token = bus.alive_token(Role::Task, &id)?;
-
-    while !stop.load(Ordering::SeqCst) {
-        let waiting = {
-            let mut r = responder.lock().expect("responder");
-            if let Some(e) = r.failed.take() {
-                return Err(e);
+    let mut shell = NodeShell::new(bus, stop, responder);
+    if let Some(fc) = &from_constraint {
+        let key = shell.keys().constraint(&fc.estimator);
+        shell.subscribe::<Constraint, _>(&key, |r, m| match m.message {
+            Ok(c) => r.constraint(c),
+            Err(e) => {
+                eprintln!("strata task: a Constraint payload does not decode: {e}");
+                Ok(())
             }
-            // A lockstep wait for a Constraint that never comes ends here.
-            r.answer();
-            r.pending.is_some()
-        };
-        std::thread::sleep(Duration::from_millis(if waiting { 5 } else { 100 }));
+        })?;
+        let estimator = fc.estimator.clone();
+        shell.watch_alive(Some(Role::Estimator), move |r, l| if l.id == estimator { r.estimator_alive(l.alive) } else { Ok(()) })?;
     }
+    let key = shell.keys().state();
+    shell.subscribe::<State, _>(&key, |r, m| match m.message {
+        Ok(s) => r.state(s),
+        Err(e) => {
+            eprintln!("strata task: a State payload does not decode: {e}");
+            Ok(())
+        }
+    })?;
+    shell.declare_alive(Role::Task, &id)?;
+
+    shell.run_until_stopped(|r| {
+        // A lockstep wait for a Constraint that never comes ends here.
+        r.answer()?;
+        Ok(Instant::now() + Duration::from_millis(if r.pending.is_some() { 5 } else { 100 }))
+    })?;
     eprintln!("strata task {id}: stopped");
     Ok(())
 }
