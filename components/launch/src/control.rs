@@ -113,16 +113,14 @@ pub fn serve(bus: &Bus, tx: Sender<Request>, model: Arc<RobotModel>) -> Result<V
     Ok(vec![add, remove])
 }
 
-fn open(role: &str, t: &Target) -> Result<Bus, ExitCode> {
+/// The session to the running set, or the exit status and message.
+fn open(t: &Target) -> Result<Bus, (ExitCode, String)> {
     let mut bus = t.bus.clone();
     if let Some(dir) = &t.run {
         let p = dir.join("endpoint");
         match std::fs::read_to_string(&p) {
             Ok(e) => bus.connect.push(e.trim().to_owned()),
-            Err(e) => {
-                eprintln!("strata {role}: {}: {e} (is a `strata run --out {}` running?)", p.display(), dir.display());
-                return Err(ExitCode::from(1));
-            }
+            Err(e) => return Err((ExitCode::from(1), format!("{}: {e} (is a `strata run --out {}` running?)", p.display(), dir.display()))),
         }
         // The run's robot, unless --robot names another than the default. (A run older
         // than DIR/robot is the default's.)
@@ -132,10 +130,7 @@ fn open(role: &str, t: &Target) -> Result<Bus, ExitCode> {
             }
         }
     }
-    bus.open().map_err(|e| {
-        eprintln!("strata {role}: no running set: {e}");
-        ExitCode::from(e.status())
-    })
+    bus.open().map_err(|e| (ExitCode::from(e.status()), format!("no running set: {e}")))
 }
 
 fn ask(role: &str, bus: &Bus, request: &str, payload: &str) -> ExitCode {
@@ -160,6 +155,25 @@ fn ask(role: &str, bus: &Bus, request: &str, payload: &str) -> ExitCode {
     }
 }
 
+/// The robot of a hardware config that names none: the bundled LWR-IV.
+fn default_robot() -> strata_lwr_sim::node::RobotDescription {
+    strata_lwr_sim::node::RobotDescription { urdf: strata_robots::KUKA_LWR4_URDF.to_owned(), source: strata_robots::KUKA_LWR4_FILE.to_owned(), tool_link: None }
+}
+
+/// The Model the running set's hardware serves, or the exit status and message when
+/// none answers.
+fn running_model(bus: &Bus) -> Result<strata_schemas::Model, (ExitCode, String)> {
+    let key = bus.keys().model();
+    match bus.query::<strata_schemas::Model>(&key, ANSWER) {
+        Ok(Some(Ok(m))) => Ok(m),
+        Ok(Some(Err(e))) => Err((ExitCode::from(1), format!("the Model on {key} does not decode: {e}"))),
+        Ok(None) => {
+            Err((ExitCode::from(1), format!("no running set answered on {key} (start one with `strata run`; connect with --run DIR or --connect ENDPOINT)")))
+        }
+        Err(e) => Err((ExitCode::from(1), e.to_string())),
+    }
+}
+
 /// `strata add-task`.
 pub fn add_task(args: AddArgs) -> ExitCode {
     let file = args.file.display().to_string();
@@ -175,38 +189,44 @@ pub fn add_task(args: AddArgs) -> ExitCode {
         eprintln!("strata add-task: {e}");
         return ExitCode::from(2);
     }
-    let bus = match open("add-task", &args.target) {
-        Ok(b) => b,
-        Err(c) => return c,
+    // Then against the running set's robot, as its task process will resolve it; with no
+    // set to ask, against the default robot (the bundled LWR-IV), so that a bad file is
+    // still reported as one.
+    let (bus, model) = match open(&args.target).map(|bus| {
+        let model = running_model(&bus);
+        (bus, model)
+    }) {
+        Ok((bus, Ok(model))) => (Some(bus), Ok(model)),
+        Ok((_, Err((code, message)))) | Err((code, message)) => (None, Err((code, message))),
     };
-    // Then against the running set's robot, as its task process will resolve it.
-    let key = bus.keys().model();
-    let model = match bus.query::<strata_schemas::Model>(&key, ANSWER) {
-        Ok(Some(Ok(m))) => m,
-        Ok(Some(Err(e))) => {
-            eprintln!("strata add-task: the Model on {key} does not decode: {e}");
-            return ExitCode::from(1);
-        }
-        Ok(None) => {
-            eprintln!("strata add-task: no running set answered on {key} (start one with `strata run`; connect with --run DIR or --connect ENDPOINT)");
-            return ExitCode::from(1);
-        }
-        Err(e) => {
+    let checked = match &model {
+        Ok(m) => strata_task::node::robot_model(m)
+            .map_err(|e| (ExitCode::from(e.status()), e.to_string()))
+            .map(|robot| check_task(&file, &text, args.id.as_deref(), &robot, Some(&m.tool_link))),
+        Err(_) => default_robot()
+            .model()
+            .map_err(|e| (ExitCode::from(1), e))
+            .map(|robot| check_task(&file, &text, args.id.as_deref(), &robot, None)),
+    };
+    match checked {
+        Ok(Ok(_)) => {}
+        Ok(Err(e)) => {
             eprintln!("strata add-task: {e}");
-            return ExitCode::from(1);
+            return ExitCode::from(2);
         }
-    };
-    let robot = match strata_task::node::robot_model(&model) {
-        Ok(r) => r,
-        Err(e) => {
+        Err((code, e)) => {
             eprintln!("strata add-task: {e}");
-            return ExitCode::from(e.status());
+            return code;
         }
-    };
-    if let Err(e) = check_task(&file, &text, args.id.as_deref(), &robot, Some(&model.tool_link)) {
-        eprintln!("strata add-task: {e}");
-        return ExitCode::from(2);
     }
+    let bus = match (bus, model) {
+        (Some(bus), Ok(_)) => bus,
+        (_, Err((code, message))) => {
+            eprintln!("strata add-task: {message}");
+            return code;
+        }
+        (None, Ok(_)) => unreachable!("a Model comes from an open session"),
+    };
     let payload = serde_json::json!({"file": file, "text": text, "id": args.id}).to_string();
     ask("add-task", &bus, "add-task", &payload)
 }
@@ -217,8 +237,11 @@ pub fn remove_task(args: RemoveArgs) -> ExitCode {
         eprintln!("strata remove-task: {}: {e}", args.id);
         return ExitCode::from(2);
     }
-    match open("remove-task", &args.target) {
+    match open(&args.target) {
         Ok(bus) => ask("remove-task", &bus, "remove-task", &args.id),
-        Err(c) => c,
+        Err((code, message)) => {
+            eprintln!("strata remove-task: {message}");
+            code
+        }
     }
 }
