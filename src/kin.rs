@@ -1,12 +1,12 @@
 //! `strata kin`: pose, Jacobian and gravity torques of a URDF chain as JSON
 //! (docs/ARCHITECTURE.md §9).
 
-use crate::InputError;
 use serde_json::json;
 use std::path::PathBuf;
 use strata_core::kinematics::{forward_kinematics, frame_pose, gravity_torques, jacobian, GRAVITY};
 use strata_core::RobotModel;
 use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+use strata_runtime::Exit;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -22,15 +22,15 @@ pub struct Args {
     q: String,
 }
 
-pub fn run(args: Args) -> Result<String, InputError> {
+pub fn run(args: Args) -> Result<String, Exit> {
     let (text, source, default_tip) = match &args.urdf {
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| InputError(format!("{}: {e}", path.display())))?;
+            let text = std::fs::read_to_string(path).map_err(|e| Exit::Input(format!("{}: {e}", path.display())))?;
             (text, path.display().to_string(), None)
         }
         None => (KUKA_LWR4_URDF.to_owned(), "bundled kuka_lwr4.urdf".to_owned(), Some(KUKA_LWR4_TOOL)),
     };
-    let refuse = |e: strata_core::model::ModelError| InputError(format!("{source}: {e}"));
+    let refuse = |e: strata_core::model::ModelError| Exit::Input(format!("{source}: {e}"));
     // The robot's whole chain (to its tool link, or the URDF's deepest link), so that q,
     // the Jacobian's columns and the gravity torques are the robot's; `--tip` only picks
     // the frame on it. A tip off that chain (another branch) makes the chain end there.
@@ -66,7 +66,7 @@ pub fn run(args: Args) -> Result<String, InputError> {
     Ok(out.to_string())
 }
 
-fn parse_q(text: &str, n: usize) -> Result<Vec<f64>, InputError> {
+fn parse_q(text: &str, n: usize) -> Result<Vec<f64>, Exit> {
     let q: Vec<f64> = text
         .split(',')
         .enumerate()
@@ -74,16 +74,16 @@ fn parse_q(text: &str, n: usize) -> Result<Vec<f64>, InputError> {
             let v: f64 = s
                 .trim()
                 .parse()
-                .map_err(|_| InputError(format!("--q: entry {} ('{}') is not a number", i + 1, s.trim())))?;
+                .map_err(|_| Exit::Input(format!("--q: entry {} ('{}') is not a number", i + 1, s.trim())))?;
             if v.is_finite() {
                 Ok(v)
             } else {
-                Err(InputError(format!("--q: entry {} is {v}, not a finite number", i + 1)))
+                Err(Exit::Input(format!("--q: entry {} is {v}, not a finite number", i + 1)))
             }
         })
         .collect::<Result<_, _>>()?;
     if q.len() != n {
-        return Err(InputError(format!("--q has {} entries, the chain has {n} joints", q.len())));
+        return Err(Exit::Input(format!("--q has {} entries, the chain has {n} joints", q.len())));
     }
     Ok(q)
 }

@@ -7,6 +7,7 @@ mod solve;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
+use strata_runtime::Exit;
 
 #[derive(Parser)]
 #[command(name = "strata", version, about = "Hierarchical force and position tasks for indirect force controlled robots (eq. 26/27 of the paper)")]
@@ -41,22 +42,22 @@ enum Command {
     Experiment(strata_launch::experiment::Args),
 }
 
-/// A failure the user can fix: printed as one line, exit code 2.
-#[derive(Debug)]
-pub struct InputError(pub String);
-
-impl std::fmt::Display for InputError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-/// Exit status of a networked role: 0 after a clean stop, 2 for bad input, 1 for a failure.
-fn component_exit(role: &str, result: Result<(), strata_runtime::Exit>) -> ExitCode {
+/// Every subcommand ends here: `Ok(Some(text))` prints text on standard output (the
+/// offline tools' JSON); an [`Exit`] prints its message on standard error, prefixed with
+/// the command, and sets the exit status of its kind (2 bad input, 1 failure, 130
+/// interrupted; docs/ARCHITECTURE.md §9).
+fn finish(command: &str, result: Result<Option<String>, Exit>) -> ExitCode {
     match result {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(output) => {
+            if let Some(text) = output {
+                println!("{text}");
+            }
+            ExitCode::SUCCESS
+        }
         Err(exit) => {
-            eprintln!("strata {role}: {exit}");
+            if !exit.to_string().is_empty() {
+                eprintln!("{command}: {exit}");
+            }
             ExitCode::from(exit.status())
         }
     }
@@ -64,27 +65,20 @@ fn component_exit(role: &str, result: Result<(), strata_runtime::Exit>) -> ExitC
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match cli.command {
-        Command::Solve(args) => solve::run(args),
-        Command::Kin(args) => kin::run(args),
-        Command::Router(args) => return component_exit("router", router::run(args)),
-        Command::LwrSim(args) => return component_exit("lwr-sim", strata_lwr_sim::node::run(args)),
-        Command::Combiner(args) => return component_exit("combiner", strata_combiner::node::run(args)),
-        Command::Task(args) => return component_exit("task", strata_task::node::run(args)),
-        Command::Estimator(args) => return component_exit("estimator", strata_estimator::node::run(args)),
-        Command::Run(args) => return strata_launch::run(args),
-        Command::AddTask(args) => return strata_launch::control::add_task(args),
-        Command::RemoveTask(args) => return strata_launch::control::remove_task(args),
-        Command::Experiment(args) => return strata_launch::experiment::run(args),
+    let printed = |r: Result<String, Exit>| r.map(Some);
+    let quiet = |r: Result<(), Exit>| r.map(|()| None);
+    let (command, result) = match cli.command {
+        Command::Solve(args) => ("strata", printed(solve::run(args))),
+        Command::Kin(args) => ("strata", printed(kin::run(args))),
+        Command::Router(args) => ("strata router", quiet(router::run(args))),
+        Command::LwrSim(args) => ("strata lwr-sim", quiet(strata_lwr_sim::node::run(args))),
+        Command::Combiner(args) => ("strata combiner", quiet(strata_combiner::node::run(args))),
+        Command::Task(args) => ("strata task", quiet(strata_task::node::run(args))),
+        Command::Estimator(args) => ("strata estimator", quiet(strata_estimator::node::run(args))),
+        Command::Run(args) => ("strata run", quiet(strata_launch::run(args))),
+        Command::AddTask(args) => ("strata add-task", quiet(strata_launch::control::add_task(args))),
+        Command::RemoveTask(args) => ("strata remove-task", quiet(strata_launch::control::remove_task(args))),
+        Command::Experiment(args) => ("strata experiment", quiet(strata_launch::experiment::run(args))),
     };
-    match result {
-        Ok(output) => {
-            println!("{output}");
-            ExitCode::SUCCESS
-        }
-        Err(InputError(message)) => {
-            eprintln!("strata: {message}");
-            ExitCode::from(2)
-        }
-    }
+    finish(command, result)
 }

@@ -1,7 +1,6 @@
 //! `strata solve`: one combination (eq. 26/27), JSON in and out, no network
 //! (docs/ARCHITECTURE.md §9).
 
-use crate::InputError;
 use nalgebra::{DMatrix, DVector};
 use serde::Deserialize;
 use serde_json::json;
@@ -11,6 +10,7 @@ use std::time::Instant;
 use strata_core::hierarchy::solve as solve_stack;
 use strata_core::linalg::RankTolerance;
 use strata_core::{stack_levels, HierarchyOptions, Method, TaskRows};
+use strata_runtime::Exit;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -72,24 +72,24 @@ struct InputTask {
     lambda: Vec<f64>,
 }
 
-fn read_input(path: Option<&PathBuf>) -> Result<(String, String), InputError> {
+fn read_input(path: Option<&PathBuf>) -> Result<(String, String), Exit> {
     match path {
         Some(p) if p.as_os_str() != "-" => {
-            let text = std::fs::read_to_string(p).map_err(|e| InputError(format!("{}: {e}", p.display())))?;
+            let text = std::fs::read_to_string(p).map_err(|e| Exit::Input(format!("{}: {e}", p.display())))?;
             Ok((text, p.display().to_string()))
         }
         _ => {
             let mut text = String::new();
-            std::io::stdin().read_to_string(&mut text).map_err(|e| InputError(format!("stdin: {e}")))?;
+            std::io::stdin().read_to_string(&mut text).map_err(|e| Exit::Input(format!("stdin: {e}")))?;
             Ok((text, "stdin".into()))
         }
     }
 }
 
-pub fn run(args: Args) -> Result<String, InputError> {
+pub fn run(args: Args) -> Result<String, Exit> {
     let (text, source) = read_input(args.input.as_ref())?;
-    let input: Input = serde_json::from_str(&text).map_err(|e| InputError(format!("{source}: {e}{}", non_finite_hint(&text, &e))))?;
-    let problem = Problem::from_input(input).map_err(|e| InputError(format!("{source}: {e}")))?;
+    let input: Input = serde_json::from_str(&text).map_err(|e| Exit::Input(format!("{source}: {e}{}", non_finite_hint(&text, &e))))?;
+    let problem = Problem::from_input(input).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
     let solution = problem.solve();
     let mut out = json!({
         "qdot_v": solution.qdot_v.iter().copied().collect::<Vec<f64>>(),
@@ -104,7 +104,7 @@ pub fn run(args: Args) -> Result<String, InputError> {
     });
     if let Some(repeat) = args.repeat {
         if repeat == 0 {
-            return Err(InputError("--repeat must be at least 1".into()));
+            return Err(Exit::Input("--repeat must be at least 1".into()));
         }
         out["median_ns"] = json!(problem.median_ns(repeat));
     }

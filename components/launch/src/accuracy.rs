@@ -56,6 +56,8 @@ pub struct Accuracy {
     duration_s: f64,
     reference: Option<PoseReference>,
     settle_seq: Option<u64>,
+    /// seq of the first State past the run's duration.
+    end_seq: Option<u64>,
     // Position within the pose task's translational subspace rows.
     pos_sq: f64,
     pos_n: u64,
@@ -111,6 +113,7 @@ impl Accuracy {
             duration_s,
             reference: reference.map(|(_, r)| r),
             settle_seq: None,
+            end_seq: None,
             pos_sq: 0.0,
             pos_n: 0,
             pos_max: 0.0,
@@ -160,6 +163,7 @@ impl Accuracy {
             self.settle_seq = Some(st.seq);
         }
         if !self.in_run(st.time) {
+            self.end_seq.get_or_insert(st.seq);
             return;
         }
         for (q, l) in st.q.iter().zip(&self.limits) {
@@ -169,7 +173,6 @@ impl Accuracy {
         }
     }
 
-    /// A Command: ‖q̇_v‖ and its cycle-to-cycle jump.
     /// A Contribution of the reference pose task: its first fixes σ_init and t0.
     pub fn on_contribution(&mut self, c: &Contribution) {
         let Some(r) = &mut self.reference else { return };
@@ -182,9 +185,13 @@ impl Accuracy {
         }
     }
 
+    /// A Command: ‖q̇_v‖ and its cycle-to-cycle jump, for Commands answering States from
+    /// the settling time to the end of the run. Those sent while the set is being stopped
+    /// (a task gone first, then a blend) depend on the order the children stop in, not
+    /// on the control.
     pub fn on_command(&mut self, c: &Command) {
         let Some(settle) = self.settle_seq else { return };
-        if c.seq < settle || self.last_command.is_some_and(|(s, _)| c.seq <= s) {
+        if c.seq < settle || self.end_seq.is_some_and(|end| c.seq >= end) || self.last_command.is_some_and(|(s, _)| c.seq <= s) {
             return;
         }
         let norm = c.qdot_v.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -448,5 +455,22 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         assert!((m["qdot_v_max_jump"].as_f64().unwrap() - 0.05).abs() < 1e-12, "{m}");
         assert!((m["max_joint_limit_violation_rad"].as_f64().unwrap() - 0.01).abs() < 1e-9, "{m}");
         assert!((m["min_joint_limit_margin_rad"].as_f64().unwrap() + 0.01).abs() < 1e-9, "{m}");
+    }
+
+    /// Commands answering States past the duration (sent while the set is being stopped)
+    /// count neither as a jump nor towards the largest ‖q̇_v‖.
+    #[test]
+    fn commands_after_the_end_of_the_run_are_not_counted() {
+        let set = Deploy::parse("t.toml", SET).unwrap();
+        let mut a = Accuracy::new(&set, 4.0);
+        let c = |seq, v: f64| Command { seq, q_v: Q0.to_vec(), qdot_v: vec![v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] };
+        a.on_state(&state(600, 1.2, Q0));
+        a.on_command(&c(600, 0.1));
+        a.on_command(&c(601, 0.12));
+        a.on_state(&state(2001, 4.002, Q0)); // the first State past 4 s
+        a.on_command(&c(2001, 3.0)); // a task already stopped: the blend jumps
+        let m = a.json();
+        assert!((m["qdot_v_max_jump"].as_f64().unwrap() - 0.02).abs() < 1e-12, "{m}");
+        assert!((m["qdot_v_max_norm"].as_f64().unwrap() - 0.12).abs() < 1e-12, "{m}");
     }
 }

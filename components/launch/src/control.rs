@@ -18,13 +18,12 @@
 //! file error names file:line: key, an unknown or duplicate id); 1 no running set answered.
 
 use std::path::{Path, PathBuf};
-use std::process::ExitCode;
 use std::sync::mpsc::{channel, Sender};
 use std::sync::Arc;
 use std::time::Duration;
 use strata_bus::{Bus, Service};
 use strata_core::RobotModel;
-use strata_runtime::BusArgs;
+use strata_runtime::{BusArgs, Exit};
 
 /// `DIR/robot`: the robot name of the run in DIR.
 pub fn robot_file(dir: &Path) -> PathBuf {
@@ -113,14 +112,14 @@ pub fn serve(bus: &Bus, tx: Sender<Request>, model: Arc<RobotModel>) -> Result<V
     Ok(vec![add, remove])
 }
 
-/// The session to the running set, or the exit status and message.
-fn open(t: &Target) -> Result<Bus, (ExitCode, String)> {
+/// The session to the running set.
+fn open(t: &Target) -> Result<Bus, Exit> {
     let mut bus = t.bus.clone();
     if let Some(dir) = &t.run {
         let p = dir.join("endpoint");
         match std::fs::read_to_string(&p) {
             Ok(e) => bus.connect.push(e.trim().to_owned()),
-            Err(e) => return Err((ExitCode::from(1), format!("{}: {e} (is a `strata run --out {}` running?)", p.display(), dir.display()))),
+            Err(e) => return Err(Exit::Failure(format!("{}: {e} (is a `strata run --out {}` running?)", p.display(), dir.display()))),
         }
         // The run's robot, unless --robot names another than the default. (A run older
         // than DIR/robot is the default's.)
@@ -130,28 +129,27 @@ fn open(t: &Target) -> Result<Bus, (ExitCode, String)> {
             }
         }
     }
-    bus.open().map_err(|e| (ExitCode::from(e.status()), format!("no running set: {e}")))
+    bus.open().map_err(|e| match e {
+        Exit::Input(m) => Exit::Input(format!("no running set: {m}")),
+        other => Exit::Failure(format!("no running set: {other}")),
+    })
 }
 
-fn ask(role: &str, bus: &Bus, request: &str, payload: &str) -> ExitCode {
+fn no_set(key: &str) -> Exit {
+    Exit::Failure(format!("no running set answered on {key} (start one with `strata run`; connect with --run DIR or --connect ENDPOINT)"))
+}
+
+/// Sends one request to the running set and prints its answer; a refusal is bad input.
+fn ask(bus: &Bus, request: &str, payload: &str) -> Result<(), Exit> {
     let key = bus.keys().launch(request);
     match bus.query_text(&key, payload, ANSWER) {
         Ok(Some(Ok(text))) => {
             println!("{text}");
-            ExitCode::SUCCESS
+            Ok(())
         }
-        Ok(Some(Err(text))) => {
-            eprintln!("strata {role}: {text}");
-            ExitCode::from(2)
-        }
-        Ok(None) => {
-            eprintln!("strata {role}: no running set answered on {key} (start one with `strata run`; connect with --run DIR or --connect ENDPOINT)");
-            ExitCode::from(1)
-        }
-        Err(e) => {
-            eprintln!("strata {role}: {e}");
-            ExitCode::from(1)
-        }
+        Ok(Some(Err(text))) => Err(Exit::Input(text)),
+        Ok(None) => Err(no_set(&key)),
+        Err(e) => Err(Exit::Failure(e.to_string())),
     }
 }
 
@@ -160,88 +158,77 @@ fn default_robot() -> strata_lwr_sim::node::RobotDescription {
     strata_lwr_sim::node::RobotDescription { urdf: strata_robots::KUKA_LWR4_URDF.to_owned(), source: strata_robots::KUKA_LWR4_FILE.to_owned(), tool_link: None }
 }
 
-/// The Model the running set's hardware serves, or the exit status and message when
-/// none answers.
-fn running_model(bus: &Bus) -> Result<strata_schemas::Model, (ExitCode, String)> {
+/// The Model the running set's hardware serves.
+fn running_model(bus: &Bus) -> Result<strata_schemas::Model, Exit> {
     let key = bus.keys().model();
     match bus.query::<strata_schemas::Model>(&key, ANSWER) {
         Ok(Some(Ok(m))) => Ok(m),
-        Ok(Some(Err(e))) => Err((ExitCode::from(1), format!("the Model on {key} does not decode: {e}"))),
-        Ok(None) => {
-            Err((ExitCode::from(1), format!("no running set answered on {key} (start one with `strata run`; connect with --run DIR or --connect ENDPOINT)")))
-        }
-        Err(e) => Err((ExitCode::from(1), e.to_string())),
+        Ok(Some(Err(e))) => Err(Exit::Failure(format!("the Model on {key} does not decode: {e}"))),
+        Ok(None) => Err(no_set(&key)),
+        Err(e) => Err(Exit::Failure(e.to_string())),
     }
+}
+
+/// How long `strata add-task` watches Status for the task it started.
+const JOIN_WATCH: Duration = Duration::from_secs(5);
+
+/// Watches the combiner's Status until task `id` is in it (at most [`JOIN_WATCH`]) and
+/// returns its entry: how much freedom the levels above leave it.
+fn joined_status(bus: &Bus, id: &str) -> Option<strata_schemas::TaskStatus> {
+    let (tx, rx) = channel();
+    let wanted = id.to_owned();
+    let tx = std::sync::Mutex::new(tx);
+    let _sub = bus
+        .subscribe::<strata_schemas::Status, _>(&bus.keys().status(), move |r| {
+            if let Some(t) = r.message.ok().and_then(|s| s.tasks.into_iter().find(|t| t.task_id == wanted)) {
+                let _ = tx.lock().unwrap().send(t);
+            }
+        })
+        .ok()?;
+    rx.recv_timeout(JOIN_WATCH).ok()
+}
+
+/// The warning for a task that joins with no freedom at all (None when it has some).
+pub fn no_freedom_warning(t: &strata_schemas::TaskStatus) -> Option<String> {
+    (t.projected_rank == 0 && t.rows > 0).then(|| {
+        format!(
+            "warning: task {} (priority {}, {} rows) has no freedom: the levels above it span every direction it acts in, so it has no effect (rank after projection 0; give it a higher priority)",
+            t.task_id, t.priority, t.rows
+        )
+    })
 }
 
 /// `strata add-task`.
-pub fn add_task(args: AddArgs) -> ExitCode {
+pub fn add_task(args: AddArgs) -> Result<(), Exit> {
     let file = args.file.display().to_string();
-    let text = match std::fs::read_to_string(&args.file) {
-        Ok(t) => t,
-        Err(e) => {
-            eprintln!("strata add-task: {file}: {e}");
-            return ExitCode::from(2);
-        }
-    };
+    let text = std::fs::read_to_string(&args.file).map_err(|e| Exit::Input(format!("{file}: {e}")))?;
     // Parsed here first, so a malformed file is reported without any set running.
-    if let Err(e) = strata_task::RawConfig::parse(&file, &text) {
-        eprintln!("strata add-task: {e}");
-        return ExitCode::from(2);
-    }
+    strata_task::RawConfig::parse(&file, &text).map_err(|e| Exit::Input(e.to_string()))?;
     // Then against the running set's robot, as its task process will resolve it; with no
     // set to ask, against the default robot (the bundled LWR-IV), so that a bad file is
     // still reported as one.
-    let (bus, model) = match open(&args.target).map(|bus| {
-        let model = running_model(&bus);
-        (bus, model)
-    }) {
-        Ok((bus, Ok(model))) => (Some(bus), Ok(model)),
-        Ok((_, Err((code, message)))) | Err((code, message)) => (None, Err((code, message))),
-    };
-    let checked = match &model {
-        Ok(m) => strata_task::node::robot_model(m)
-            .map_err(|e| (ExitCode::from(e.status()), e.to_string()))
-            .map(|robot| check_task(&file, &text, args.id.as_deref(), &robot, Some(&m.tool_link))),
-        Err(_) => default_robot()
-            .model()
-            .map_err(|e| (ExitCode::from(1), e))
-            .map(|robot| check_task(&file, &text, args.id.as_deref(), &robot, None)),
-    };
-    match checked {
-        Ok(Ok(_)) => {}
-        Ok(Err(e)) => {
-            eprintln!("strata add-task: {e}");
-            return ExitCode::from(2);
-        }
-        Err((code, e)) => {
-            eprintln!("strata add-task: {e}");
-            return code;
-        }
+    let session = open(&args.target).and_then(|bus| running_model(&bus).map(|model| (bus, model)));
+    let id = match &session {
+        Ok((_, model)) => check_task(&file, &text, args.id.as_deref(), &strata_task::node::robot_model(model)?, Some(&model.tool_link)),
+        Err(_) => check_task(&file, &text, args.id.as_deref(), &default_robot().model().map_err(Exit::Failure)?, None),
     }
-    let bus = match (bus, model) {
-        (Some(bus), Ok(_)) => bus,
-        (_, Err((code, message))) => {
-            eprintln!("strata add-task: {message}");
-            return code;
-        }
-        (None, Ok(_)) => unreachable!("a Model comes from an open session"),
-    };
+    .map_err(Exit::Input)?;
+    let (bus, _) = session?;
     let payload = serde_json::json!({"file": file, "text": text, "id": args.id}).to_string();
-    ask("add-task", &bus, "add-task", &payload)
+    ask(&bus, "add-task", &payload)?;
+    match joined_status(&bus, &id) {
+        Some(t) => {
+            if let Some(w) = no_freedom_warning(&t) {
+                eprintln!("strata add-task: {w}");
+            }
+        }
+        None => eprintln!("strata add-task: task {id} is not in the combiner's Status after {JOIN_WATCH:?} (see its log in the run's logs/)"),
+    }
+    Ok(())
 }
 
 /// `strata remove-task`.
-pub fn remove_task(args: RemoveArgs) -> ExitCode {
-    if let Err(e) = strata_bus::keys::check_id(&args.id) {
-        eprintln!("strata remove-task: {}: {e}", args.id);
-        return ExitCode::from(2);
-    }
-    match open(&args.target) {
-        Ok(bus) => ask("remove-task", &bus, "remove-task", &args.id),
-        Err((code, message)) => {
-            eprintln!("strata remove-task: {message}");
-            code
-        }
-    }
+pub fn remove_task(args: RemoveArgs) -> Result<(), Exit> {
+    strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("{}: {e}", args.id)))?;
+    ask(&open(&args.target)?, "remove-task", &args.id)
 }

@@ -12,8 +12,9 @@
 //!   constrained stack against the relaxed one.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, ExitCode, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+use strata_runtime::Exit;
 
 use crate::plot::{write_png, Chart, Line, SIZE};
 
@@ -166,7 +167,9 @@ fn sweep_chart(points: &[Point], results: &[Result<serde_json::Value, String>], 
 }
 
 /// `strata experiment`.
-pub fn run(args: Args) -> ExitCode {
+/// `strata experiment FIG`: the sweep's lockstep runs, the table and the chart. Bad input is
+/// refused before any run starts; a failed run fails the command after the table is written.
+pub fn run(args: Args) -> Result<(), Exit> {
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("out/experiments"));
     let jobs = args
         .jobs
@@ -174,8 +177,7 @@ pub fn run(args: Args) -> ExitCode {
         .max(1);
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
-            eprintln!("strata experiment: --duration: expected a positive number of seconds, found {d}");
-            return ExitCode::from(2);
+            return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {d}")));
         }
     }
     let fig = args.fig.as_str();
@@ -212,24 +214,17 @@ pub fn run(args: Args) -> ExitCode {
             for (i, (label, f)) in files.iter().enumerate() {
                 let file = repo_file(f);
                 if !file.exists() {
-                    eprintln!("strata experiment fig5: {f} not found (run from the checkout)");
-                    return ExitCode::from(2);
+                    return Err(Exit::Input(format!("fig5: {f} not found (run from the checkout)")));
                 }
                 v.push(Point { label: (*label).into(), x: i as f64, file, sets: vec![], out: dir.join(label) });
             }
             v
         }
     };
-    if let Err(e) = std::fs::create_dir_all(&dir) {
-        eprintln!("strata experiment: {}: {e}", dir.display());
-        return ExitCode::from(1);
-    }
+    std::fs::create_dir_all(&dir).map_err(|e| Exit::Failure(format!("{}: {e}", dir.display())))?;
     // Check every point's file and overrides before starting anything.
     for p in &points {
-        if let Err(e) = crate::overrides::load(&p.file, &p.sets) {
-            eprintln!("strata experiment {fig}: {e}");
-            return ExitCode::from(2);
-        }
+        crate::overrides::load(&p.file, &p.sets).map_err(|e| Exit::Input(format!("{fig}: {e}")))?;
     }
     eprintln!("strata experiment {fig}: {} lockstep runs, {jobs} at a time, in {}", points.len(), dir.display());
     let results = run_points(&points, args.duration, jobs, fig);
@@ -287,10 +282,7 @@ pub fn run(args: Args) -> ExitCode {
     let png = out.join(format!("{fig}.png"));
     let writes = [(out.join(format!("{fig}.csv")), csv.clone()), (out.join(format!("{fig}.json")), serde_json::to_string_pretty(&rows).unwrap() + "\n")];
     for (p, text) in &writes {
-        if let Err(e) = std::fs::write(p, text) {
-            eprintln!("strata experiment: {}: {e}", p.display());
-            return ExitCode::from(1);
-        }
+        std::fs::write(p, text).map_err(|e| Exit::Failure(format!("{}: {e}", p.display())))?;
     }
     if let Err(e) = write_png(&png, &charts, (SIZE.0, SIZE.1 / 2 * charts.len().max(2) as u32)) {
         eprintln!("strata experiment: {e}");
@@ -299,10 +291,9 @@ pub fn run(args: Args) -> ExitCode {
     let failed: Vec<&str> = points.iter().zip(&results).filter(|(_, r)| r.is_err()).map(|(p, _)| p.label.as_str()).collect();
     eprintln!("strata experiment {fig}: wrote {}, {}.csv, {}.json", png.display(), fig, fig);
     if !failed.is_empty() {
-        eprintln!("strata experiment {fig}: failed runs: {} (see run.err in each run's directory)", failed.join(", "));
-        return ExitCode::from(1);
+        return Err(Exit::Failure(format!("{fig}: failed runs: {} (see run.err in each run's directory)", failed.join(", "))));
     }
-    ExitCode::SUCCESS
+    Ok(())
 }
 
 /// `time,value` lines of a CSV with a header.

@@ -42,11 +42,11 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::io::IsTerminal;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{Bus, BusOptions, Subscription};
+use strata_runtime::Exit;
 
 /// Options of `strata run`.
 #[derive(clap::Args, Debug)]
@@ -94,9 +94,15 @@ pub struct Args {
 /// How long the set may take to publish its first State.
 const START_TIMEOUT: Duration = Duration::from_secs(60);
 
-fn fail(message: String) -> ExitCode {
-    eprintln!("strata run: {message}");
-    ExitCode::from(1)
+/// How a run ended; each kind is one exit status (docs/ARCHITECTURE.md §9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Ending {
+    /// It reached its duration.
+    Completed,
+    /// A child exited on its own, or the set could not be started.
+    Failed,
+    /// SIGINT or SIGTERM before the end.
+    Interrupted,
 }
 
 /// One `strata run`: the checked set and where its files go.
@@ -123,44 +129,29 @@ struct Collected {
     recording: Option<Result<record::Summary, String>>,
 }
 
-/// How `drive` ended: the outcome line, the exit status and, if the set ran, what was
+/// How `drive` ended: the outcome line, its kind and, if the set ran, what was
 /// collected.
-type Ended = (String, ExitCode, Option<Collected>);
+type Ended = (String, Ending, Option<Collected>);
 
-pub fn run(args: Args) -> ExitCode {
-    let (set, deploy_text) = match overrides::load(&args.file, &args.set) {
-        Ok(d) => d,
-        Err(message) => {
-            eprintln!("strata run: {message}");
-            return ExitCode::from(2);
-        }
-    };
+/// `strata run`: a completed run prints its last line itself and returns `Ok`; any other
+/// ending returns that line as the [`Exit`] the binary prints.
+pub fn run(args: Args) -> Result<(), Exit> {
+    let (set, deploy_text) = overrides::load(&args.file, &args.set).map_err(Exit::Input)?;
     let duration = args.duration.unwrap_or(set.duration_s);
     if !(duration.is_finite() && duration > 0.0) {
-        eprintln!("strata run: --duration: expected a positive number of seconds, found {duration}");
-        return ExitCode::from(2);
+        return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {duration}")));
     }
     let out = args.out.clone().unwrap_or_else(|| Path::new("out").join(&set.name));
     let (config_dir, logs) = (out.join("config"), out.join("logs"));
     for d in [&config_dir, &logs] {
-        if let Err(e) = std::fs::create_dir_all(d) {
-            return fail(format!("{}: {e}", d.display()));
-        }
+        std::fs::create_dir_all(d).map_err(|e| Exit::Failure(format!("{}: {e}", d.display())))?;
     }
-    if let Err(e) = write_configs(&set, &deploy_text, &config_dir) {
-        return fail(e);
-    }
-    let exe = match std::env::current_exe() {
-        Ok(e) => e,
-        Err(e) => return fail(format!("cannot find the strata binary: {e}")),
-    };
-    let stop = match strata_runtime::stop_flag() {
-        Ok(s) => s,
-        Err(e) => return fail(e.to_string()),
-    };
+    write_configs(&set, &deploy_text, &config_dir).map_err(Exit::Failure)?;
+    let exe = std::env::current_exe().map_err(|e| Exit::Failure(format!("cannot find the strata binary: {e}")))?;
+    let stop = strata_runtime::stop_flag()?;
     let run = Run { args: &args, set: &set, duration, exe, out, config_dir, logs, wall0: Instant::now() };
     let mut children: Vec<Child> = Vec::new();
-    let (outcome, code, collected) = drive(&run, &stop, &mut children);
+    let (outcome, ending, collected) = drive(&run, &stop, &mut children);
     // Components first (so none sees the router vanish), then the router.
     let n = children.len();
     if n > 1 {
@@ -170,11 +161,18 @@ pub fn run(args: Args) -> ExitCode {
         children::stop_all(&mut children[..1]);
     }
     let wall = run.wall0.elapsed().as_secs_f64();
-    match collected {
+    let summary = match collected {
         Some(c) => write_outputs(&run, &outcome, wall, &c),
-        None => eprintln!("strata run: {outcome}"),
+        None => outcome,
+    };
+    match ending {
+        Ending::Completed => {
+            eprintln!("strata run: {summary}");
+            Ok(())
+        }
+        Ending::Failed => Err(Exit::Failure(summary)),
+        Ending::Interrupted => Err(Exit::Interrupted(summary)),
     }
-    code
 }
 
 /// `DIR/config/`: hardware.toml, deploy.toml (the deploy file as run, with its --set
@@ -269,7 +267,7 @@ impl Collectors {
 /// set, runs the loop (control requests, stop flag, done, exited children, progress),
 /// stops the components and collects.
 fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
-    let failed = |m: String| (m, ExitCode::from(1), None);
+    let failed = |m: String| (m, Ending::Failed, None);
     let (args, set) = (run.args, run.set);
     let endpoint = match start_router(run, children) {
         Ok(e) => e,
@@ -346,12 +344,12 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         }
         if stop.load(Ordering::SeqCst) {
             progress(&monitor.lock().unwrap(), true);
-            break (format!("interrupted at t = {:.2} s", monitor.lock().unwrap().time), ExitCode::from(130));
+            break (format!("interrupted at t = {:.2} s", monitor.lock().unwrap().time), Ending::Interrupted);
         }
         let done = monitor.lock().unwrap().time >= run.duration - 1e-9;
         if done {
             progress(&monitor.lock().unwrap(), true);
-            break ("completed".to_owned(), ExitCode::SUCCESS);
+            break ("completed".to_owned(), Ending::Completed);
         }
         let mut exited: Vec<usize> = (0..children.len()).filter(|&i| children[i].poll().is_some() && !retired.contains(&i)).collect();
         // The estimator may die: its tasks fall back to σ_d = 0 and the set holds
@@ -373,17 +371,20 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             for l in c.tail(15) {
                 eprintln!("    {l}");
             }
-            break (format!("failed: {} exited on its own ({status})", c.name), ExitCode::from(1));
+            break (format!("failed: {} exited on its own ({status})", c.name), Ending::Failed);
         }
         if let Some(r) = model_recorder.filter(|_| monitor.lock().unwrap().states > 0) {
             model_recorder = None;
             record_model(&bus, r);
         }
         {
-            let m = monitor.lock().unwrap();
+            let mut m = monitor.lock().unwrap();
+            for w in std::mem::take(&mut m.warnings) {
+                eprintln!("{}strata run: {w}", if tty { "\r\x1b[K" } else { "" });
+            }
             if m.states == 0 && run.wall0.elapsed() > START_TIMEOUT {
                 drop(m);
-                break (format!("failed: no State from lwr-sim within {START_TIMEOUT:?}"), ExitCode::from(1));
+                break (format!("failed: no State from lwr-sim within {START_TIMEOUT:?}"), Ending::Failed);
             }
             if last_print.elapsed() > if tty { Duration::from_millis(200) } else { Duration::from_secs(2) } {
                 progress(&m, false);
@@ -460,7 +461,8 @@ fn control_request(request: control::Request, run: &Run, launch: &Launch, childr
 }
 
 /// metrics.json, mechanism.csv, qdot_v.csv and the plots of a run that started.
-fn write_outputs(run: &Run, outcome: &str, wall: f64, c: &Collected) {
+/// Writes metrics.json, the CSVs and the plots; returns the run's last line.
+fn write_outputs(run: &Run, outcome: &str, wall: f64, c: &Collected) -> String {
     let (args, set, out) = (run.args, run.set, &run.out);
     let series = c.collectors.series.lock().unwrap();
     let mechanism = c.collectors.mechanism.as_ref().map(|t| t.lock().unwrap());
@@ -511,7 +513,7 @@ fn write_outputs(run: &Run, outcome: &str, wall: f64, c: &Collected) {
     let metrics = metrics::assemble(parts);
     let path = out.join("metrics.json");
     match std::fs::write(&path, serde_json::to_string_pretty(&metrics).unwrap() + "\n") {
-        Ok(()) => eprintln!("strata run: {outcome}; wrote {} (wall {wall:.1} s)", path.display()),
-        Err(e) => eprintln!("strata run: {}: {e}", path.display()),
+        Ok(()) => format!("{outcome}; wrote {} (wall {wall:.1} s)", path.display()),
+        Err(e) => format!("{outcome}; {}: {e}", path.display()),
     }
 }

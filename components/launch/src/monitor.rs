@@ -72,6 +72,10 @@ pub struct Monitor {
     /// States with time ≤ duration.
     pub ticks: u64,
     pub contributions: TaskErrors,
+    /// Tasks the newest Status lists with no freedom (rank after projection 0).
+    pub without_freedom: BTreeSet<String>,
+    /// Warnings not yet printed: a task that joined (or came to be) with no freedom.
+    pub warnings: Vec<String>,
     /// Newest State and Truth seq seen (a repeated seq is counted once).
     last_state_seq: Option<u64>,
     last_truth_seq: Option<u64>,
@@ -105,7 +109,19 @@ impl Monitor {
         }
     }
 
+    /// A Status: the newest one, and a warning for every task that has just come to have
+    /// no freedom at all (eq. 26 leaves it nothing: it has no effect).
     pub fn on_status(&mut self, st: Status) {
+        let mut without = BTreeSet::new();
+        for t in &st.tasks {
+            if let Some(w) = crate::control::no_freedom_warning(t) {
+                if !self.without_freedom.contains(&t.task_id) {
+                    self.warnings.push(w);
+                }
+                without.insert(t.task_id.clone());
+            }
+        }
+        self.without_freedom = without;
         self.status = Some(st);
     }
 
@@ -143,13 +159,17 @@ impl Monitor {
     /// The progress line.
     pub fn progress_line(&self) -> String {
         let (cycles, misses) = self.cycles();
-        format!(
+        let mut line = format!(
             "t {:6.2}/{:.2} s  cycles {cycles}  tasks {}  deadline misses {misses}  contact {:6.2} N",
             self.time.min(self.duration),
             self.duration,
             self.alive.len(),
             self.contact_force_x
-        )
+        );
+        if !self.without_freedom.is_empty() {
+            line += &format!("  no freedom: {}", self.without_freedom.iter().cloned().collect::<Vec<_>>().join(", "));
+        }
+        line
     }
 }
 
@@ -202,6 +222,40 @@ mod tests {
                 .collect(),
             objects: vec![],
         }
+    }
+
+    fn status(tasks: &[(&str, u32, u32)]) -> Status {
+        let tasks = tasks
+            .iter()
+            .map(|&(id, rows, projected_rank)| strata_schemas::TaskStatus {
+                task_id: id.into(),
+                priority: 4,
+                rows,
+                projected_rank,
+                age_cycles: 0,
+                residual: 0.0,
+                error_norm: 0.0,
+            })
+            .collect();
+        Status { seq: 0, cycles: 0, latency_ns: 0, compute_ns: 0, deadline_misses: 0, tasks, rejected_total: 0, rejected: vec![] }
+    }
+
+    /// A task with no freedom is warned about once when it joins (or comes to have none),
+    /// and named in the progress line while it has none.
+    #[test]
+    fn a_task_without_freedom_is_warned_about_once_and_shown_while_it_lasts() {
+        let mut m = Monitor::new(1.0, 0.5, None);
+        m.on_status(status(&[("joints", 7, 7)]));
+        assert!(m.warnings.is_empty() && m.without_freedom.is_empty());
+        m.on_status(status(&[("joints", 7, 7), ("weak", 1, 0)]));
+        m.on_status(status(&[("joints", 7, 7), ("weak", 1, 0)]));
+        assert_eq!(m.warnings.len(), 1, "{:?}", m.warnings);
+        assert!(m.warnings[0].contains("task weak") && m.warnings[0].contains("no effect"), "{}", m.warnings[0]);
+        assert!(m.progress_line().ends_with("no freedom: weak"), "{}", m.progress_line());
+        m.on_status(status(&[("joints", 7, 7), ("weak", 1, 1)]));
+        assert!(m.without_freedom.is_empty() && !m.progress_line().contains("no freedom"));
+        m.on_status(status(&[("weak", 1, 0)]));
+        assert_eq!(m.warnings.len(), 2, "no freedom again: warned again");
     }
 
     #[test]
