@@ -1,17 +1,18 @@
-//! One rule for answering a State, shared by every node that answers one (task, estimator,
-//! combiner).
+//! One rule for answering a repeated State, shared by the estimator and the combiner.
 //!
 //! A lockstep hardware republishes State(k) every 50 ms while it waits for the cycle to
 //! close (docs/ARCHITECTURE.md §2). Every node answers such a repeat again with the answer
 //! it gave, byte for byte: the combiner takes a bit-identical contribution as a repeat and
 //! a different one as a second publisher with the same id, and a component that started
 //! late still finds the answer. [`Answered`] holds the last State seq answered and that
-//! answer; each node says once what it does with an older seq ([`Older`]).
+//! answer; each node says once what it does with an older seq ([`Older`]). The task does
+//! not store its answer: it computes a repeat anew from its current inputs, which gives the
+//! same bytes unless a Constraint arrived in between (then the newer input is taken up).
 
 /// What a node does with a State whose seq is below the last one it answered.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Older {
-    /// Answer it anew: the hardware started over (the task and the combiner).
+    /// Answer it anew: the hardware started over (the combiner; the task does the same).
     StartOver,
     /// Leave it unanswered: the answers are one function of the States in seq order (the
     /// estimator, whose estimate integrates the path).

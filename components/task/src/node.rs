@@ -10,9 +10,9 @@
 //! t = State.time − time of the first State seen; published as a Contribution stamped with
 //! the State's seq. The answer is computed in the zenoh callback that received the State
 //! ([`strata_runtime::NodeShell`]: a thread hop costs a context switch per cycle, and
-//! those, not the math, are most of a task's CPU); a repeated State gets the same answer
-//! again, byte for byte ([`strata_runtime::Answered`]), and an older one (the hardware
-//! started over) a new one.
+//! those, not the math, are most of a task's CPU); a repeated State is answered again,
+//! computed anew from the task's current inputs (see `Responder::answer`), and so is an
+//! older one (the hardware started over).
 //!
 //! `from_constraint` (Table VI): σ_d = magnitude·d with d from the newest Constraint whose
 //! seq (the State it answers) is at most the State's seq, turned from the world into the
@@ -30,7 +30,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use strata_bus::Role;
 use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskSpec};
-use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
+use strata_runtime::{stop_flag, BusArgs, Exit, NodeShell};
 use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 
 /// Options of `strata task`.
@@ -235,8 +235,6 @@ struct Responder {
     /// The newest State not answered yet (lockstep, waiting for its Constraint).
     pending: Option<Box<State>>,
     waiting_since: Option<Instant>,
-    /// The last State answered and its Contribution.
-    answered: Answered<Contribution>,
 }
 
 impl Responder {
@@ -246,12 +244,6 @@ impl Responder {
         // State still waiting for its Constraint is replaced by a newer one.
         if self.pending.as_ref().is_some_and(|p| s.seq < p.seq) {
             return Ok(());
-        }
-        // A lockstep hardware repeats State(k) while it waits; the answer is repeated too
-        // (bit-identical, so the combiner takes it as a repeat, not as a second publisher),
-        // which lets a combiner that started late find it.
-        if let Some(c) = self.answered.repeat(s.seq) {
-            return self.publisher.put(c).map_err(Exit::from);
         }
         self.pending = Some(Box::new(s));
         self.answer()
@@ -313,26 +305,24 @@ impl Responder {
             self.source = Some(now);
             self.task.spec.desired.base = Base::Constant(desired);
         }
+        // A lockstep hardware repeats State(k) while it waits; the task answers every
+        // repeat anew from its current inputs, not from a stored answer: the answer is a
+        // pure function of the State and the Constraints received, so it is bit-identical
+        // (the combiner takes it as a repeat, not as a second publisher) unless a Constraint
+        // arrived in between, which a task without `--lockstep` then takes up at once.
         let start = *self.t0.get_or_insert(state.time);
-        let (task, id, model, ifc, last_error) = (&mut self.task, &self.id, &self.model, &self.ifc, &mut self.last_error);
-        let answer = self
-            .answered
-            .answer(state.seq, || match contribution(task, id, model, ifc, &state, state.time - start) {
-                Ok(c) => {
-                    *last_error = None;
-                    Some(c)
+        match contribution(&mut self.task, &self.id, &self.model, &self.ifc, &state, state.time - start) {
+            Ok(c) => {
+                self.last_error = None;
+                self.publisher.put(&c).map_err(Exit::from)
+            }
+            Err(e) => {
+                if self.last_error.as_ref() != Some(&e) {
+                    eprintln!("strata task {}: {e}", self.id);
                 }
-                Err(e) => {
-                    if last_error.as_ref() != Some(&e) {
-                        eprintln!("strata task {id}: {e}");
-                    }
-                    *last_error = Some(e);
-                    None
-                }
-            });
-        match answer.message() {
-            Some(c) => self.publisher.put(c).map_err(Exit::from),
-            None => Ok(()),
+                self.last_error = Some(e);
+                Ok(())
+            }
         }
     }
 }
@@ -374,7 +364,6 @@ pub fn run(args: Args) -> Result<(), Exit> {
         last_error: None,
         pending: None,
         waiting_since: None,
-        answered: Answered::new(Older::StartOver),
     };
     let mut shell = NodeShell::new(bus, stop, responder);
     if let Some(fc) = &from_constraint {
