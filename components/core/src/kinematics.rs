@@ -103,6 +103,8 @@ pub fn jacobian_derivative(model: &RobotModel, placements: &Placements, qdot: &[
     };
     let p_dot = point_velocity(&p, last + 1);
     let mut omega = Vector3::zeros();
+    // `i` walks four parallel arrays (axes, origins, joints, q̇) and a column of J̇.
+    #[allow(clippy::needless_range_loop)]
     for i in 0..=last {
         let z = placements.axis[i];
         let z_dot = omega.cross(&z);

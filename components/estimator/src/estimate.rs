@@ -40,9 +40,12 @@ pub struct CircleFit {
     pub rms: f64,
 }
 
+/// Centroid, eigenvalues (ascending) and eigenvectors of a point set's scatter matrix.
+type PrincipalAxes = (Vector3<f64>, [f64; 3], [Vector3<f64>; 3]);
+
 /// Centroid and the eigen-decomposition of the scatter matrix (per point), eigenvalues
 /// ascending.
-fn principal_axes(points: &[Vector3<f64>]) -> Option<(Vector3<f64>, [f64; 3], [Vector3<f64>; 3])> {
+fn principal_axes(points: &[Vector3<f64>]) -> Option<PrincipalAxes> {
     if points.len() < 2 || points.iter().any(|p| !p.iter().all(|x| x.is_finite())) {
         return None;
     }
@@ -63,6 +66,7 @@ fn principal_axes(points: &[Vector3<f64>]) -> Option<(Vector3<f64>, [f64; 3], [V
 }
 
 /// The least-squares line through `points` (at least 2, not all equal).
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > limit)`: a NaN counts as too small
 pub fn fit_line(points: &[Vector3<f64>]) -> Option<LineFit> {
     let (centroid, vals, vecs) = principal_axes(points)?;
     if !(vals[2] > 1e-18) {
@@ -75,6 +79,7 @@ pub fn fit_line(points: &[Vector3<f64>]) -> Option<LineFit> {
 /// least spread, then in it Kåsa's linear fit x² + y² = 2ax + 2by + e refined by up to
 /// 20 Gauss–Newton steps on Σ(‖p − c‖ − r)². `None` when the points are (numerically)
 /// collinear or the fit is not finite.
+#[allow(clippy::neg_cmp_op_on_partial_ord)] // `!(x > limit)`: a NaN counts as too small
 pub fn fit_circle(points: &[Vector3<f64>]) -> Option<CircleFit> {
     if points.len() < 3 {
         return None;
