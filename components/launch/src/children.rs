@@ -130,6 +130,9 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
             a.extend(owned(&["--connect", &m.hardware]));
         }
         a.extend(["--config".to_owned(), config("estimator.toml")]);
+        if launch.lockstep {
+            a.push("--lockstep".into());
+        }
         a.extend(launch.scheduling.iter().cloned());
         specs.push(ChildSpec { name: "estimator".into(), role: ChildRole::Estimator, args: a });
     }
@@ -308,7 +311,7 @@ mod tests {
         let ep = "--robot arm2 --connect tcp/127.0.0.1:1";
         assert_eq!(line(&s[0]), format!("lwr-sim {ep} --listen tcp/127.0.0.1:2 --config /o/config/hardware.toml --lockstep --cpus 1"));
         assert_eq!(line(&s[1]), format!("task {ep} --connect tcp/127.0.0.1:2 --connect tcp/127.0.0.1:3 --config /o/config/a.toml --lockstep --cpus 1"));
-        assert_eq!(line(&s[3]), format!("estimator {ep} --connect tcp/127.0.0.1:2 --config /o/config/estimator.toml --cpus 1"));
+        assert_eq!(line(&s[3]), format!("estimator {ep} --connect tcp/127.0.0.1:2 --config /o/config/estimator.toml --lockstep --cpus 1"));
         assert_eq!(
             line(&s[4]),
             format!("combiner {ep} --listen tcp/127.0.0.1:3 --connect tcp/127.0.0.1:2 --method eq27 --max-age 3 --blend-s 0.5 --lockstep --expect a --expect b --cpus 1")
