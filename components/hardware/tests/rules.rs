@@ -3,9 +3,12 @@
 
 use strata_core::JointLimits;
 use strata_hardware::{HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent};
-use strata_schemas::{decode, encode, Command, Contribution, Matrix, State};
+use strata_schemas::{decode, encode, Command, Contribution, DecodeError, Matrix, State};
 
 const Q0: [f64; 3] = [0.1, -0.2, 0.3];
+
+/// Whether a refusal is the one a case expects.
+type IsExpected = Box<dyn Fn(&Refusal) -> bool>;
 
 fn config(lockstep: bool) -> RulesConfig {
     let limit = |lower, upper| JointLimits { lower, upper, velocity: 1.0, effort: 10.0 };
@@ -107,7 +110,7 @@ fn each_structural_refusal_is_counted_flags_the_next_state_and_changes_nothing_a
     let undecodable = decode::<Command>(&[0xde, 0xad]).unwrap_err();
     let contribution = Contribution { task_id: "pose".into(), priority: 1, state_seq: 0, a: Matrix::zeros(1, 3), lambda: vec![0.0], error_norm: 0.0 };
     let not_a_command = decode::<Command>(&encode(&contribution)).unwrap_err();
-    let cases: Vec<(&str, Result<Command, _>, Box<dyn Fn(&Refusal) -> bool>)> = vec![
+    let cases: Vec<(&str, Result<Command, DecodeError>, IsExpected)> = vec![
         ("wrong n", Ok(wrong_n), Box::new(|r| matches!(r, Refusal::Invalid(e) if e.contains("q_v")))),
         ("NaN", Ok(cmd(0, nan)), Box::new(|r| matches!(r, Refusal::Invalid(e) if e.contains("q_v")))),
         ("beyond limit", Ok(cmd(0, beyond)), Box::new(|r| *r == Refusal::BeyondLimit { joint: 1, value: 0.6 })),

@@ -230,7 +230,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     };
     let source = args.config.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "default config".into());
     let sim_config = config.sim_config().map_err(|e| Exit::Input(format!("{source}{e}")))?;
-    if !(config.max_step_rad > 0.0) {
+    if config.max_step_rad.is_nan() || config.max_step_rad <= 0.0 {
         return Err(Exit::Input(format!("{source}: max_step_rad {} must be positive", config.max_step_rad)));
     }
     if let Some(d) = args.duration {

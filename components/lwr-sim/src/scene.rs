@@ -276,11 +276,15 @@ pub struct Door {
     pub grasp: Grasp,
 }
 
+/// A door's hinge in the world: a point on the axis, the axis oriented so that opening is a
+/// positive rotation, and the unit vector from the hinge towards the handle.
+pub type Hinge = (Vector3<f64>, Vector3<f64>, Vector3<f64>);
+
 impl Door {
     /// The hinge for a handle at `handle` (world) and a base rotation `rot`: a point on
     /// the axis, the axis oriented so that opening (the handle towards base −x) is a
     /// positive rotation, and the unit vector from the hinge towards the handle.
-    pub fn hinge(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<(Vector3<f64>, Vector3<f64>, Vector3<f64>), SimError> {
+    pub fn hinge(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<Hinge, SimError> {
         let axis = rot * unit(self.hinge_axis, "hinge_axis")?;
         let y = rot * Vector3::y();
         let side = match self.hinge_side {
