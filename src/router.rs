@@ -28,7 +28,9 @@ pub struct Args {
 
 pub fn run(args: Args) -> Result<(), Exit> {
     let listen = if args.listen.is_empty() && args.zenoh.is_none() { vec![DEFAULT_ENDPOINT.to_owned()] } else { args.listen };
-    let options = BusOptions { robot: "lwr".into(), config: args.zenoh, mode: SessionMode::Router, connect: Vec::new(), listen: listen.clone() };
+    // One router serves every robot of its network: its session names none.
+    let options =
+        BusOptions { robot: strata_bus::EVERY_ROBOT.into(), config: args.zenoh, mode: SessionMode::Router, connect: Vec::new(), listen: listen.clone() };
     let stop = stop_flag()?;
     strata_runtime::apply_scheduling(args.rt_priority, args.cpus.as_ref().map(|c| c.0.as_slice()))?;
     let bus = Bus::open(&options)?;

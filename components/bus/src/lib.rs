@@ -26,6 +26,10 @@ use zenoh::Wait;
 
 pub use keys::{Keys, Role};
 
+/// The `{robot}` of a session that carries every robot's keys and uses none itself (the
+/// router): its key expressions (`strata/*/…`) match every robot's.
+pub const EVERY_ROBOT: &str = "*";
+
 /// The router endpoint components connect to by default.
 pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
@@ -65,7 +69,7 @@ impl BusOptions {
 
     /// A router listening on `endpoint`.
     pub fn router(endpoint: &str) -> Self {
-        BusOptions { robot: "lwr".into(), config: None, mode: SessionMode::Router, connect: Vec::new(), listen: vec![endpoint.into()] }
+        BusOptions { robot: EVERY_ROBOT.into(), config: None, mode: SessionMode::Router, connect: Vec::new(), listen: vec![endpoint.into()] }
     }
 
     fn zenoh_config(&self) -> Result<zenoh::Config, BusError> {

@@ -134,6 +134,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
         answered: Answered::new(Older::Ignore),
     };
     let mut shell = NodeShell::new(bus, stop, responder);
+    // The token before the first answer, as for a task.
+    shell.declare_alive(Role::Estimator, &id)?;
     let states = shell.keys().state();
     shell.subscribe::<State, _>(&states, |r, m| match m.message {
         Ok(s) => r.state(&s),
@@ -142,7 +144,6 @@ pub fn run(args: Args) -> Result<(), Exit> {
             Ok(())
         }
     })?;
-    shell.declare_alive(Role::Estimator, &id)?;
     eprintln!("strata estimator {id}: publishing on {key}");
 
     // Nothing is timed: the main thread only watches the stop flag.

@@ -378,6 +378,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
         let estimator = fc.estimator.clone();
         shell.watch_alive(Some(Role::Estimator), move |r, l| if l.id == estimator { r.estimator_alive(l.alive) } else { Ok(()) })?;
     }
+    // The token before the first answer (schemas/README.md §9): a task the combiner knows
+    // from its token is one it waits for.
+    shell.declare_alive(Role::Task, &id)?;
     let key = shell.keys().state();
     shell.subscribe::<State, _>(&key, |r, m| match m.message {
         Ok(s) => r.state(s),
@@ -386,7 +389,6 @@ pub fn run(args: Args) -> Result<(), Exit> {
             Ok(())
         }
     })?;
-    shell.declare_alive(Role::Task, &id)?;
 
     shell.run_until_stopped(|r| {
         // A lockstep wait for a Constraint that never comes ends here.
