@@ -38,7 +38,9 @@ fn a_command_crosses_the_router_intact_and_garbage_arrives_as_an_error() {
     assert_eq!(got.key, "strata/lwr/command");
     assert_eq!(got.message.unwrap(), sent);
     while rx.try_recv().is_ok() {}
-    publisher.put_raw(vec![1, 0, 3, 0xff]).unwrap();
+    // This build's header (version, then kind 3 = Contribution) on the Command key.
+    let [v0, v1] = strata_schemas::SCHEMA_VERSION.to_le_bytes();
+    publisher.put_raw(vec![v0, v1, 3, 0xff]).unwrap();
     let bad = wait_for(&rx, "malformed payload");
     assert!(matches!(bad.message, Err(DecodeError::WrongKind { .. })), "{:?}", bad.message);
 }

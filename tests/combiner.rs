@@ -260,7 +260,9 @@ fn malformed_payloads_nans_and_wrong_dimensions_are_refused_and_counted() {
         }
         if last_put.elapsed() > Duration::from_millis(50) {
             last_put = Instant::now();
-            evil.put_raw(vec![1, 0, 3, 0xff, 0xff]).unwrap();
+            // A Contribution header of this build's version, then a body cut short.
+            let [v0, v1] = strata_schemas::SCHEMA_VERSION.to_le_bytes();
+            evil.put_raw(vec![v0, v1, 3, 0xff, 0xff]).unwrap();
             evil.put_raw(b"not a payload at all".to_vec()).unwrap();
             let mut nan = contribution("evil", seq, 1, 7);
             nan.lambda[0] = f64::NAN;

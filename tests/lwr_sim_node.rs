@@ -229,18 +229,21 @@ fn the_watchdog_holds_after_missing_commands_and_resumes_without_a_jump() {
     assert_eq!(resumed.q_v, held.q_v);
 }
 
+/// The exit status and stderr of `strata lwr-sim` with a config file `name` holding
+/// `text` (no router: a config it refuses never gets that far), and the file's path.
+fn lwr_sim_with_config(set: &Set, name: &str, text: &str) -> (Option<i32>, String, String) {
+    let path = set.file(name, text);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["lwr-sim", "--connect", "tcp/127.0.0.1:1", "--config", &path])
+        .output()
+        .unwrap();
+    (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned(), path)
+}
+
 #[test]
 fn a_bad_config_file_is_refused_naming_file_and_line() {
     let set = Set::start("lwr-sim-bad-config");
-    // The exit status and stderr of `strata lwr-sim` with a config file holding `text`.
-    let refused = |name: &str, text: &str| {
-        let path = set.file(name, text);
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_strata"))
-            .args(["lwr-sim", "--connect", "tcp/127.0.0.1:1", "--config", &path])
-            .output()
-            .unwrap();
-        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned(), path)
-    };
+    let refused = |name: &str, text: &str| lwr_sim_with_config(&set, name, text);
     let (code, stderr, path) = refused("bad-lwr.toml", "q0 = [0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0]\nwatchdog = 5\nwatchdgo = 3\n");
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains(&format!("{path}:3:")) && stderr.contains("watchdgo"), "{stderr}");
@@ -383,19 +386,12 @@ fn a_config_naming_a_relative_urdf_serves_that_text_its_tool_link_and_the_robot_
 fn a_config_naming_a_missing_urdf_or_an_unknown_tool_link_is_refused() {
     let set = Set::start("lwr-sim-bad-robot");
     std::fs::write(set.dir.join("copy.urdf"), strata_robots::KUKA_LWR4_URDF).unwrap();
-    let refused = |name: &str, text: &str| {
-        let path = set.file(name, text);
-        let out = std::process::Command::new(env!("CARGO_BIN_EXE_strata"))
-            .args(["lwr-sim", "--connect", "tcp/127.0.0.1:1", "--config", &path])
-            .output()
-            .unwrap();
-        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned(), path)
-    };
+    let refused = |name: &str, text: &str| lwr_sim_with_config(&set, name, text);
     let (code, stderr, path) = refused("missing.toml", "urdf = \"robots/none.urdf\"\n");
     assert_eq!(code, Some(2), "{stderr}");
     let missing = set.dir.join("robots/none.urdf").display().to_string();
     assert!(stderr.contains(&path) && stderr.contains(&missing), "names the config file and the URDF's path:\n{stderr}");
     let (code, stderr, path) = refused("tool.toml", "urdf = \"copy.urdf\"\ntool_link = \"lwr_gripper\"\n");
     assert_eq!(code, Some(2), "{stderr}");
-    assert!(stderr.contains(&path) && stderr.contains("lwr_gripper"), "names the config file and the tool link:\n{stderr}");
+    assert!(stderr.contains(&path) && stderr.contains("tool_link = \"lwr_gripper\""), "names the config file, the key and the tool link:\n{stderr}");
 }

@@ -157,7 +157,10 @@ pub struct RobotDescription {
 impl RobotDescription {
     /// The kinematic model of the chain from the URDF's root to the tool link.
     pub fn model(&self) -> Result<RobotModel, String> {
-        RobotModel::from_urdf_str(&self.urdf, None, self.tool_link.as_deref()).map_err(|e| format!("{}: {e}", self.source))
+        RobotModel::from_urdf_str(&self.urdf, None, self.tool_link.as_deref()).map_err(|e| match (&e, &self.tool_link) {
+            (strata_core::model::ModelError::UnknownLink(l), Some(tool)) if l == tool => format!("tool_link = \"{tool}\": {}: {e}", self.source),
+            _ => format!("{}: {e}", self.source),
+        })
     }
 }
 
