@@ -55,9 +55,7 @@ fn finish(command: &str, result: Result<Option<String>, Exit>) -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(exit) => {
-            if !exit.to_string().is_empty() {
-                eprintln!("{command}: {exit}");
-            }
+            eprintln!("{command}: {exit}");
             ExitCode::from(exit.status())
         }
     }
