@@ -42,6 +42,7 @@ fn state_of(model: &RobotModel, step: &Step, seq: u64) -> State {
         jacobian: matrix(jacobian(model, &at_q, model.tip)),
         jacobian_virtual: matrix(jacobian(model, &at_qv, model.tip)),
         flags: 0,
+        sent_ns: 0,
     }
 }
 

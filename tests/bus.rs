@@ -33,7 +33,7 @@ fn a_command_crosses_the_router_intact_and_garbage_arrives_as_an_error() {
     let (tx, rx) = mpsc::channel();
     let _sub = b.subscribe::<CommandMsg, _>(&b.keys().command(), move |r| tx.send(r).unwrap()).unwrap();
     let publisher = a.publisher::<CommandMsg>(&a.keys().command()).unwrap();
-    let sent = CommandMsg { seq: 42, q_v: vec![0.1, -0.2, 0.3], qdot_v: vec![1e-3, 0.0, -1e-3] };
+    let sent = CommandMsg { seq: 42, q_v: vec![0.1, -0.2, 0.3], qdot_v: vec![1e-3, 0.0, -1e-3], combiner_id: "main".into() };
     let got = put_until_received(|| publisher.put(&sent).unwrap(), &rx, "command");
     assert_eq!(got.key, "strata/lwr/command");
     assert_eq!(got.message.unwrap(), sent);
@@ -133,7 +133,7 @@ fn peers_linked_directly_get_every_sample_once_in_order_and_keep_going_without_t
         .subscribe::<CommandMsg, _>(&key, move |r| otx.send(r.message.unwrap().seq).unwrap())
         .unwrap();
     let publisher = hardware.publisher::<CommandMsg>(&key).unwrap();
-    let command = |seq| CommandMsg { seq, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7] };
+    let command = |seq| CommandMsg { seq, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7], combiner_id: "main".into() };
     // Both subscriptions reached the publisher once a sample gets to each.
     put_until_received(|| publisher.put(&command(0)).unwrap(), &trx, "a first sample at the linked peer");
     put_until_received(|| publisher.put(&command(0)).unwrap(), &orx, "a first sample at the router's client");
@@ -179,7 +179,15 @@ fn a_component_whose_listen_port_is_taken_goes_on_through_the_router() {
         .subscribe::<CommandMsg, _>(&other.keys().command(), move |r| tx.send(r.message.unwrap().seq).unwrap())
         .unwrap();
     let publisher = component.publisher::<CommandMsg>(&component.keys().command()).unwrap();
-    let got = put_until_received(|| publisher.put(&CommandMsg { seq: 5, q_v: vec![0.0], qdot_v: vec![0.0] }).unwrap(), &rx, "a sample through the router");
+    let got = put_until_received(
+        || {
+            publisher
+                .put(&CommandMsg { seq: 5, q_v: vec![0.0], qdot_v: vec![0.0], combiner_id: "main".into() })
+                .unwrap()
+        },
+        &rx,
+        "a sample through the router",
+    );
     assert_eq!(got, 5);
 }
 

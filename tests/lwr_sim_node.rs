@@ -45,7 +45,9 @@ fn drive_lockstep(bus: &Bus, rx: &mpsc::Receiver<State>, ticks: u64, f: impl Fn(
         let base = q0.get_or_insert_with(|| state.q_v.clone()).clone();
         let offset = f(state.seq);
         let q_v: Vec<f64> = base.iter().zip(offset).map(|(a, b)| a + b).collect();
-        publisher.put(&Command { seq: state.seq, q_v, qdot_v: vec![0.0; 7] }).unwrap();
+        publisher
+            .put(&Command { seq: state.seq, q_v, qdot_v: vec![0.0; 7], combiner_id: "main".into() })
+            .unwrap();
         out.push(state);
     }
     out
@@ -147,11 +149,11 @@ fn bad_commands_are_refused_counted_and_never_applied() {
     let mut jump = q_v.clone();
     jump[0] += 0.5;
     for bad in [
-        Command { seq: 0, q_v: vec![0.0; 6], qdot_v: vec![0.0; 6] },
-        Command { seq: 0, q_v: nan, qdot_v: vec![0.0; 7] },
-        Command { seq: 0, q_v: beyond, qdot_v: vec![0.0; 7] },
-        Command { seq: 0, q_v: jump, qdot_v: vec![0.0; 7] },
-        Command { seq: 7, q_v: q_v.clone(), qdot_v: vec![0.0; 7] },
+        Command { seq: 0, q_v: vec![0.0; 6], qdot_v: vec![0.0; 6], combiner_id: "main".into() },
+        Command { seq: 0, q_v: nan, qdot_v: vec![0.0; 7], combiner_id: "main".into() },
+        Command { seq: 0, q_v: beyond, qdot_v: vec![0.0; 7], combiner_id: "main".into() },
+        Command { seq: 0, q_v: jump, qdot_v: vec![0.0; 7], combiner_id: "main".into() },
+        Command { seq: 7, q_v: q_v.clone(), qdot_v: vec![0.0; 7], combiner_id: "main".into() },
     ] {
         publisher.put(&bad).unwrap();
     }
@@ -164,7 +166,7 @@ fn bad_commands_are_refused_counted_and_never_applied() {
         }
     }
     // A good one still does, and the next State says a command was refused before it.
-    publisher.put(&Command { seq: 0, q_v, qdot_v: vec![0.0; 7] }).unwrap();
+    publisher.put(&Command { seq: 0, q_v, qdot_v: vec![0.0; 7], combiner_id: "main".into() }).unwrap();
     let next = loop {
         let s = recv(&rx, "State 1", LONG);
         if s.seq == 1 {
@@ -196,7 +198,9 @@ fn the_watchdog_holds_after_missing_commands_and_resumes_without_a_jump() {
         if s.flags & State::HOLD == 0 {
             last_q_v = q_v.clone();
         }
-        publisher.put(&Command { seq: s.seq, q_v, qdot_v: vec![0.0; 7] }).unwrap();
+        publisher
+            .put(&Command { seq: s.seq, q_v, qdot_v: vec![0.0; 7], combiner_id: "main".into() })
+            .unwrap();
     }
     // Stop commanding: after `watchdog` (5) silent ticks the State says HOLD and q_v stays.
     let mut silent = 0;
@@ -223,7 +227,9 @@ fn the_watchdog_holds_after_missing_commands_and_resumes_without_a_jump() {
             resumed = Some(s);
             break;
         }
-        publisher.put(&Command { seq: s.seq, q_v: held.q_v.clone(), qdot_v: vec![0.0; 7] }).unwrap();
+        publisher
+            .put(&Command { seq: s.seq, q_v: held.q_v.clone(), qdot_v: vec![0.0; 7], combiner_id: "main".into() })
+            .unwrap();
     }
     let resumed = resumed.expect("HOLD cleared after commands returned");
     assert_eq!(resumed.q_v, held.q_v);

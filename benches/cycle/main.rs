@@ -612,6 +612,7 @@ fn sample_state() -> State {
         jacobian: m(6, 7),
         jacobian_virtual: m(6, 7),
         flags: 0,
+        sent_ns: 0,
     }
 }
 

@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 #: Version of the wire format; the first two bytes (u16 LE) of every payload.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: Header bytes in front of every body: u16 version, u8 kind.
 HEADER_LEN = 3
 #: The most body bytes a decoder accounts for; larger lengths are refused.
@@ -414,6 +414,7 @@ class State:
     COMMAND_REJECTED: ClassVar[int] = 2
     TORQUE_SATURATED: ClassVar[int] = 4
     AT_JOINT_LIMIT: ClassVar[int] = 8
+    SETPOINT_LIMITED: ClassVar[int] = 16
 
     seq: int = _w(_U64)
     time: float = _w(_F)
@@ -428,6 +429,7 @@ class State:
     jacobian: Matrix = _w(_MATRIX)
     jacobian_virtual: Matrix = _w(_MATRIX)
     flags: int = _w(_U32)
+    sent_ns: int = _w(_U64)
 
 
 @dataclass
@@ -439,6 +441,7 @@ class Command:
     seq: int = _w(_U64)
     q_v: List[float] = _w(_Seq(_F))
     qdot_v: List[float] = _w(_Seq(_F))
+    combiner_id: str = _w(_S)
 
 
 @dataclass

@@ -210,7 +210,7 @@ mod tests {
 
     #[test]
     fn command_check() {
-        let c = Command { seq: 1, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7] };
+        let c = Command { seq: 1, q_v: vec![0.0; 7], qdot_v: vec![0.0; 7], combiner_id: "main".into() };
         assert_eq!(c.check(7), Ok(()));
         assert_eq!(c.check(6).unwrap_err().to_string(), "q_v has 7 numbers, expected 6");
         let mut bad = c.clone();

@@ -229,7 +229,7 @@ mod tests {
     use crate::{Command, Constraint, ConstraintKind, Contribution, Matrix, Model, Pose};
 
     fn command() -> Command {
-        Command { seq: 0x0102, q_v: vec![1.0, -2.0], qdot_v: vec![0.5, 0.0] }
+        Command { seq: 0x0102, q_v: vec![1.0, -2.0], qdot_v: vec![0.5, 0.0], combiner_id: "main".into() }
     }
 
     fn hex(bytes: &[u8]) -> String {

@@ -14,7 +14,7 @@
 //! ```
 //! use strata_schemas::{decode, encode, Command};
 //!
-//! let cmd = Command { seq: 7, q_v: vec![0.1, -0.2], qdot_v: vec![0.0, 0.5] };
+//! let cmd = Command { seq: 7, q_v: vec![0.1, -0.2], qdot_v: vec![0.0, 0.5], combiner_id: "main".into() };
 //! let bytes = encode(&cmd);
 //! assert_eq!(&bytes[..3], &[2, 0, 2]); // version 2, Kind::Command
 //! assert_eq!(decode::<Command>(&bytes).unwrap(), cmd);
@@ -39,7 +39,7 @@ use serde::{Deserialize, Serialize};
 ///
 /// Bumped whenever the bytes of any message change meaning (see the versioning
 /// policy in `README.md`); a decoder refuses any other version.
-pub const SCHEMA_VERSION: u16 = 2;
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// Which message a payload carries: the third byte of every payload.
 ///

@@ -157,9 +157,15 @@ pub struct State {
     /// Tool Jacobian at `q_v`, same convention as `jacobian`.
     pub jacobian_virtual: Matrix,
     /// Bit set of [`State::HOLD`], [`State::COMMAND_REJECTED`],
-    /// [`State::TORQUE_SATURATED`] and [`State::AT_JOINT_LIMIT`]. Unassigned bits
-    /// are sent as 0 and ignored by receivers, so new flags need no version bump.
+    /// [`State::TORQUE_SATURATED`], [`State::AT_JOINT_LIMIT`] and
+    /// [`State::SETPOINT_LIMITED`]. Unassigned bits are sent as 0 and ignored by
+    /// receivers, so new flags need no version bump.
     pub flags: u32,
+    /// The hardware's clock when it published this State: nanoseconds since the Unix
+    /// epoch (0: unknown). Receivers compare it only with other States of the same
+    /// hardware (how much later than the others this one arrives), never with their own
+    /// clock, so hosts need no synchronised clocks.
+    pub sent_ns: u64,
 }
 
 impl State {
@@ -173,6 +179,9 @@ impl State {
     pub const TORQUE_SATURATED: u32 = 4;
     /// Flag: at least one joint is at its position limit.
     pub const AT_JOINT_LIMIT: u32 = 8;
+    /// Flag: the applied set point was limited to the hardware's q̇_v / q̈_v bounds (it
+    /// is not the q_v the last Command asked for).
+    pub const SETPOINT_LIMITED: u32 = 16;
 
     /// Whether every bit of `flag` is set in `flags`.
     pub fn has_flag(&self, flag: u32) -> bool {
@@ -191,6 +200,10 @@ pub struct Command {
     /// Virtual joint velocities (rad/s), length n.
     #[serde(deserialize_with = "bounded_vec")]
     pub qdot_v: Vec<f64>,
+    /// The id of the combiner that sent it, as in its liveliness token
+    /// `strata/{robot}/alive/combiner/{combiner_id}`: the hardware applies the Commands
+    /// of one live combiner at a time.
+    pub combiner_id: String,
 }
 
 /// One subtask's rows for one cycle, published on `strata/{robot}/tasks/{task_id}`:
@@ -435,6 +448,7 @@ mod tests {
             jacobian: Matrix::zeros(6, 0),
             jacobian_virtual: Matrix::zeros(6, 0),
             flags: State::HOLD | State::AT_JOINT_LIMIT,
+            sent_ns: 0,
         };
         assert!(s.has_flag(State::HOLD));
         assert!(!s.has_flag(State::COMMAND_REJECTED));

@@ -142,6 +142,8 @@ struct Phase {
 /// The combiner's state.
 #[derive(Debug, Clone)]
 pub struct Combiner {
+    /// The id in this combiner's liveliness token, sent in every Command.
+    id: String,
     config: Config,
     limits: Vec<JointLimits>,
     velocity: Vec<f64>,
@@ -181,6 +183,7 @@ impl Combiner {
     pub fn new(limits: Vec<JointLimits>, dt: f64, config: Config) -> Self {
         let velocity = limits.iter().map(|l| l.velocity).collect();
         Combiner {
+            id: "main".to_owned(),
             config,
             limits,
             velocity,
@@ -197,6 +200,13 @@ impl Combiner {
             rejected_total: 0,
             deadline_misses: 0,
         }
+    }
+
+    /// The same combiner under another id (default "main"): the id of its liveliness token,
+    /// which every Command carries.
+    pub fn with_id(mut self, id: &str) -> Self {
+        self.id = id.to_owned();
+        self
     }
 
     /// Number of joints n.
@@ -476,7 +486,7 @@ impl Combiner {
         self.live = live.clone();
         self.cycles += 1;
         self.q_v = Some(next.clone());
-        Ok(Combined { command: Command { seq: k, q_v: next, qdot_v }, live, joined, left, phases: solved, missed })
+        Ok(Combined { command: Command { seq: k, q_v: next, qdot_v, combiner_id: self.id.clone() }, live, joined, left, phases: solved, missed })
     }
 
     /// Diagnostics: the tasks of the latest cycle and every refusal so far. Timing fields
@@ -545,6 +555,7 @@ mod tests {
             jacobian: Matrix::zeros(6, 2),
             jacobian_virtual: Matrix::zeros(6, 2),
             flags: 0,
+            sent_ns: 0,
         };
         let err = c.cycle(&state).unwrap_err();
         assert!(err.starts_with("State 0: task bad: priority 0"), "{err}");

@@ -116,7 +116,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let dt = 1.0 / model_msg.rate_hz;
     let config = Config { method, max_age: args.max_age, max_stall: args.max_stall, blend_s: args.blend_s, damping: args.damping, ..Config::default() };
-    let machine = Combiner::new(model.limits(), dt, config);
+    let machine = Combiner::new(model.limits(), dt, config).with_id(&args.id);
     let wait = if args.lockstep {
         Duration::from_secs_f64(args.lockstep_timeout_ms.max(0.0) / 1e3)
     } else {

@@ -27,6 +27,7 @@ fn state(seq: u64, q: &[f64]) -> State {
         jacobian: Matrix::zeros(6, n as u32),
         jacobian_virtual: Matrix::zeros(6, n as u32),
         flags: 0,
+        sent_ns: 0,
     }
 }
 

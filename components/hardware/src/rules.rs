@@ -41,6 +41,14 @@ pub struct RulesConfig {
     pub max_step_rad: f64,
     /// Lockstep (only the answer to the State just published is applied) or realtime.
     pub lockstep: bool,
+    /// Realtime: the oldest State a Command may answer, in ticks before the newest.
+    pub max_lag: u64,
+    /// Bound on the set point's velocity per joint, rad/s.
+    pub max_qdot_v: Vec<f64>,
+    /// Bound on the set point's acceleration per joint, rad/s².
+    pub max_qddot_v: Vec<f64>,
+    /// The tick, s (the set point's velocity is its step divided by it).
+    pub period: f64,
 }
 
 /// Why a command was refused.

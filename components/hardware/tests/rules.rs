@@ -12,7 +12,16 @@ type IsExpected = Box<dyn Fn(&Refusal) -> bool>;
 
 fn config(lockstep: bool) -> RulesConfig {
     let limit = |lower, upper| JointLimits { lower, upper, velocity: 1.0, effort: 10.0 };
-    RulesConfig { limits: vec![limit(-1.0, 1.0), limit(-0.5, 0.5), limit(-2.0, 2.0)], watchdog: 5, max_step_rad: 0.02, lockstep }
+    RulesConfig {
+        limits: vec![limit(-1.0, 1.0), limit(-0.5, 0.5), limit(-2.0, 2.0)],
+        watchdog: 5,
+        max_step_rad: 0.02,
+        lockstep,
+        max_lag: 2,
+        max_qdot_v: vec![100.0; 3],
+        max_qddot_v: vec![1e6; 3],
+        period: 0.002,
+    }
 }
 
 fn rules(lockstep: bool) -> HardwareRules {
@@ -20,7 +29,7 @@ fn rules(lockstep: bool) -> HardwareRules {
 }
 
 fn cmd(seq: u64, q_v: [f64; 3]) -> Command {
-    Command { seq, q_v: q_v.to_vec(), qdot_v: vec![0.0; 3] }
+    Command { seq, q_v: q_v.to_vec(), qdot_v: vec![0.0; 3], combiner_id: "main".into() }
 }
 
 /// Q0 moved by `d` on every joint.
@@ -106,7 +115,7 @@ fn each_structural_refusal_is_counted_flags_the_next_state_and_changes_nothing_a
     beyond[1] = 0.6; // joint 1's limits are ±0.5
     let mut jump = Q0;
     jump[2] += 0.03; // max_step_rad = 0.02
-    let wrong_n = Command { seq: 0, q_v: vec![0.1, -0.2], qdot_v: vec![0.0; 2] };
+    let wrong_n = Command { seq: 0, q_v: vec![0.1, -0.2], qdot_v: vec![0.0; 2], combiner_id: "main".into() };
     let undecodable = decode::<Command>(&[0xde, 0xad]).unwrap_err();
     let contribution = Contribution { task_id: "pose".into(), priority: 1, state_seq: 0, a: Matrix::zeros(1, 3), lambda: vec![0.0], error_norm: 0.0 };
     let not_a_command = decode::<Command>(&encode(&contribution)).unwrap_err();

@@ -374,6 +374,7 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
             jacobian: m.clone(),
             jacobian_virtual: m,
             flags: 0,
+            sent_ns: 0,
         }
     }
 
@@ -443,7 +444,7 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         let set = Deploy::parse("t.toml", SET).unwrap();
         let mut a = Accuracy::new(&set, 4.0);
         a.on_state(&state(0, 0.002, Q0));
-        let c = |seq, v: f64| Command { seq, q_v: Q0.to_vec(), qdot_v: vec![v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] };
+        let c = |seq, v: f64| Command { seq, q_v: Q0.to_vec(), qdot_v: vec![v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], combiner_id: "main".into() };
         a.on_command(&c(0, 5.0)); // before settling: not counted
         let mut beyond = Q0;
         beyond[6] = 2.9670597283903604 + 0.01; // joint 7 past its 170° limit
@@ -463,7 +464,7 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
     fn commands_after_the_end_of_the_run_are_not_counted() {
         let set = Deploy::parse("t.toml", SET).unwrap();
         let mut a = Accuracy::new(&set, 4.0);
-        let c = |seq, v: f64| Command { seq, q_v: Q0.to_vec(), qdot_v: vec![v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] };
+        let c = |seq, v: f64| Command { seq, q_v: Q0.to_vec(), qdot_v: vec![v, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], combiner_id: "main".into() };
         a.on_state(&state(600, 1.2, Q0));
         a.on_command(&c(600, 0.1));
         a.on_command(&c(601, 0.12));

@@ -295,6 +295,7 @@ mod tests {
             jacobian: Matrix { rows: 0, cols: 0, data: vec![] },
             jacobian_virtual: Matrix { rows: 0, cols: 0, data: vec![] },
             flags,
+            sent_ns: 0,
         };
         let mut m = Monitor::new(1.0, 0.5, None);
         for (seq, time, flags) in [(1, 0.25, 0), (2, 0.5, State::COMMAND_REJECTED), (2, 0.5, 0), (3, 1.0, 0), (4, 1.25, 0)] {

@@ -69,9 +69,23 @@ pub struct NodeConfig {
     /// (default 5: 10 ms at 500 Hz).
     #[serde(default = "default_watchdog")]
     pub watchdog: u32,
-    /// Largest accepted |q_v(k+1) − q_v(k)| per joint, rad.
+    /// Largest accepted |q_v(k+1) − q_v(k)| per joint, rad: a larger step is refused.
     #[serde(default = "default_max_step")]
     pub max_step_rad: f64,
+    /// Realtime: a Command is applied only if it answers the newest State or one at most
+    /// this many ticks older (default 2).
+    #[serde(default = "default_max_lag")]
+    pub max_lag: u64,
+    /// Bound on the set point's velocity |q̇_v| per joint, rad/s: one number for every
+    /// joint or one per joint (default: the URDF's joint velocity limits, for the LWR-IV
+    /// its published axis speeds). A faster set point is limited to it and flagged
+    /// SETPOINT_LIMITED.
+    #[serde(default)]
+    pub max_qdot_v: Option<PerJoint>,
+    /// Bound on the set point's acceleration |q̈_v| per joint, rad/s²: one number or one per
+    /// joint (default 100).
+    #[serde(default = "default_max_qddot_v")]
+    pub max_qddot_v: PerJoint,
     /// The built-in controller and the plant ([`SimConfig`]; its scene comes from
     /// `[scene]`).
     #[serde(default)]
@@ -87,6 +101,32 @@ fn default_watchdog() -> u32 {
 fn default_max_step() -> f64 {
     0.02
 }
+fn default_max_lag() -> u64 {
+    2
+}
+fn default_max_qddot_v() -> PerJoint {
+    PerJoint::All(100.0)
+}
+
+/// A bound given for every joint at once or joint by joint.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
+pub enum PerJoint {
+    /// The same value for every joint.
+    All(f64),
+    /// One value per joint, in chain order.
+    Each(Vec<f64>),
+}
+
+impl PerJoint {
+    /// The value of each of `n` joints; `None` when a list has the wrong length.
+    pub fn per_joint(&self, n: usize) -> Option<Vec<f64>> {
+        match self {
+            PerJoint::All(v) => Some(vec![*v; n]),
+            PerJoint::Each(v) => (v.len() == n).then(|| v.clone()),
+        }
+    }
+}
 
 impl Default for NodeConfig {
     fn default() -> Self {
@@ -96,6 +136,9 @@ impl Default for NodeConfig {
             q0: None,
             watchdog: default_watchdog(),
             max_step_rad: default_max_step(),
+            max_lag: default_max_lag(),
+            max_qdot_v: None,
+            max_qddot_v: default_max_qddot_v(),
             controller: SimConfig::default(),
             scene: crate::SceneConfig::default(),
         }
@@ -222,6 +265,7 @@ fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, fl
         jacobian: Matrix::from_dmatrix(&jacobian(model, &at_q, model.tip)),
         jacobian_virtual: Matrix::from_dmatrix(&jacobian(model, &at_qv, model.tip)),
         flags,
+        sent_ns: strata_bus::unix_time_ns(),
     }
 }
 
@@ -288,8 +332,29 @@ pub fn run(args: Args) -> Result<(), Exit> {
     // The tick that produced the current state; State(seq) describes it. What the tick
     // applies, refuses and flags is the rules' decision; the loop moves messages and keeps time.
     let mut last = sim.step(&q0);
-    let mut rules =
-        HardwareRules::new(RulesConfig { limits: model.limits(), watchdog: config.watchdog, max_step_rad: config.max_step_rad, lockstep: args.lockstep }, &q0);
+    let limits = model.limits();
+    let n = limits.len();
+    let max_qdot_v = match &config.max_qdot_v {
+        Some(bound) => bound
+            .per_joint(n)
+            .ok_or_else(|| Exit::Input(format!("{source}: max_qdot_v: needs 1 or {n} values")))?,
+        None => limits.iter().map(|l| l.velocity).collect(),
+    };
+    let max_qddot_v = config
+        .max_qddot_v
+        .per_joint(n)
+        .ok_or_else(|| Exit::Input(format!("{source}: max_qddot_v: needs 1 or {n} values")))?;
+    let rules_config = RulesConfig {
+        limits,
+        watchdog: config.watchdog,
+        max_step_rad: config.max_step_rad,
+        lockstep: args.lockstep,
+        max_lag: config.max_lag,
+        max_qdot_v,
+        max_qddot_v,
+        period,
+    };
+    let mut rules = HardwareRules::new(rules_config, &q0);
     let ticks_total = args.duration.map(|d| (d / period).round() as u64);
     let mut schedule = TickSchedule::new(Instant::now(), Duration::from_secs_f64(period));
 

@@ -112,7 +112,7 @@ mod tests {
     use strata_schemas::{encode, Command};
 
     fn command(seq: u64, x: f64) -> Command {
-        Command { seq, q_v: vec![x, -x, 0.1 + x], qdot_v: vec![x / 3.0, 0.0, -x] }
+        Command { seq, q_v: vec![x, -x, 0.1 + x], qdot_v: vec![x / 3.0, 0.0, -x], combiner_id: "main".into() }
     }
 
     #[test]

@@ -146,7 +146,7 @@ mod tests {
     }
 
     fn command(seq: u64) -> Command {
-        Command { seq, q_v: vec![seq as f64], qdot_v: vec![0.0] }
+        Command { seq, q_v: vec![seq as f64], qdot_v: vec![0.0], combiner_id: "main".into() }
     }
 
     struct Echo {

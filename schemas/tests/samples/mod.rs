@@ -119,6 +119,7 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 jacobian: jacobian(7, 0.0),
                 jacobian_virtual: jacobian(7, -0.001),
                 flags: State::TORQUE_SATURATED | State::AT_JOINT_LIMIT,
+                sent_ns: 1_765_000_000_123_456_789,
             }),
         ),
         (
@@ -137,9 +138,10 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 jacobian: jacobian(2, 0.5),
                 jacobian_virtual: jacobian(2, 0.5),
                 flags: State::HOLD | State::COMMAND_REJECTED,
+                sent_ns: 0,
             }),
         ),
-        ("command", Sample::Command(Command { seq: 41, q_v: vec![0.25, -1.5], qdot_v: vec![0.0, -0.125] })),
+        ("command", Sample::Command(Command { seq: 41, q_v: vec![0.25, -1.5], qdot_v: vec![0.0, -0.125], combiner_id: "main".into() })),
         (
             "contribution",
             Sample::Contribution(Contribution {
