@@ -29,5 +29,5 @@
 mod rules;
 mod schedule;
 
-pub use rules::{check_command, Applied, HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent};
+pub use rules::{check_command, Applied, FollowEvent, HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent};
 pub use schedule::{LateStart, TickSchedule};

@@ -1,5 +1,6 @@
-//! Which Command a tick applies, which are refused, the watchdog and the State flags
-//! (docs/ARCHITECTURE.md §2 The cycle, §7 Acceptance rules).
+//! Which Command a tick applies, which are refused, the set point's bounds, the combiner
+//! followed, the watchdog and the State flags (docs/ARCHITECTURE.md §2 The cycle, §7
+//! Acceptance rules).
 //!
 //! ## The tick
 //!
@@ -7,9 +8,18 @@
 //! - **Lockstep**: only a Command with seq = k is applied; the adapter waits for it. One
 //!   answering an older State is a late answer, superseded: ignored, neither counted nor
 //!   flagged.
-//! - **Realtime**: the newest valid Command received before tick k + 1 is applied,
-//!   whatever State it answers (an older one too).
+//! - **Realtime**: a Command is applied if it answers State k or one at most `max_lag`
+//!   ticks older, and is newer than the last one accepted; of several in one tick the
+//!   last accepted wins. An older one is stale, one not newer than the last is out of
+//!   order: both refused.
 //! - In both, a Command with seq > k answers no State published yet: refused (wrong seq).
+//!
+//! ## One combiner at a time
+//!
+//! The adapter follows one combiner: the first whose liveliness token it saw, until that
+//! token is withdrawn; then the next live one in order of appearance. A Command whose
+//! `combiner_id` is not the followed one's is refused, and so is every Command while no
+//! combiner is live (a stray publisher, a recording replayed onto the bus).
 //!
 //! ## Refusal
 //!
@@ -17,14 +27,28 @@
 //! non-finite number, a target beyond a joint's position limits, or a step
 //! |q_v − applied| beyond `max_step_rad` on any joint (against the q_v applied in the
 //! current tick, not against another command of the same tick) is refused: counted,
-//! logged with the running total, flagged COMMAND_REJECTED in the next State, never
-//! applied. A refusal changes neither what is applied nor the watchdog.
+//! flagged COMMAND_REJECTED in the next State, never applied. A refusal changes neither
+//! what is applied nor the watchdog.
+//!
+//! ## The set point's bounds
+//!
+//! An accepted q_v is reached only as fast as the bounds allow: per joint, the set point's
+//! velocity (its step over the tick) stays within ±`max_qdot_v` and changes by at most
+//! `max_qddot_v`·Δt from the previous tick's (a tick without a Command holds the set
+//! point's velocity goes on, see below). A q_v the bounds do not reach in one tick is
+//! approached as far as they allow and the next State is flagged SETPOINT_LIMITED; the
+//! adapter never jumps and never creeps faster than its limits, whatever it is sent.
+//!
+//! A late Command (realtime, answering State j < k) is taken at the time it is applied:
+//! q_v + q̇_v·(k − j)·Δt. A tick without a Command carries the set point on at its
+//! velocity (the combiner integrates q_v over the same time, so the next Command goes on
+//! from there): missed cycles under load leave the set point continuous.
 //!
 //! ## Watchdog
 //!
 //! Every tick that ends without a valid Command counts; after `watchdog` + 1 such ticks in
-//! a row the adapter holds: it keeps applying its last q_v, every State says HOLD, and the
-//! start of the hold is logged once. The next valid Command ends the hold (logged, with the
+//! a row the adapter holds: the set point decelerates to rest at `max_qddot_v` and stays,
+//! every State says HOLD, and the start of the hold is logged once. The next valid Command ends the hold (logged, with the
 //! number of silent ticks) and is applied as any other.
 
 use strata_core::JointLimits;
@@ -64,6 +88,28 @@ pub enum Refusal {
     StepTooLarge { joint: usize, step: f64 },
     /// Not the answer to a State this node published.
     WrongSeq { seq: u64, expected: u64 },
+    /// Realtime: answers a State more than `max_lag` ticks older than the newest.
+    Stale { seq: u64, newest: u64, max_lag: u64 },
+    /// Realtime: not newer than the Command accepted last.
+    OutOfOrder { seq: u64, last: u64 },
+    /// Not from the combiner the adapter follows (`None`: no combiner is live).
+    NotFollowed { combiner_id: String, following: Option<String> },
+}
+
+impl Refusal {
+    /// The kind of refusal, for counting and rate-limited logs.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Refusal::Undecodable(_) => "undecodable",
+            Refusal::Invalid(_) => "invalid",
+            Refusal::BeyondLimit { .. } => "beyond limit",
+            Refusal::StepTooLarge { .. } => "step too large",
+            Refusal::WrongSeq { .. } => "wrong seq",
+            Refusal::Stale { .. } => "stale",
+            Refusal::OutOfOrder { .. } => "out of order",
+            Refusal::NotFollowed { .. } => "not the followed combiner",
+        }
+    }
 }
 
 impl std::fmt::Display for Refusal {
@@ -74,6 +120,12 @@ impl std::fmt::Display for Refusal {
             Refusal::BeyondLimit { joint, value } => write!(f, "q_v[{joint}] = {value} is beyond the joint's position limits"),
             Refusal::StepTooLarge { joint, step } => write!(f, "q_v[{joint}] moves by {step:.4} rad in one tick, beyond max_step_rad"),
             Refusal::WrongSeq { seq, expected } => write!(f, "seq {seq} answers no State awaiting a command (expected {expected})"),
+            Refusal::Stale { seq, newest, max_lag } => write!(f, "seq {seq} answers a State more than max_lag = {max_lag} ticks before the newest ({newest})"),
+            Refusal::OutOfOrder { seq, last } => write!(f, "seq {seq} is not newer than the Command accepted last ({last})"),
+            Refusal::NotFollowed { combiner_id, following: Some(f_id) } => {
+                write!(f, "from combiner '{combiner_id}', not from '{f_id}', the one this hardware follows")
+            }
+            Refusal::NotFollowed { combiner_id, following: None } => write!(f, "from combiner '{combiner_id}' while no combiner is live"),
         }
     }
 }
@@ -123,7 +175,8 @@ pub struct StateHeader {
     pub seq: u64,
     /// The seq of the Command whose q_v was applied last (`u64::MAX`: none yet).
     pub command_seq: u64,
-    /// HOLD, COMMAND_REJECTED, TORQUE_SATURATED, AT_JOINT_LIMIT ([`State`]'s bits).
+    /// HOLD, COMMAND_REJECTED, TORQUE_SATURATED, AT_JOINT_LIMIT, SETPOINT_LIMITED
+    /// ([`State`]'s bits).
     pub flags: u32,
 }
 
@@ -154,8 +207,26 @@ pub struct Applied<'a> {
     pub watchdog: Option<WatchdogEvent>,
 }
 
+/// A change of the combiner the adapter follows, to be logged.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FollowEvent {
+    /// Now following this combiner (the first live one, or the next after one left).
+    Following(String),
+    /// The followed combiner's token is gone and no other combiner is live.
+    Lost(String),
+}
+
+impl std::fmt::Display for FollowEvent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FollowEvent::Following(id) => write!(f, "following combiner '{id}'"),
+            FollowEvent::Lost(id) => write!(f, "combiner '{id}' is gone and no other is live: refusing every Command until one is"),
+        }
+    }
+}
+
 /// The hardware's rules over one run: fed the State it publishes, every Command it
-/// receives, and the end of every tick.
+/// receives, the combiners' liveliness and the end of every tick.
 #[derive(Debug, Clone)]
 pub struct HardwareRules {
     config: RulesConfig,
@@ -163,10 +234,18 @@ pub struct HardwareRules {
     seq: u64,
     /// The q_v applied in the current tick.
     applied: Vec<f64>,
+    /// The set point's velocity in the current tick (its last step over the period).
+    velocity: Vec<f64>,
+    /// Live combiners in the order their tokens appeared; the first is followed.
+    combiners: Vec<String>,
+    /// The set point was limited since the last State.
+    limited_since_state: bool,
+    /// Ticks whose set point was limited so far.
+    limited_total: u64,
     /// The seq of the Command whose q_v was accepted last.
     command_seq: u64,
-    /// The q_v of the newest valid Command of this tick.
-    next: Option<Vec<f64>>,
+    /// The newest valid Command of this tick.
+    next: Option<Command>,
     /// Ticks in a row that ended without a valid Command.
     since_command: u32,
     /// Commands refused so far.
@@ -179,9 +258,13 @@ impl HardwareRules {
     /// The rules at tick 0, the robot at `q0` (the q_v applied until a Command arrives).
     pub fn new(config: RulesConfig, q0: &[f64]) -> Self {
         HardwareRules {
+            velocity: vec![0.0; q0.len()],
             config,
             seq: 0,
             applied: q0.to_vec(),
+            combiners: Vec::new(),
+            limited_since_state: false,
+            limited_total: 0,
             command_seq: u64::MAX,
             next: None,
             since_command: 0,
@@ -207,26 +290,73 @@ impl HardwareRules {
         if q.iter().zip(&self.config.limits).any(|(q, l)| *q <= l.lower || *q >= l.upper) {
             flags |= State::AT_JOINT_LIMIT;
         }
+        if self.limited_since_state {
+            flags |= State::SETPOINT_LIMITED;
+        }
         self.refused_since_state = false;
+        self.limited_since_state = false;
         StateHeader { seq: self.seq, command_seq: self.command_seq, flags }
+    }
+
+    /// A combiner's liveliness token appeared (`alive`) or was withdrawn: the combiner
+    /// followed, and its change if any.
+    pub fn combiner_alive(&mut self, id: &str, alive: bool) -> Option<FollowEvent> {
+        let before = self.following().map(str::to_owned);
+        if alive {
+            if !self.combiners.iter().any(|c| c == id) {
+                self.combiners.push(id.to_owned());
+            }
+        } else {
+            self.combiners.retain(|c| c != id);
+        }
+        match (before, self.following()) {
+            (before, Some(now)) if before.as_deref() != Some(now) => Some(FollowEvent::Following(now.to_owned())),
+            (Some(before), None) => Some(FollowEvent::Lost(before)),
+            _ => None,
+        }
+    }
+
+    /// The combiner whose Commands are applied (the first live one).
+    pub fn following(&self) -> Option<&str> {
+        self.combiners.first().map(String::as_str)
+    }
+
+    /// Which Command rule, if any, refuses `cmd` before its numbers are looked at;
+    /// `Ok(false)`: a superseded late answer in lockstep, ignored.
+    fn admissible(&self, cmd: &Command) -> Result<bool, Refusal> {
+        if cmd.seq > self.seq {
+            return Err(Refusal::WrongSeq { seq: cmd.seq, expected: self.seq });
+        }
+        let accepted_last = (self.command_seq != u64::MAX).then_some(self.command_seq);
+        if self.config.lockstep && (cmd.seq < self.seq || accepted_last == Some(cmd.seq)) {
+            return Ok(false);
+        }
+        if self.following() != Some(cmd.combiner_id.as_str()) {
+            return Err(Refusal::NotFollowed { combiner_id: cmd.combiner_id.clone(), following: self.following().map(str::to_owned) });
+        }
+        if self.seq - cmd.seq > self.config.max_lag {
+            return Err(Refusal::Stale { seq: cmd.seq, newest: self.seq, max_lag: self.config.max_lag });
+        }
+        if let Some(last) = accepted_last.filter(|last| cmd.seq <= *last) {
+            return Err(Refusal::OutOfOrder { seq: cmd.seq, last });
+        }
+        Ok(true)
     }
 
     /// One received payload on the command key, in order of arrival.
     pub fn command(&mut self, payload: Result<Command, DecodeError>) -> Verdict {
         let checked = match payload {
             Err(e) => Err(Refusal::Undecodable(e)),
-            Ok(cmd) if cmd.seq > self.seq || (self.config.lockstep && cmd.seq != self.seq) => {
-                if cmd.seq < self.seq {
-                    return Verdict::Superseded { seq: cmd.seq };
-                }
-                Err(Refusal::WrongSeq { seq: cmd.seq, expected: self.seq })
-            }
-            Ok(cmd) => check_command(&cmd, &self.applied, &self.config.limits, self.config.max_step_rad).map(|()| cmd),
+            Ok(cmd) => match self.admissible(&cmd) {
+                Ok(false) => return Verdict::Superseded { seq: cmd.seq },
+                Ok(true) => check_command(&cmd, &self.applied, &self.config.limits, self.config.max_step_rad).map(|()| cmd),
+                Err(refusal) => Err(refusal),
+            },
         };
         match checked {
             Ok(cmd) => {
                 self.command_seq = cmd.seq;
-                self.next = Some(cmd.q_v);
+                self.next = Some(cmd);
                 Verdict::Accepted { seq: self.command_seq }
             }
             Err(refusal) => {
@@ -244,21 +374,92 @@ impl HardwareRules {
 
     /// Ends the tick: the q_v to apply next and the watchdog's change, if any. The next
     /// State is seq + 1.
+    ///
+    /// A Command answering State j applied at the end of tick k > j (realtime, late) is
+    /// taken at the time it is applied: q_v + q̇_v·(k − j)·Δt, its own velocity carrying it
+    /// over the ticks it was late. A tick without a Command carries the set point on at
+    /// its velocity while the watchdog tolerates it (the combiner integrates q_v over the
+    /// same time, so its next Command continues from there); once the watchdog holds, the
+    /// set point decelerates to rest within the bounds and stays.
     pub fn end_tick(&mut self) -> Applied<'_> {
         let watchdog = match self.next.take() {
-            Some(q_v) => {
+            Some(cmd) => {
                 let resumed = self.holding().then_some(WatchdogEvent::Resumed { silent_ticks: self.since_command });
                 self.since_command = 0;
-                self.applied = q_v;
+                let late = (self.seq - cmd.seq) as f64 * self.config.period;
+                let target: Vec<f64> = if late > 0.0 { cmd.q_v.iter().zip(&cmd.qdot_v).map(|(q, v)| q + v * late).collect() } else { cmd.q_v };
+                if self.bounded_step(&target, &cmd.qdot_v) {
+                    self.limited_since_state = true;
+                    self.limited_total += 1;
+                }
                 resumed
             }
             None => {
                 self.since_command += 1;
+                self.coast();
                 (self.since_command == self.config.watchdog + 1).then_some(WatchdogEvent::HoldStarted { watchdog: self.config.watchdog })
             }
         };
         self.seq += 1;
         Applied { q_v: &self.applied, watchdog }
+    }
+
+    /// A tick without a Command: the set point goes on at its velocity while the watchdog
+    /// tolerates the silence, and decelerates at `max_qddot_v` once it holds; it stops at a
+    /// position limit.
+    fn coast(&mut self) {
+        let dt = self.config.period;
+        let holding = self.holding();
+        for j in 0..self.applied.len() {
+            let v = self.velocity[j];
+            let v = if holding { v.signum() * (v.abs() - self.config.max_qddot_v[j] * dt).max(0.0) } else { v };
+            let lim = &self.config.limits[j];
+            let next = (self.applied[j] + v * dt).clamp(lim.lower, lim.upper);
+            self.velocity[j] = if dt > 0.0 { (next - self.applied[j]) / dt } else { 0.0 };
+            self.applied[j] = next;
+        }
+    }
+
+    /// Moves the applied set point to `target` (the Command's q_v at the end of this tick,
+    /// moving on at `target_velocity`, its q̇_v) if the bounds allow it in one tick; else as
+    /// close as they allow, never beyond the position limits. Whether it was limited.
+    ///
+    /// A limited joint heads for the target's motion: its velocity plus the speed from
+    /// which the remaining gap e can still be closed at `max_qddot_v`, √(2·q̈_max·|e|) (a
+    /// stationary target is approached without overshoot), then bounded by the
+    /// acceleration and velocity limits.
+    fn bounded_step(&mut self, target: &[f64], target_velocity: &[f64]) -> bool {
+        let dt = self.config.period;
+        if !(dt > 0.0) {
+            self.applied.copy_from_slice(target);
+            return false;
+        }
+        let mut limited = false;
+        for j in 0..self.applied.len() {
+            let (vmax, amax) = (self.config.max_qdot_v[j], self.config.max_qddot_v[j]);
+            let lo = (self.velocity[j] - amax * dt).max(-vmax);
+            let hi = (self.velocity[j] + amax * dt).min(vmax);
+            let (lo, hi) = (lo.min(hi), hi.max(lo));
+            let direct = (target[j] - self.applied[j]) / dt;
+            let next = if (lo..=hi).contains(&direct) {
+                target[j]
+            } else {
+                limited = true;
+                let v_t = target_velocity[j].clamp(-vmax, vmax);
+                let gap = target[j] - self.applied[j] - v_t * dt;
+                let closing = (gap / dt).clamp(-(2.0 * amax * gap.abs()).sqrt(), (2.0 * amax * gap.abs()).sqrt());
+                let lim = &self.config.limits[j];
+                (self.applied[j] + (v_t + closing).clamp(lo, hi) * dt).clamp(lim.lower, lim.upper)
+            };
+            self.velocity[j] = (next - self.applied[j]) / dt;
+            self.applied[j] = next;
+        }
+        limited
+    }
+
+    /// Ticks whose set point was limited by the velocity or acceleration bounds so far.
+    pub fn limited_total(&self) -> u64 {
+        self.limited_total
     }
 
     /// Whether the adapter holds its q_v (more than `watchdog` ticks without a command).

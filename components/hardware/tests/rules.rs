@@ -2,7 +2,7 @@
 //! not computed by the machine's own code.
 
 use strata_core::JointLimits;
-use strata_hardware::{HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent};
+use strata_hardware::{FollowEvent, HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent};
 use strata_schemas::{decode, encode, Command, Contribution, DecodeError, Matrix, State};
 
 const Q0: [f64; 3] = [0.1, -0.2, 0.3];
@@ -24,8 +24,11 @@ fn config(lockstep: bool) -> RulesConfig {
     }
 }
 
+/// Rules following combiner "main".
 fn rules(lockstep: bool) -> HardwareRules {
-    HardwareRules::new(config(lockstep), &Q0)
+    let mut r = HardwareRules::new(config(lockstep), &Q0);
+    assert_eq!(r.combiner_alive("main", true), Some(FollowEvent::Following("main".into())));
+    r
 }
 
 fn cmd(seq: u64, q_v: [f64; 3]) -> Command {
@@ -75,22 +78,137 @@ fn lockstep_applies_only_the_answer_to_the_published_state_and_ignores_older_one
 }
 
 #[test]
-fn realtime_applies_the_newest_valid_command_of_the_tick_whatever_state_it_answers() {
+fn realtime_applies_an_answer_at_most_max_lag_old_taken_at_the_time_it_is_applied() {
     let mut r = rules(false);
     header(&mut r);
     end(&mut r); // tick 0 without a command
     assert_eq!(header(&mut r).seq, 1);
-    // An answer to State 0 arriving during tick 1 is valid in realtime.
-    assert_eq!(r.command(Ok(cmd(0, near(0.005)))), Verdict::Accepted { seq: 0 });
-    assert_eq!(r.command(Ok(cmd(1, near(0.01)))), Verdict::Accepted { seq: 1 });
-    // The newest one wins, even when it answers an older State than the one before it.
-    assert_eq!(r.command(Ok(cmd(0, near(0.015)))), Verdict::Accepted { seq: 0 });
-    assert_eq!(end(&mut r), (near(0.015).to_vec(), None));
+    // An answer to State 0 arriving during tick 1 is one tick late: its q_v is carried on by
+    // its own velocity over that tick (2 ms at 1 rad/s on joint 0).
+    let late = Command { qdot_v: vec![1.0, 0.0, 0.0], ..cmd(0, near(0.005)) };
+    assert_eq!(r.command(Ok(late)), Verdict::Accepted { seq: 0 });
+    let (q_v, _) = end(&mut r);
+    assert!((q_v[0] - (0.105 + 0.002)).abs() < 1e-15 && q_v[1..] == near(0.005)[1..], "{q_v:?}");
     assert_eq!(header(&mut r), StateHeader { seq: 2, command_seq: 0, flags: 0 });
-    // Each is checked against the q_v applied in the tick, not against its predecessor.
-    assert_eq!(r.command(Ok(cmd(2, near(0.03)))), Verdict::Accepted { seq: 2 });
-    assert_eq!(r.command(Ok(cmd(2, near(0.0)))), Verdict::Accepted { seq: 2 });
-    assert_eq!(end(&mut r).0, near(0.0).to_vec());
+    // Of two valid ones in a tick the later wins; each is checked against the q_v applied
+    // in the tick, not against its predecessor.
+    assert_eq!(r.command(Ok(cmd(1, near(0.01)))), Verdict::Accepted { seq: 1 });
+    assert_eq!(r.command(Ok(cmd(2, near(0.012)))), Verdict::Accepted { seq: 2 });
+    assert_eq!(end(&mut r).0, near(0.012).to_vec());
+    assert_eq!(header(&mut r), StateHeader { seq: 3, command_seq: 2, flags: 0 });
+}
+
+#[test]
+fn realtime_refuses_an_answer_older_than_max_lag_and_one_not_newer_than_the_last() {
+    let mut r = rules(false);
+    for _ in 0..5 {
+        header(&mut r);
+        end(&mut r);
+    }
+    assert_eq!(header(&mut r).seq, 5);
+    // max_lag = 2: States 3, 4 and 5 may be answered during tick 5, State 2 may not.
+    let stale = r.command(Ok(cmd(2, near(0.001))));
+    assert_eq!(stale, Verdict::Refused { refusal: Refusal::Stale { seq: 2, newest: 5, max_lag: 2 }, total: 1 });
+    assert_eq!(stale.log_line().unwrap(), "refused a command (seq 2 answers a State more than max_lag = 2 ticks before the newest (5)); 1 refused so far");
+    assert_eq!(r.command(Ok(cmd(4, near(0.001)))), Verdict::Accepted { seq: 4 });
+    // Out of order: an answer to State 3 after the one to State 4, or a second answer to 4.
+    assert_eq!(r.command(Ok(cmd(3, near(0.002)))), Verdict::Refused { refusal: Refusal::OutOfOrder { seq: 3, last: 4 }, total: 2 });
+    assert_eq!(r.command(Ok(cmd(4, near(0.002)))), Verdict::Refused { refusal: Refusal::OutOfOrder { seq: 4, last: 4 }, total: 3 });
+    let (q_v, _) = end(&mut r);
+    assert_eq!(q_v, near(0.001).to_vec(), "the accepted one, a tick late with zero velocity");
+    assert_eq!(header(&mut r).flags, State::COMMAND_REJECTED);
+    // A Command answering State 1, published long after, is never applied.
+    assert!(matches!(r.command(Ok(cmd(1, near(0.0)))), Verdict::Refused { refusal: Refusal::Stale { seq: 1, .. }, .. }));
+}
+
+#[test]
+fn the_hardware_follows_one_combiner_the_first_live_until_its_token_goes() {
+    for lockstep in [true, false] {
+        let mut r = HardwareRules::new(config(lockstep), &Q0);
+        header(&mut r);
+        // No combiner live: every Command is refused.
+        let none = r.command(Ok(cmd(0, near(0.001))));
+        assert_eq!(none, Verdict::Refused { refusal: Refusal::NotFollowed { combiner_id: "main".into(), following: None }, total: 1 });
+        assert_eq!(none.log_line().unwrap(), "refused a command (from combiner 'main' while no combiner is live); 1 refused so far");
+        assert_eq!(r.combiner_alive("a", true), Some(FollowEvent::Following("a".into())));
+        assert_eq!(r.combiner_alive("b", true), None, "a second combiner is not followed while the first is live");
+        assert_eq!(r.combiner_alive("b", true), None, "a repeated token changes nothing");
+        let from_b = Command { combiner_id: "b".into(), ..cmd(0, near(0.001)) };
+        let refused = r.command(Ok(from_b.clone()));
+        assert_eq!(refused, Verdict::Refused { refusal: Refusal::NotFollowed { combiner_id: "b".into(), following: Some("a".into()) }, total: 2 });
+        assert_eq!(refused.log_line().unwrap(), "refused a command (from combiner 'b', not from 'a', the one this hardware follows); 2 refused so far");
+        assert_eq!(r.command(Ok(Command { combiner_id: "a".into(), ..cmd(0, near(0.001)) })), Verdict::Accepted { seq: 0 });
+        end(&mut r);
+        header(&mut r);
+        // a's token goes: b, live since, is followed from now on.
+        assert_eq!(r.combiner_alive("a", false), Some(FollowEvent::Following("b".into())));
+        assert_eq!(r.command(Ok(Command { seq: 1, ..from_b.clone() })), Verdict::Accepted { seq: 1 });
+        end(&mut r);
+        header(&mut r);
+        assert_eq!(r.combiner_alive("b", false), Some(FollowEvent::Lost("b".into())));
+        assert_eq!(FollowEvent::Lost("b".into()).to_string(), "combiner 'b' is gone and no other is live: refusing every Command until one is");
+        assert!(matches!(r.command(Ok(Command { seq: 2, ..from_b })), Verdict::Refused { refusal: Refusal::NotFollowed { following: None, .. }, .. }));
+    }
+}
+
+/// Rules whose set point bounds bind: 1 rad/s and 10 rad/s² on every joint, 2 ms ticks
+/// (so at most 2 mrad per tick, and the per-tick step changes by at most 0.04 mrad).
+fn bounded(lockstep: bool) -> HardwareRules {
+    let mut r = HardwareRules::new(RulesConfig { max_qdot_v: vec![1.0; 3], max_qddot_v: vec![10.0; 3], ..config(lockstep) }, &Q0);
+    r.combiner_alive("main", true);
+    r
+}
+
+#[test]
+fn the_set_point_accelerates_and_moves_no_faster_than_its_bounds_and_says_so() {
+    let mut r = bounded(true);
+    let target = near(0.015);
+    let mut previous = Q0.to_vec();
+    let mut velocity = [0.0; 3];
+    let mut limited_states = 0;
+    for tick in 0..200 {
+        let h = header(&mut r);
+        if h.flags & State::SETPOINT_LIMITED != 0 {
+            limited_states += 1;
+        }
+        assert_eq!(r.command(Ok(cmd(h.seq, target))), Verdict::Accepted { seq: h.seq }, "tick {tick}");
+        let (q_v, _) = end(&mut r);
+        for j in 0..3 {
+            let v = (q_v[j] - previous[j]) / 0.002;
+            assert!(v.abs() <= 1.0 + 1e-9, "tick {tick} joint {j}: {v} rad/s");
+            assert!((v - velocity[j]).abs() / 0.002 <= 10.0 + 1e-6, "tick {tick} joint {j}: {} rad/s²", (v - velocity[j]) / 0.002);
+            velocity[j] = v;
+        }
+        previous = q_v;
+    }
+    assert!(limited_states > 10, "the approach was limited for a while: {limited_states}");
+    assert_eq!(r.limited_total(), limited_states, "every limited tick flagged the State after it");
+    // 15 mrad at ≤ 10 rad/s² from rest takes ≥ 2·sqrt(0.015/10) ≈ 77 ms; after 400 ms it is there.
+    assert!(previous.iter().zip(target).all(|(q, t)| (q - t).abs() < 1e-9), "reached {previous:?}");
+    assert_eq!(header(&mut r).flags & State::SETPOINT_LIMITED, 0, "no flag once the target is reached");
+}
+
+#[test]
+fn a_creeping_publisher_moves_the_set_point_no_faster_than_its_velocity_bound() {
+    // The followed combiner itself gone wrong: every tick, q_v 10 mrad beyond the last
+    // applied (each step passes max_step_rad = 20 mrad); realtime, several per tick.
+    let mut r = bounded(false);
+    let mut previous = Q0[0];
+    for tick in 0..500 {
+        let h = header(&mut r);
+        for _ in 0..6 {
+            let mut q_v = r.applied().to_vec();
+            q_v[0] += 0.01;
+            r.command(Ok(cmd(h.seq, [q_v[0], q_v[1], q_v[2]])));
+        }
+        let (q_v, _) = end(&mut r);
+        assert!((q_v[0] - previous) / 0.002 <= 1.0 + 1e-9, "tick {tick}: {} rad/s", (q_v[0] - previous) / 0.002);
+        previous = q_v[0];
+    }
+    // 1 s at ≤ 1 rad/s; a target 10 mrad ahead that claims to stand still is approached no
+    // faster than it could be stopped at (√(2 · 10 · 0.01) ≈ 0.45 rad/s).
+    let moved = previous - Q0[0];
+    assert!(moved > 0.3 && moved <= 0.45, "moved {moved} rad");
 }
 
 #[test]
@@ -169,13 +287,16 @@ fn refusal_lines_keep_their_wording() {
 #[test]
 fn the_watchdog_holds_after_exactly_watchdog_plus_one_silent_ticks_and_resumes_on_the_next_valid_command() {
     let mut r = rules(false);
-    header(&mut r);
-    r.command(Ok(cmd(0, near(0.01))));
-    end(&mut r);
-    // Ticks 1..=5 end without a command: tolerated.
-    for tick in 1..=5 {
+    // Two ticks to near(0.01), the second at rest: the set point then stays where it is.
+    for _ in 0..2 {
+        let seq = header(&mut r).seq;
+        r.command(Ok(cmd(seq, near(0.01))));
+        end(&mut r);
+    }
+    // Ticks 2..=6 end without a command: tolerated.
+    for tick in 2..=6 {
         assert_eq!(header(&mut r).flags, 0, "tick {tick}: no HOLD yet");
-        assert_eq!(end(&mut r), (near(0.01).to_vec(), None), "tick {tick}: the last q_v is applied");
+        assert_eq!(end(&mut r), (near(0.01).to_vec(), None), "tick {tick}: the set point at rest stays");
     }
     // The sixth silent tick starts the hold, logged once.
     assert_eq!(header(&mut r).flags, 0);
@@ -203,6 +324,44 @@ fn the_watchdog_holds_after_exactly_watchdog_plus_one_silent_ticks_and_resumes_o
     r.state_header(&[false; 3], &[0.0; 3]);
     r.command(Ok(cmd(r.seq(), near(0.02))));
     assert_eq!(end(&mut r).1, None);
+}
+
+#[test]
+fn without_commands_the_set_point_coasts_while_tolerated_then_decelerates_to_rest() {
+    // Moving at 0.5 rad/s on joint 0 (1 mrad per tick), then silence.
+    let mut r = bounded(false);
+    let mut q = Q0;
+    for _ in 0..200 {
+        let seq = header(&mut r).seq;
+        q[0] += 0.001;
+        r.command(Ok(Command { qdot_v: vec![0.5, 0.0, 0.0], ..cmd(seq, q) }));
+        end(&mut r);
+    }
+    assert!((r.applied()[0] - q[0]).abs() < 1e-12, "moving at 0.5 rad/s, reached after the acceleration");
+    let mut previous = r.applied()[0];
+    // Five tolerated ticks: the set point goes on at 0.5 rad/s.
+    for tick in 0..5 {
+        header(&mut r);
+        let (q_v, _) = end(&mut r);
+        assert!(((q_v[0] - previous) / 0.002 - 0.5).abs() < 1e-9, "tick {tick}");
+        previous = q_v[0];
+    }
+    // Then the hold: the velocity falls by 10 rad/s² · 2 ms = 0.02 rad/s per tick, to rest
+    // after 25 ticks, and stays there.
+    let mut speeds = Vec::new();
+    for _ in 0..40 {
+        header(&mut r);
+        let (q_v, _) = end(&mut r);
+        speeds.push((q_v[0] - previous) / 0.002);
+        previous = q_v[0];
+    }
+    assert!(r.holding());
+    for (i, pair) in speeds.windows(2).enumerate() {
+        assert!(pair[1] <= pair[0] + 1e-12 && pair[0] - pair[1] <= 0.02 + 1e-9, "tick {i}: {pair:?}");
+    }
+    assert!((speeds[0] - 0.48).abs() < 1e-9, "{}", speeds[0]);
+    assert!(speeds[24..].iter().all(|v| v.abs() < 1e-9), "at rest from the 25th held tick: {speeds:?}");
+    assert_eq!(r.applied()[1..], Q0[1..], "the joints at rest stay");
 }
 
 #[test]

@@ -269,6 +269,12 @@ fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, fl
     }
 }
 
+/// What the tick loop receives from the zenoh callbacks.
+enum Input {
+    Command(Received<Command>),
+    Combiner(strata_bus::Liveliness),
+}
+
 /// Runs the node until the duration ends or SIGINT/SIGTERM.
 pub fn run(args: Args) -> Result<(), Exit> {
     let config = match &args.config {
@@ -313,17 +319,23 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let state_pub = bus.publisher_for::<State>(&keys.state(), args.lockstep)?;
     let truth_pub = bus.publisher_for::<Truth>(&keys.truth(), args.lockstep)?;
     let base = sim.config().base_pose.isometry();
-    // Commands queue up here; the tick takes them all at its deadline. In realtime nothing
-    // wakes this thread when one arrives (it sleeps to the deadline anyway: a wake-up per
-    // Command would cost a context switch per cycle); in lockstep the arrival is signalled.
-    let inbox = Arc::new((Mutex::new(Vec::<Received<Command>>::new()), Condvar::new()));
+    // Commands and the combiners' liveliness queue up here, in order of arrival; the tick
+    // takes them all at its deadline. In realtime nothing wakes this thread when one
+    // arrives (it sleeps to the deadline anyway: a wake-up per Command would cost a context
+    // switch per cycle); in lockstep the arrival is signalled.
+    let inbox = Arc::new((Mutex::new(Vec::<Input>::new()), Condvar::new()));
     let queued = inbox.clone();
     let signal = args.lockstep;
     let _command_sub = bus.subscribe::<Command, _>(&keys.command(), move |r| {
-        queued.0.lock().expect("inbox").push(r);
+        queued.0.lock().expect("inbox").push(Input::Command(r));
         if signal {
             queued.1.notify_one();
         }
+    })?;
+    let queued = inbox.clone();
+    let _combiners = bus.watch_alive(Some(Role::Combiner), move |l| {
+        queued.0.lock().expect("inbox").push(Input::Combiner(l));
+        queued.1.notify_one();
     })?;
     let _token = bus.alive_token(Role::Hardware, &args.id)?;
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
@@ -386,9 +398,18 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 }
                 std::mem::take(&mut *queue)
             };
-            for received in received {
-                if let Some(line) = rules.command(received.message).log_line() {
-                    eprintln!("strata lwr-sim: {line}");
+            for input in received {
+                match input {
+                    Input::Command(received) => {
+                        if let Some(line) = rules.command(received.message).log_line() {
+                            eprintln!("strata lwr-sim: {line}");
+                        }
+                    }
+                    Input::Combiner(l) => {
+                        if let Some(event) = rules.combiner_alive(&l.id, l.alive) {
+                            eprintln!("strata lwr-sim: {event}");
+                        }
+                    }
                 }
             }
             if !args.lockstep || rules.has_command() {
@@ -416,10 +437,11 @@ pub fn run(args: Args) -> Result<(), Exit> {
         last = sim.step(applied.q_v);
     }
     eprintln!(
-        "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; the schedule restarted {} times",
+        "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; {} ticks with the set point limited; the schedule restarted {} times",
         rules.seq(),
         last.time,
         rules.refused_total(),
+        rules.limited_total(),
         schedule.restarts()
     );
     Ok(())
