@@ -127,6 +127,12 @@ impl Matrix {
 }
 
 impl Contribution {
+    /// The encoded length (header included) of a Contribution whose task id is
+    /// `id_len` bytes long, with an m×n A: 55 + L + 8·m·n + 8·m (schemas/README.md §3).
+    pub fn encoded_len(id_len: usize, m: usize, n: usize) -> usize {
+        55 + id_len + 8 * m * n + 8 * m
+    }
+
     /// `task_id` non-empty, `priority ≥ 1`, `a` consistent (m×n with m·n
     /// numbers), `lambda` of length m, and every number finite.
     ///
@@ -159,6 +165,22 @@ impl Command {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The formula against the encoder, for ids and shapes of every size that occurs.
+    #[test]
+    fn contribution_encoded_len_is_the_encoders_length() {
+        for (id, m, n) in [("a", 0, 7), ("wrench_x", 1, 7), ("a-much-longer-task-id", 14, 7), ("joints", 7, 3)] {
+            let c = Contribution {
+                task_id: id.into(),
+                priority: 1,
+                state_seq: 9,
+                a: Matrix { rows: m as u32, cols: n as u32, data: vec![0.5; m * n] },
+                lambda: vec![0.25; m],
+                error_norm: 0.0,
+            };
+            assert_eq!(crate::encode(&c).len(), Contribution::encoded_len(id.len(), m, n), "{id} {m}×{n}");
+        }
+    }
 
     fn contribution() -> Contribution {
         Contribution { task_id: "pose".into(), priority: 1, state_seq: 3, a: Matrix::zeros(2, 7), lambda: vec![0.5, -0.5], error_norm: 0.1 }

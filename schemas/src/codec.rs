@@ -84,6 +84,14 @@ pub enum DecodeError {
         /// The offending length prefix, when known.
         declared: Option<u64>,
     },
+    /// The payload is larger than the receiver accepts for this key (checked before
+    /// decoding: a receiver bounds what it spends on one input).
+    OverSize {
+        /// Length of the payload.
+        len: usize,
+        /// The receiver's limit.
+        limit: usize,
+    },
     /// A string is not valid UTF-8.
     InvalidUtf8 {
         /// Bytes of that string that were valid before the first bad one.
@@ -122,6 +130,7 @@ impl fmt::Display for DecodeError {
             DecodeError::TooLong { declared: None } => {
                 write!(f, "a string length or the body exceeds the {MAX_BODY_BYTES}-byte decode limit")
             }
+            DecodeError::OverSize { len, limit } => write!(f, "payload of {len} bytes exceeds this receiver's limit of {limit} bytes"),
             DecodeError::InvalidUtf8 { valid_up_to } => {
                 write!(f, "string is not valid UTF-8 (bad byte after {valid_up_to} valid bytes)")
             }

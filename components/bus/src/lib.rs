@@ -223,6 +223,30 @@ impl Bus {
         Ok(Subscription { _inner: inner })
     }
 
+    /// [`Bus::subscribe`] with a size limit per key, checked before anything is decoded: a
+    /// payload longer than `limit(key)` bytes is handed over as
+    /// [`DecodeError::OverSize`](strata_schemas::DecodeError::OverSize), so one oversized
+    /// input costs the receiver nothing but its length.
+    pub fn subscribe_with_limit<M, L, F>(&self, key: &str, limit: L, handler: F) -> Result<Subscription, BusError>
+    where
+        M: Message + Send + 'static,
+        L: Fn(&str) -> usize + Send + Sync + 'static,
+        F: Fn(Received<M>) + Send + Sync + 'static,
+    {
+        let inner = self
+            .session
+            .declare_subscriber(key.to_owned())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str().to_owned();
+                let (len, limit) = (sample.payload().len(), limit(&key));
+                let message = if len > limit { Err(strata_schemas::DecodeError::OverSize { len, limit }) } else { decode::<M>(&sample.payload().to_bytes()) };
+                handler(Received { key, message });
+            })
+            .wait()
+            .map_err(zenoh_error)?;
+        Ok(Subscription { _inner: inner })
+    }
+
     /// Declares this component alive as `role`/`id` until the token is dropped (or the
     /// process dies: the router then withdraws it).
     pub fn alive_token(&self, role: Role, id: &str) -> Result<AliveToken, BusError> {

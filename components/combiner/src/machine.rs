@@ -71,11 +71,30 @@ pub struct Config {
     pub damping: f64,
     /// A joint this close to a position limit (rad) counts as at it (section V-C).
     pub limit_margin: f64,
+    /// Most rows one task may contribute; 0 = 2n.
+    pub max_rows: usize,
+}
+
+impl Config {
+    /// Most rows one task may contribute to a robot of `n` joints.
+    pub fn rows_limit(&self, n: usize) -> usize {
+        if self.max_rows == 0 {
+            2 * n
+        } else {
+            self.max_rows
+        }
+    }
+
+    /// The largest Contribution payload accepted on the key of task `id` for a robot of
+    /// `n` joints: `rows_limit` rows of n columns (checked before decoding).
+    pub fn payload_limit(&self, id: &str, n: usize) -> usize {
+        Contribution::encoded_len(id.len(), self.rows_limit(n), n)
+    }
 }
 
 impl Default for Config {
     fn default() -> Self {
-        Config { method: Method::Eq26, max_age: 2, max_stall: 25, blend_s: 0.3, damping: 0.0, limit_margin: 1e-3 }
+        Config { method: Method::Eq26, max_age: 25, max_stall: 50, blend_s: 0.3, damping: 0.0, limit_margin: 1e-3, max_rows: 0 }
     }
 }
 
@@ -117,6 +136,9 @@ pub struct Combined {
 #[derive(Debug, Clone, Default)]
 struct Entry {
     latest: Option<Contribution>,
+    /// A contribution that arrived before the State it answers (links deliver the State
+    /// and the answer to it on different paths): taken up when that State arrives.
+    early: Option<Contribution>,
     /// Withdrawn token: ignore contributions for States up to `left_at`.
     gone: bool,
     left_at: u64,
@@ -153,6 +175,8 @@ pub struct Combiner {
     q_v: Option<Vec<f64>>,
     cycles: u64,
     last_seq: Option<u64>,
+    /// The newest State seen (arrived, combined or not).
+    newest_state: Option<u64>,
     live: Vec<String>,
     /// Diagnostics of the latest cycle's tasks; `projected_rank` is filled in by
     /// [`Combiner::status`] from `report_rows` (same order).
@@ -162,6 +186,10 @@ pub struct Combiner {
     rejected_total: u64,
     deadline_misses: u64,
 }
+
+/// The most ticks one Command integrates q_v over, when States were skipped (the hardware
+/// coasts for at most its watchdog, 5 ticks by default, then holds and says so).
+const MAX_GAP: u64 = 10;
 
 fn smoothstep(t: f64) -> f64 {
     let t = t.clamp(0.0, 1.0);
@@ -193,6 +221,7 @@ impl Combiner {
             q_v: None,
             cycles: 0,
             last_seq: None,
+            newest_state: None,
             live: Vec::new(),
             report: Vec::new(),
             report_rows: Vec::new(),
@@ -251,6 +280,14 @@ impl Combiner {
     /// One payload received on `strata/{robot}/tasks/{key_id}`: decoded, or the decode
     /// error's text. Valid contributions become the task's newest; anything else is
     /// refused, counted and returned for the log.
+    ///
+    /// Valid means, beyond the message's own check: from a task holding a liveliness
+    /// token, at most [`Config::rows_limit`] rows of n columns, magnitudes within
+    /// [`MAX_MAGNITUDE`], and answering a State the combiner has seen, at most `max_stall`
+    /// States before the newest. One that answers a State not seen yet is held (one per
+    /// task) until that State arrives, if it is at most `max_stall` States ahead; further
+    /// ahead it answers no State this hardware will publish soon and is refused. So no
+    /// packet, whatever seq it claims, makes later real contributions look old.
     pub fn contribution(&mut self, key_id: &str, payload: Result<Contribution, String>) -> Result<(), Refusal> {
         let c = match payload {
             Ok(c) => c,
@@ -266,16 +303,55 @@ impl Combiner {
         if c.a.cols as usize != n {
             return Err(self.refuse(key_id, "wrong n", format!("A has {} columns, the robot {n} joints", c.a.cols)));
         }
+        let rows_limit = self.config.rows_limit(n);
+        if c.a.rows as usize > rows_limit {
+            return Err(self.refuse(key_id, "too many rows", format!("{} rows, at most {rows_limit} accepted", c.a.rows)));
+        }
         if let Some(v) = c.a.data.iter().chain(&c.lambda).find(|v| v.abs() > MAX_MAGNITUDE) {
             return Err(self.refuse(key_id, "out of range", format!("{v:e} is beyond the accepted magnitude {MAX_MAGNITUDE:e}")));
         }
-        let entry = self.tasks.entry(key_id.to_owned()).or_default();
-        if entry.gone {
-            if c.state_seq <= entry.left_at {
+        let entry = self.tasks.get(key_id);
+        if entry.is_none_or(|e| e.gone) {
+            if entry.is_some_and(|e| c.state_seq <= e.left_at) {
                 return Ok(()); // in flight when its token was withdrawn
             }
-            *entry = Entry::default();
+            return Err(self.refuse(key_id, "no liveliness token", format!("no token on alive/task/{key_id}: a stray publisher takes no part")));
         }
+        let max_stall = self.config.max_stall;
+        match self.newest_state {
+            Some(newest) if c.state_seq > newest.saturating_add(max_stall) => {
+                let detail = format!("answers State {}, {} States beyond the newest ({newest})", c.state_seq, c.state_seq - newest);
+                Err(self.refuse(key_id, "future State", detail))
+            }
+            Some(newest) if c.state_seq <= newest => self.accept(key_id, c),
+            // Ahead of the States seen (or none seen yet): held until its State arrives.
+            _ => {
+                let entry = self.tasks.get_mut(key_id).expect("checked above");
+                match &entry.early {
+                    Some(held) if *held == c => Ok(()),
+                    Some(held) if c.state_seq <= held.state_seq => {
+                        let detail = format!("a second publisher of this id: a contribution for State {} after one for State {}", c.state_seq, held.state_seq);
+                        Err(self.refuse(key_id, "duplicate id", detail))
+                    }
+                    _ => {
+                        entry.early = Some(c);
+                        Ok(())
+                    }
+                }
+            }
+        }
+    }
+
+    /// A valid contribution for a State seen: the task's newest unless stale or a
+    /// duplicate.
+    fn accept(&mut self, key_id: &str, c: Contribution) -> Result<(), Refusal> {
+        if let Some(newest) = self.newest_state {
+            if newest - c.state_seq > self.config.max_stall {
+                let detail = format!("answers State {}, more than max_stall = {} States before the newest ({newest})", c.state_seq, self.config.max_stall);
+                return Err(self.refuse(key_id, "stale", detail));
+            }
+        }
+        let entry = self.tasks.get_mut(key_id).expect("only known tasks are accepted");
         if let Some(prev) = &entry.latest {
             if *prev == c {
                 return Ok(()); // the same answer again (the lockstep hardware repeats States)
@@ -288,6 +364,23 @@ impl Combiner {
         entry.late = false;
         entry.latest = Some(c);
         Ok(())
+    }
+
+    /// A State arrived (before it is combined): contributions held for it are taken up.
+    /// Returns the refusals among them, for the log. A seq lower than the newest seen is a
+    /// hardware that started over: held contributions are dropped.
+    pub fn state_arrived(&mut self, seq: u64) -> Vec<Refusal> {
+        if self.newest_state.is_some_and(|newest| seq < newest) {
+            self.tasks.values_mut().for_each(|e| e.early = None);
+        }
+        self.newest_state = Some(seq);
+        let due: Vec<(String, Contribution)> = self
+            .tasks
+            .iter_mut()
+            .filter(|(_, e)| e.early.as_ref().is_some_and(|c| c.state_seq <= seq))
+            .map(|(id, e)| (id.clone(), e.early.take().expect("filtered")))
+            .collect();
+        due.into_iter().filter_map(|(id, c)| self.accept(&id, c).err()).collect()
     }
 
     /// The tasks whose contribution for State `seq` is still awaited: known, not removed,
@@ -369,6 +462,13 @@ impl Combiner {
             return Err(format!("State {}: q holds a non-finite number", state.seq));
         }
         let k = state.seq;
+        // Fed without `state_arrived` (a caller that combines each State as it arrives):
+        // a newer State than any seen, or one that starts the hardware over.
+        let started_over = self.last_seq.is_some_and(|last| k < last) && self.newest_state.is_some_and(|newest| k < newest);
+        if self.newest_state.is_none_or(|newest| k > newest) || started_over {
+            let _ = self.state_arrived(k);
+        }
+        let previous_seq = self.last_seq.filter(|last| *last < k);
         if self.last_seq.is_some_and(|last| k < last) {
             // The hardware started over: forget every contribution and q_v, keep the
             // tasks known by liveliness and the refusal counts.
@@ -393,12 +493,22 @@ impl Combiner {
             }
         }
         self.last_seq = Some(k);
-        // The hardware held (watchdog) or refused our command: it applied State.q_v, not
-        // ours. Continue from what it applied, so the next command is accepted and the
-        // motion resumes without a jump.
-        if state.flags & (State::HOLD | State::COMMAND_REJECTED) != 0 && state.q_v.len() == n && state.q_v.iter().all(|v| v.is_finite()) {
+        // The hardware held (watchdog), refused our command or limited its set point: it
+        // applied State.q_v, not ours. Continue from what it applied, so the next command
+        // is accepted and the motion resumes without a jump.
+        let diverged = state.flags & (State::HOLD | State::COMMAND_REJECTED | State::SETPOINT_LIMITED) != 0;
+        let resync = diverged && state.q_v.len() == n && state.q_v.iter().all(|v| v.is_finite());
+        if resync {
             self.q_v = Some(state.q_v.clone());
         }
+        // q_v is integrated over the time since the State answered last (States skipped in
+        // realtime, up to MAX_GAP ticks): the hardware carried the set point on at its
+        // velocity meanwhile, so the motion keeps its speed however many cycles are missed.
+        // After a resync q_v is the State's, one tick before the Command is applied.
+        let ticks = match previous_seq {
+            Some(prev) if !resync && self.q_v.is_some() => (k - prev).min(MAX_GAP),
+            _ => 1,
+        };
         let q_v = self.q_v.clone().unwrap_or_else(|| state.q.clone());
 
         // The live set and the blend phases.
@@ -456,8 +566,9 @@ impl Combiner {
         for (v, limit) in qdot.iter_mut().zip(&self.velocity) {
             *v = v.clamp(-limit, *limit);
         }
-        let next = integrate(&q_v, &qdot, self.dt, &self.limits);
-        let qdot_v: Vec<f64> = if self.dt > 0.0 { next.iter().zip(&q_v).map(|(a, b)| (a - b) / self.dt).collect() } else { vec![0.0; n] };
+        let dt = self.dt * ticks as f64;
+        let next = integrate(&q_v, &qdot, dt, &self.limits);
+        let qdot_v: Vec<f64> = if dt > 0.0 { next.iter().zip(&q_v).map(|(a, b)| (a - b) / dt).collect() } else { vec![0.0; n] };
 
         // Diagnostics for the newest set, with the final q̇_v.
         let qdot_final = DVector::from_column_slice(&qdot_v);

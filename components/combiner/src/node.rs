@@ -36,14 +36,20 @@ pub struct Args {
     #[arg(long, default_value = "eq26", value_parser = ["eq26", "eq27"])]
     pub method: String,
     /// A task whose newest contribution is this many cycles behind the newest one of any
-    /// task is left out (a hung task).
-    #[arg(long, default_value_t = 2)]
+    /// task is left out (a hung task); until then its last contribution stands in, so a
+    /// task descheduled for a few ms under load keeps its place in the hierarchy.
+    #[arg(long, default_value_t = Config::default().max_age)]
     pub max_age: u64,
     /// A task whose newest contribution is this many cycles behind the State is left out
     /// even when every task is that late (a stall of the whole pipeline is bridged with
-    /// the last contributions until then).
-    #[arg(long, default_value_t = 25)]
+    /// the last contributions until then); also how far a contribution may answer a State
+    /// before or after the newest seen.
+    #[arg(long, default_value_t = Config::default().max_stall)]
     pub max_stall: u64,
+    /// Most rows one task may contribute (0: 2n); larger contributions are refused, and
+    /// payloads longer than such a contribution are refused before decoding.
+    #[arg(long, default_value_t = 0, value_name = "ROWS")]
+    pub max_rows: usize,
     /// Blend time on every add/remove (s); 0 switches at once.
     #[arg(long, default_value_t = 0.3, value_name = "S")]
     pub blend_s: f64,
@@ -115,7 +121,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
         return Err(Exit::Failure(format!("the hardware's rate {} Hz is unusable", model_msg.rate_hz)));
     }
     let dt = 1.0 / model_msg.rate_hz;
-    let config = Config { method, max_age: args.max_age, max_stall: args.max_stall, blend_s: args.blend_s, damping: args.damping, ..Config::default() };
+    let config = Config {
+        method,
+        max_age: args.max_age,
+        max_stall: args.max_stall,
+        blend_s: args.blend_s,
+        damping: args.damping,
+        max_rows: args.max_rows,
+        ..Config::default()
+    };
     let machine = Combiner::new(model.limits(), dt, config).with_id(&args.id);
     let wait = if args.lockstep {
         Duration::from_secs_f64(args.lockstep_timeout_ms.max(0.0) / 1e3)
@@ -137,13 +151,22 @@ pub fn run(args: Args) -> Result<(), Exit> {
         compute_ns: 0,
         refusals: RefusalLog::default(),
     };
+    let n = model.dof();
     let mut shell = NodeShell::new(bus, stop, responder);
     shell.watch_alive(Some(Role::Task), |r, l| r.alive(l))?;
     let keys = shell.keys().clone();
-    shell.subscribe::<Contribution, _>(&keys.all_tasks(), move |r, m| {
-        let Some(id) = keys.task_id_of(&m.key) else { return Ok(()) };
-        r.contribution(id, m.message.map_err(|e| e.to_string()))
-    })?;
+    let limit_keys = keys.clone();
+    shell.subscribe_with_limit::<Contribution, _, _>(
+        &keys.all_tasks(),
+        move |key| limit_keys.task_id_of(key).map_or(0, |id| config.payload_limit(id, n)),
+        move |r, m| {
+            let Some(id) = keys.task_id_of(&m.key) else { return Ok(()) };
+            r.contribution(id, m.message.map_err(|e| e.to_string()))
+        },
+    )?;
+    // The token before the first Command: the hardware applies the Commands of a live
+    // combiner only.
+    shell.declare_alive(Role::Combiner, &args.id)?;
     // Let the liveliness history arrive before the first State, so that tasks already
     // running are waited for from the first cycle.
     std::thread::sleep(Duration::from_millis(300));
@@ -156,15 +179,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
         }
     })?;
     let statuses = shell.bus().publisher_for::<Status>(&shell.keys().status(), args.lockstep)?;
-    shell.declare_alive(Role::Combiner, &args.id)?;
     eprintln!(
-        "strata combiner {}: {} joints at {} Hz, {:?}, max_age {}, max_stall {}, blend {} s, {}",
+        "strata combiner {}: {} joints at {} Hz, {:?}, max_age {}, max_stall {}, at most {} rows per task, blend {} s, {}",
         args.id,
         model.dof(),
         model_msg.rate_hz,
         method,
         args.max_age,
         args.max_stall,
+        config.rows_limit(n),
         args.blend_s,
         if args.lockstep { "lockstep" } else { "realtime" }
     );
@@ -231,6 +254,9 @@ struct Responder {
 impl Responder {
     fn state(&mut self, state: Box<State>, arrived: Instant) -> Result<(), Exit> {
         self.last_arrival = Some(arrived);
+        for refusal in self.machine.state_arrived(state.seq) {
+            self.refusals.log(&refusal);
+        }
         if let Some(c) = self.answered.repeat(state.seq) {
             // The hardware repeats a State we answered: repeat the answer.
             return self.commands.put(c).map_err(Exit::from);

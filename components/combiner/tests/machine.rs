@@ -53,6 +53,7 @@ fn start_q() -> Vec<f64> {
 #[test]
 fn a_joint_position_task_drives_q_v_to_its_target_and_starts_from_q() {
     let mut c = Combiner::new(limits(), DT, Config::default());
+    c.alive("joints", true);
     let mut q = start_q();
     let target = [0.3, 0.2, 0.1, -0.8, 0.2, 0.4, -0.1];
     for k in 0..3000 {
@@ -78,6 +79,8 @@ fn a_joint_position_task_drives_q_v_to_its_target_and_starts_from_q() {
 fn priority_one_holds_while_priority_two_acts_in_its_nullspace() {
     for method in [Method::Eq26, Method::Eq27] {
         let mut c = Combiner::new(limits(), DT, Config { method, ..Config::default() });
+        c.alive("hold", true);
+        c.alive("move", true);
         let mut q = start_q();
         let hold = start_q();
         let far = [1.0, 1.0, 1.0, -0.5, 1.0, 1.0, 1.0];
@@ -96,6 +99,7 @@ fn priority_one_holds_while_priority_two_acts_in_its_nullspace() {
 #[test]
 fn malformed_inconsistent_and_duplicate_inputs_are_refused_and_counted() {
     let mut c = Combiner::new(limits(), DT, Config::default());
+    c.alive("t", true);
     let q = start_q();
     let good = joint_task("t", 1, 0, &q, &ALL, &[0.0; 7], 1.0);
     c.contribution("t", Ok(good.clone())).unwrap();
@@ -159,14 +163,19 @@ fn malformed_inconsistent_and_duplicate_inputs_are_refused_and_counted() {
 #[test]
 fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back() {
     let mut c = Combiner::new(limits(), DT, Config { max_age: 2, ..Config::default() });
+    c.alive("t", true);
+    c.alive("u", true);
     let q = start_q();
     for k in 0..10 {
         c.contribution("t", Ok(joint_task("t", 1, k, &q, &ALL, &[0.0; 7], 1.0))).unwrap();
         c.contribution("u", Ok(joint_task("u", 2, k, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
         c.cycle(&state(k, &q)).unwrap();
     }
-    // t hangs after State 9; u goes on answering.
-    let answer_u = |c: &mut Combiner, k: u64| c.contribution("u", Ok(joint_task("u", 2, k, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
+    // t hangs after State 9; u goes on answering (each State arrives before the answers).
+    let answer_u = |c: &mut Combiner, k: u64| {
+        assert!(c.state_arrived(k).is_empty());
+        c.contribution("u", Ok(joint_task("u", 2, k, &q, &ALL, &[0.1; 7], 1.0))).unwrap()
+    };
     answer_u(&mut c, 10);
     assert_eq!(c.waiting_for(10), vec!["t".to_string()]);
     let out = c.cycle(&state(10, &q)).unwrap();
@@ -192,6 +201,8 @@ fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back()
 fn a_stall_of_every_task_is_bridged_up_to_max_stall_without_a_blend() {
     let config = Config { max_age: 2, max_stall: 8, blend_s: 0.1, ..Config::default() };
     let mut c = Combiner::new(limits(), DT, config);
+    c.alive("t", true);
+    c.alive("u", true);
     let q = start_q();
     let answer = |c: &mut Combiner, k: u64| {
         c.contribution("t", Ok(joint_task("t", 1, k, &q, &[0, 1, 2], &[0.0; 3], 1.0))).unwrap();
@@ -218,6 +229,7 @@ fn a_stall_of_every_task_is_bridged_up_to_max_stall_without_a_blend() {
 fn a_stall_longer_than_max_stall_drops_every_task_and_holds() {
     let config = Config { max_age: 2, max_stall: 8, ..Config::default() };
     let mut c = Combiner::new(limits(), DT, config);
+    c.alive("t", true);
     let q = start_q();
     for k in 0..20 {
         c.contribution("t", Ok(joint_task("t", 1, k, &q, &ALL, &[0.5; 7], 1.0))).unwrap();
@@ -256,6 +268,8 @@ fn liveliness_loss_removes_at_once_and_ignores_contributions_in_flight() {
 /// a remove (at 700) of a second task.
 fn largest_step(blend_s: f64) -> (f64, f64) {
     let mut c = Combiner::new(limits(), DT, Config { blend_s, ..Config::default() });
+    c.alive("a", true);
+    c.alive("b", true);
     let mut q = start_q();
     let a_target = [0.3, 0.6, 0.1, -0.9, 0.1, 0.5, 0.1];
     let b_target = [-0.3, 0.2, 0.5, -1.4, -0.4, 0.9, -0.5];
@@ -299,6 +313,7 @@ fn blending_makes_the_largest_velocity_step_at_least_ten_times_smaller() {
 fn commands_stay_finite_and_within_the_limits() {
     let limits = limits();
     let mut c = Combiner::new(limits.clone(), DT, Config::default());
+    c.alive("wild", true);
     let mut q = start_q();
     // A task asking for 1e6 rad/s beyond joint 2's limit.
     let target = [0.0, 1e6, 0.0, 0.0, 0.0, 0.0, 0.0];
@@ -319,6 +334,8 @@ fn commands_stay_finite_and_within_the_limits() {
 fn the_same_inputs_give_bit_identical_commands() {
     let run = || {
         let mut c = Combiner::new(limits(), DT, Config::default());
+        c.alive("a", true);
+        c.alive("b", true);
         let mut q = start_q();
         let mut out = Vec::new();
         for k in 0..600u64 {
@@ -340,6 +357,7 @@ fn the_same_inputs_give_bit_identical_commands() {
 #[test]
 fn a_hardware_restart_starts_over_from_its_q() {
     let mut c = Combiner::new(limits(), DT, Config::default());
+    c.alive("t", true);
     let q = start_q();
     for k in 0..50 {
         c.contribution("t", Ok(joint_task("t", 1, k, &q, &ALL, &[0.0; 7], 1.0))).unwrap();
@@ -360,6 +378,7 @@ fn after_a_hold_or_a_refusal_q_v_continues_from_what_the_hardware_applied() {
     // The hardware held at q_h (watchdog) while our q_v ran ahead: the next command must
     // start from q_h, within one step of it, or the hardware would refuse it.
     let mut c = Combiner::new(limits(), DT, Config::default());
+    c.alive("joints", true);
     let q = start_q();
     let target = [0.3, 0.2, 0.1, -0.8, 0.2, 0.4, -0.1];
     let mut q_v = q.clone();
@@ -387,6 +406,10 @@ fn status_reports_each_tasks_rank_after_projection() {
     let target = [0.3, 0.2, 0.1, -0.8, 0.2, 0.4, -0.1];
     for (priority, torque_rank, position_rank) in [(4, 0, 7), (2, 1, 6)] {
         let mut c = Combiner::new(limits(), DT, Config::default());
+        c.alive("joints", true);
+        c.alive("joint6", true);
+        c.alive("hold", true);
+        c.alive("rest", true);
         let mut q = start_q();
         for k in 0..3 {
             c.contribution("joints", Ok(joint_task("joints", 3, k, &q, &ALL, &target, 2.0))).unwrap();
@@ -400,6 +423,10 @@ fn status_reports_each_tasks_rank_after_projection() {
     }
     // Tasks on separate joints at one level each keep their own rank.
     let mut c = Combiner::new(limits(), DT, Config::default());
+    c.alive("joints", true);
+    c.alive("joint6", true);
+    c.alive("hold", true);
+    c.alive("rest", true);
     let q = start_q();
     c.contribution("hold", Ok(joint_task("hold", 1, 0, &q, &[0, 3], &target, 2.0))).unwrap();
     c.contribution("rest", Ok(joint_task("rest", 2, 0, &q, &[1, 2, 4, 5, 6], &target, 2.0))).unwrap();

@@ -221,7 +221,7 @@ impl Deploy {
         let max_age = match &c.max_age {
             Some(a) if *a.get_ref() < 0 => return Err(at(a.span(), "combiner.max_age", "expected a number of cycles ≥ 0")),
             Some(a) => *a.get_ref() as u64,
-            None => 2,
+            None => strata_combiner::Config::default().max_age,
         };
         let blend_s = match &c.blend_s {
             Some(b) if !(b.get_ref().is_finite() && *b.get_ref() >= 0.0) => return Err(at(b.span(), "combiner.blend_s", "expected a number of seconds ≥ 0")),

@@ -75,6 +75,20 @@ impl<S: Send + 'static> NodeShell<S> {
         Ok(())
     }
 
+    /// [`NodeShell::subscribe`] with a size limit per key checked before decoding (see
+    /// [`Bus::subscribe_with_limit`]).
+    pub fn subscribe_with_limit<M, L, F>(&mut self, key: &str, limit: L, handler: F) -> Result<(), BusError>
+    where
+        M: Message + Send + 'static,
+        L: Fn(&str) -> usize + Send + Sync + 'static,
+        F: Fn(&mut S, Received<M>) -> Result<(), Exit> + Send + Sync + 'static,
+    {
+        let shared = self.shared.clone();
+        let sub = self.bus.subscribe_with_limit::<M, _, _>(key, limit, move |r| handle(&shared, r, &handler))?;
+        self.inputs.push(sub);
+        Ok(())
+    }
+
     /// Handles every appearance and disappearance of a component of `role` (see
     /// [`Bus::watch_alive`]) with `handler(state, liveliness)`, like [`NodeShell::subscribe`].
     pub fn watch_alive<F>(&mut self, role: Option<Role>, handler: F) -> Result<(), BusError>
