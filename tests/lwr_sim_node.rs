@@ -33,6 +33,8 @@ fn states(bus: &Bus) -> (strata_bus::Subscription, mpsc::Receiver<State>) {
 /// Drives a lockstep simulator for `ticks` ticks with q_v = q0 + f(seq), returning every
 /// State it published (one per seq).
 fn drive_lockstep(bus: &Bus, rx: &mpsc::Receiver<State>, ticks: u64, f: impl Fn(u64) -> [f64; 7]) -> Vec<State> {
+    // The simulator applies the Commands of a live combiner only: this test is one.
+    let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
     let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
     let mut out: Vec<State> = Vec::new();
     let mut q0: Option<Vec<f64>> = None;
@@ -140,6 +142,8 @@ fn bad_commands_are_refused_counted_and_never_applied() {
     let (_sub, rx) = states(&bus);
     let _sim = lwr_sim(&mut set, &["--lockstep"]);
     let state = recv(&rx, "State", LONG);
+    // The simulator applies the Commands of a live combiner only: this test is one.
+    let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
     let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
     let q_v = state.q_v.clone();
     let mut nan = q_v.clone();
@@ -183,6 +187,8 @@ fn the_watchdog_holds_after_missing_commands_and_resumes_without_a_jump() {
     let bus = set.client();
     let (_sub, rx) = states(&bus);
     let _sim = lwr_sim(&mut set, &[]);
+    // The simulator applies the Commands of a live combiner only: this test is one.
+    let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
     let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
     // Command every State for a while, moving joint 1 slowly.
     let mut first_q_v = None;
