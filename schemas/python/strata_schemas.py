@@ -1,4 +1,4 @@
-"""Pure-Python codec for Strata's wire format (schema version 2).
+"""Pure-Python codec for Strata's wire format (schema version 3).
 
 Standard library only; Python 3.9+. This module is an independent
 implementation of the byte-level spec in ``schemas/README.md``; the tests
@@ -8,7 +8,7 @@ Usage::
 
     import strata_schemas as ss
 
-    cmd = ss.Command(seq=7, q_v=[0.1, -0.2], qdot_v=[0.0, 0.5])
+    cmd = ss.Command(seq=7, q_v=[0.1, -0.2], qdot_v=[0.0, 0.5], combiner_id="main")
     data = ss.encode(cmd)                # bytes, header included
     back = ss.decode(ss.Command, data)   # strict: raises ss.DecodeError
     assert back == cmd

@@ -30,7 +30,7 @@ def golden_samples():
 
 
 def small_command():
-    return ss.Command(seq=41, q_v=[0.25, -1.5], qdot_v=[0.0, -0.125])
+    return ss.Command(seq=41, q_v=[0.25, -1.5], qdot_v=[0.0, -0.125], combiner_id="main")
 
 
 class GoldenFiles(unittest.TestCase):
@@ -64,10 +64,11 @@ class GoldenFiles(unittest.TestCase):
     def test_command_layout_by_hand(self):
         data = ss.encode(small_command())
         want = (
-            struct.pack("<HB", 2, 2)
+            struct.pack("<HB", 3, 2)
             + struct.pack("<Q", 41)
             + struct.pack("<Qdd", 2, 0.25, -1.5)
             + struct.pack("<Qdd", 2, 0.0, -0.125)
+            + struct.pack("<Q", 4) + b"main"
         )
         self.assertEqual(data, want)
         self.assertEqual(data, (GOLDEN / "command.bin").read_bytes())
@@ -96,9 +97,12 @@ class DecodeErrors(unittest.TestCase):
 
     def test_wrong_version(self):
         data = ss.encode(small_command())
-        # Version 1, the layout before TaskStatus.projected_rank, is refused.
+        # Version 1 (before TaskStatus.projected_rank) and 2 (before State.sent_ns and
+        # Command.combiner_id) are refused.
         msg = self.assertReason("wrong_version", ss.Command, b"\x01\x00" + data[2:])
-        self.assertIn("schema version 1, expected 2", msg)
+        self.assertIn("schema version 1, expected 3", msg)
+        msg = self.assertReason("wrong_version", ss.Command, b"\x02\x00" + data[2:])
+        self.assertIn("schema version 2, expected 3", msg)
 
     def test_trailing_bytes(self):
         data = ss.encode(small_command())
@@ -154,10 +158,11 @@ class DecodeErrors(unittest.TestCase):
 class EncodeErrors(unittest.TestCase):
     def test_values_must_fit(self):
         bad = [
-            ss.Command(seq=-1, q_v=[], qdot_v=[]),
-            ss.Command(seq=1 << 64, q_v=[], qdot_v=[]),
-            ss.Command(seq=1, q_v=["x"], qdot_v=[]),
-            ss.Command(seq=True, q_v=[], qdot_v=[]),
+            ss.Command(seq=-1, q_v=[], qdot_v=[], combiner_id="main"),
+            ss.Command(seq=1 << 64, q_v=[], qdot_v=[], combiner_id="main"),
+            ss.Command(seq=1, q_v=["x"], qdot_v=[], combiner_id="main"),
+            ss.Command(seq=True, q_v=[], qdot_v=[], combiner_id="main"),
+            ss.Command(seq=1, q_v=[], qdot_v=[], combiner_id=None),
             ss.Truth(seq=0, time=0.0, tool_pose=ss.Pose([0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
                      contacts=[], objects=[]),
         ]
@@ -168,9 +173,9 @@ class EncodeErrors(unittest.TestCase):
 
     def test_from_json_is_strict(self):
         with self.assertRaises(ss.EncodeError):
-            ss.from_json(ss.Command, {"seq": 1, "q_v": []})
+            ss.from_json(ss.Command, {"seq": 1, "q_v": [], "qdot_v": []})
         with self.assertRaises(ss.EncodeError):
-            ss.from_json(ss.Command, {"seq": 1, "q_v": [], "qdot_v": [], "extra": 0})
+            ss.from_json(ss.Command, {"seq": 1, "q_v": [], "qdot_v": [], "combiner_id": "main", "extra": 0})
 
 
 class Robustness(unittest.TestCase):

@@ -240,7 +240,7 @@ mod tests {
     fn command_bytes_are_exactly_the_documented_layout() {
         let got = encode(&command());
         let want = concat!(
-            "0200",             // version 2, u16 LE
+            "0300",             // version 3, u16 LE
             "02",               // Kind::Command
             "0201000000000000", // seq u64 LE
             "0200000000000000", // q_v length, u64
@@ -249,6 +249,8 @@ mod tests {
             "0200000000000000", // qdot_v length
             "000000000000e03f", // 0.5
             "0000000000000000", // 0.0
+            "0400000000000000", // combiner_id length, u64
+            "6d61696e",         // "main", UTF-8
         );
         assert_eq!(hex(&got), want);
         assert_eq!(decode::<Command>(&got), Ok(command()));
@@ -274,7 +276,7 @@ mod tests {
             radius: 0.0,
         };
         let b = encode(&c);
-        assert_eq!(&b[..3], &[2, 0, 4]);
+        assert_eq!(&b[..3], &[3, 0, 4]);
         assert_eq!(&b[3..11], &1u64.to_le_bytes());
         // String: u64 byte count, then UTF-8 bytes.
         assert_eq!(&b[11..21], &[2, 0, 0, 0, 0, 0, 0, 0, 0xc3, 0xa9]);
@@ -294,11 +296,12 @@ mod tests {
         assert_eq!(decode::<Command>(&[]), Err(DecodeError::MissingHeader { len: 0 }));
         assert_eq!(decode::<Command>(&good[..2]), Err(DecodeError::MissingHeader { len: 2 }));
 
-        // Version 1 (before TaskStatus.projected_rank) and a future version 3 are refused.
-        for version in [1, 3] {
+        // Version 1 (before TaskStatus.projected_rank), 2 (before State.sent_ns and
+        // Command.combiner_id) and a future version 4 are refused.
+        for version in [1, 2, 4] {
             let mut other = good.clone();
             other[0] = version;
-            assert_eq!(decode::<Command>(&other), Err(DecodeError::WrongVersion { found: version.into(), expected: 2 }));
+            assert_eq!(decode::<Command>(&other), Err(DecodeError::WrongVersion { found: version.into(), expected: 3 }));
         }
 
         let err = decode::<Contribution>(&good).unwrap_err();
@@ -340,7 +343,8 @@ mod tests {
     #[test]
     fn over_long_string_prefix_is_refused_up_front() {
         // Model starts with the `robot` string.
-        let mut b = vec![2, 0, Kind::Model as u8];
+        let mut b = SCHEMA_VERSION.to_le_bytes().to_vec();
+        b.push(Kind::Model as u8);
         b.extend_from_slice(&(1u64 << 40).to_le_bytes());
         b.extend_from_slice(b"lwr");
         let err = decode::<Model>(&b).unwrap_err();

@@ -16,7 +16,7 @@
 //!
 //! let cmd = Command { seq: 7, q_v: vec![0.1, -0.2], qdot_v: vec![0.0, 0.5], combiner_id: "main".into() };
 //! let bytes = encode(&cmd);
-//! assert_eq!(&bytes[..3], &[2, 0, 2]); // version 2, Kind::Command
+//! assert_eq!(&bytes[..3], &[3, 0, 2]); // version 3, Kind::Command
 //! assert_eq!(decode::<Command>(&bytes).unwrap(), cmd);
 //! assert!(cmd.check(2).is_ok());
 //! ```
