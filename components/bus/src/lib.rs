@@ -276,16 +276,38 @@ impl Bus {
         Ok(Service { _inner: inner })
     }
 
-    /// Queries `key` and returns the first reply, decoded; `None` if nobody answers
-    /// within `timeout`.
+    /// Queries `key` and returns the first reply that decodes as `M`, as soon as it
+    /// arrives; when no reply decodes, the first one's [`DecodeError`]; `None` if nobody
+    /// answers within `timeout`. Anyone may serve a key, so a reply that does not decode
+    /// (a broken or hostile peer, another build) never hides one that does; to see every
+    /// reply, use [`Bus::query_all`].
     pub fn query<M: Message>(&self, key: &str, timeout: Duration) -> Result<Option<Result<M, DecodeError>>, BusError> {
-        let replies = self.session.get(key.to_owned()).timeout(timeout).wait().map_err(zenoh_error)?;
-        while let Ok(reply) = replies.recv() {
-            if let Ok(sample) = reply.result() {
-                return Ok(Some(decode::<M>(&sample.payload().to_bytes())));
+        let mut undecodable = None;
+        for reply in self.query_all::<M>(key, timeout)? {
+            match reply {
+                Ok(message) => return Ok(Some(Ok(message))),
+                Err(e) => {
+                    undecodable.get_or_insert(e);
+                }
             }
         }
-        Ok(None)
+        Ok(undecodable.map(Err))
+    }
+
+    /// Queries `key` and yields every reply, decoded as `M` (or why it is not one), as it
+    /// arrives, until every queryable has answered or `timeout` has passed. Replies are
+    /// not consolidated: zenoh's default keeps only the last reply per key, so of two
+    /// queryables answering on one key (the hardware and a broken peer) only one would be
+    /// heard. Error replies (and zenoh's timeout notice) are left out.
+    pub fn query_all<M: Message>(&self, key: &str, timeout: Duration) -> Result<Replies<M>, BusError> {
+        let inner = self
+            .session
+            .get(key.to_owned())
+            .consolidation(zenoh::query::ConsolidationMode::None)
+            .timeout(timeout)
+            .wait()
+            .map_err(zenoh_error)?;
+        Ok(Replies { inner, _message: PhantomData })
     }
 
     /// Calls `handler(key, payload, receive time in ns since the Unix epoch)` for every
@@ -395,6 +417,26 @@ impl<M: Message> Publisher<M> {
     /// Publishes raw bytes (tests of malformed input).
     pub fn put_raw(&self, bytes: Vec<u8>) -> Result<(), BusError> {
         self.inner.put(bytes).wait().map_err(zenoh_error)
+    }
+}
+
+/// The replies of one query, decoded, in arrival order; see [`Bus::query_all`]. Each
+/// `next` waits for the next reply; the iterator ends when the query does.
+pub struct Replies<M> {
+    inner: zenoh::handlers::FifoChannelHandler<zenoh::query::Reply>,
+    _message: PhantomData<fn() -> M>,
+}
+
+impl<M: Message> Iterator for Replies<M> {
+    type Item = Result<M, DecodeError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        while let Ok(reply) = self.inner.recv() {
+            if let Ok(sample) = reply.result() {
+                return Some(decode::<M>(&sample.payload().to_bytes()));
+            }
+        }
+        None
     }
 }
 

@@ -207,21 +207,104 @@ pub fn toml_number(v: &toml::Value) -> Option<f64> {
 }
 
 /// Asks the hardware's queryable (`strata/{robot}/model`) for its Model until one answers, `timeout` seconds
-/// at most, or `stop` is set: how every role learns the robot it works for.
+/// at most, or `stop` is set: how every role learns the robot it works for. Logs as
+/// `strata`; see [`wait_for_model_as`].
 pub fn wait_for_model(bus: &Bus, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<strata_schemas::Model, Exit> {
+    wait_for_model_as(bus, "strata", timeout, stop)
+}
+
+/// [`wait_for_model`], its log lines starting with `who` (e.g. `strata task joints`).
+///
+/// Every query gathers all the replies that come within 0.5 s and takes the first that
+/// decodes. Anyone can serve the key, so a reply that does not decode (a broken or hostile
+/// peer, a build of another schema version) is skipped, logged once per distinct reason,
+/// and the wait goes on: only when `timeout` has passed with nothing but such replies does
+/// it fail, saying so.
+pub fn wait_for_model_as(bus: &Bus, who: &str, timeout: f64, stop: &std::sync::atomic::AtomicBool) -> Result<strata_schemas::Model, Exit> {
     let key = bus.keys().model();
     let deadline = std::time::Instant::now() + Duration::from_secs_f64(timeout.max(0.0));
+    let mut skipped = Skipped::default();
     loop {
         if stop.load(std::sync::atomic::Ordering::SeqCst) {
             return Err(Exit::Failure("stopped while waiting for the Model".into()));
         }
-        match bus.query::<strata_schemas::Model>(&key, Duration::from_millis(500))? {
-            Some(Ok(model)) => return Ok(model),
-            Some(Err(e)) => return Err(Exit::Failure(format!("the Model on {key} does not decode: {e}"))),
-            None if std::time::Instant::now() > deadline => {
-                return Err(Exit::Failure(format!("no Model on {key} within {timeout} s (is the hardware node running?)")))
+        for reply in bus.query_all::<strata_schemas::Model>(&key, Duration::from_millis(500))? {
+            match reply {
+                Ok(model) => return Ok(model),
+                Err(e) => {
+                    if let Some(line) = skipped.add(&e) {
+                        eprintln!("{who}: skipped a Model reply on {key} that does not decode: {line}");
+                    }
+                }
             }
-            None => std::thread::sleep(Duration::from_millis(100)),
         }
+        if std::time::Instant::now() > deadline {
+            return Err(Exit::Failure(match skipped.count {
+                0 => format!("no Model on {key} within {timeout} s (is the hardware node running?)"),
+                n => format!(
+                    "only undecodable replies on {key} within {timeout} s ({n} replies, none a Model of schema version {}: {}); is the hardware node a build of another version?",
+                    strata_schemas::SCHEMA_VERSION,
+                    skipped.reasons.join("; ")
+                ),
+            }));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The Model replies [`wait_for_model_as`] skipped: how many, and the distinct reasons,
+/// each logged once; a peer inventing new garbage every time gets [`Skipped::LOGGED`] lines.
+#[derive(Default)]
+struct Skipped {
+    count: usize,
+    reasons: Vec<String>,
+}
+
+impl Skipped {
+    /// The most distinct reasons logged (and named in the final error).
+    const LOGGED: usize = 5;
+
+    /// Counts `error`; the line to log if its reason is new, `None` if it was seen or
+    /// enough were logged.
+    fn add(&mut self, error: &strata_schemas::DecodeError) -> Option<String> {
+        self.count += 1;
+        let reason = error.to_string();
+        if self.reasons.len() > Self::LOGGED || self.reasons.contains(&reason) {
+            return None;
+        }
+        if self.reasons.len() == Self::LOGGED {
+            self.reasons.push("…".into());
+            return Some(format!("{reason} (further undecodable replies are skipped without a log line)"));
+        }
+        self.reasons.push(reason.clone());
+        Some(reason)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Skipped;
+    use strata_schemas::DecodeError;
+
+    #[test]
+    fn each_reason_is_logged_once_and_at_most_a_few_are() {
+        let mut skipped = Skipped::default();
+        let short = DecodeError::MissingHeader { len: 1 };
+        let version = DecodeError::WrongVersion { found: 2, expected: 3 };
+        assert_eq!(skipped.add(&short).as_deref(), Some("payload of 1 bytes is shorter than the 3-byte header"));
+        assert_eq!(skipped.add(&short), None);
+        assert_eq!(skipped.add(&version).as_deref(), Some("schema version 2, expected 3"));
+        assert_eq!(skipped.add(&short), None);
+        assert_eq!(skipped.count, 4);
+        for needed in 1..=3 {
+            assert!(skipped.add(&DecodeError::Truncated { needed }).is_some());
+        }
+        let last = skipped.add(&DecodeError::Truncated { needed: 4 }).unwrap();
+        assert!(last.ends_with("(further undecodable replies are skipped without a log line)"), "{last}");
+        assert_eq!(skipped.add(&DecodeError::Truncated { needed: 5 }), None);
+        assert_eq!(skipped.add(&short), None);
+        assert_eq!(skipped.count, 10);
+        assert_eq!(skipped.reasons.len(), Skipped::LOGGED + 1);
+        assert_eq!(skipped.reasons.last().unwrap(), "…");
     }
 }
