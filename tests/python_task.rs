@@ -98,3 +98,39 @@ fn the_python_weak_joint_task_unloads_joint_6_and_leaves_the_pose_task_alone() {
     assert!(torque.abs() < 0.6 * before.abs(), "joint 6 still carries {torque} Nm (was {before})");
     assert!(worst_hold < 1e-3, "the priority-1 position moved by {worst_hold} m");
 }
+
+/// schemas/README.md §9 step 1: a reply on the Model's key that does not decode (a broken
+/// peer) is skipped, logged once, and the Python task waits on until the hardware's Model
+/// comes.
+#[test]
+fn the_python_task_skips_a_garbage_model_reply_and_starts_on_the_real_one() {
+    let mut set = Set::start("python-garbage-model");
+    let bus = set.client();
+    let rec = Recorder::new(&bus);
+    let hostile = set.client();
+    let _garbage = hostile.serve_text(&hostile.keys().model(), |_| Ok("not a Model".into())).unwrap();
+    let log = set.dir.join("python.log");
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/schemas/python/weak_joint_task.py");
+    let python = Command::new("python3")
+        .args([script, "--connect", &set.endpoint, "--id", "weak_joint", "--lockstep"])
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap_or_else(|e| panic!("cannot run python3 {script}: {e} (tests/run_all.sh installs it in .venv)"));
+    let mut python = Python(python);
+    let skipped = "weak_joint_task: skipped a Model reply that does not decode: schema version 28526, expected 3";
+    let text = || std::fs::read_to_string(&log).unwrap_or_default();
+    let deadline = std::time::Instant::now() + LONG;
+    while !text().contains(skipped) {
+        assert!(python.0.try_wait().unwrap().is_none(), "the Python task exited:\n{}", text());
+        assert!(std::time::Instant::now() < deadline, "no skipped reply in its log:\n{}", text());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // The garbage answers query after query; then the hardware comes.
+    std::thread::sleep(Duration::from_secs(1));
+    set.sim(&Q0, &["--lockstep"]);
+    rec.wait_alive(&["weak_joint"], LONG);
+    rec.until("the Python task's first contribution", LONG, |_, ev| matches!(ev, Ev::Contribution(id, _) if id == "weak_joint").then_some(()));
+    assert!(python.0.try_wait().unwrap().is_none(), "the Python task exited:\n{}", text());
+    assert_eq!(text().matches(skipped).count(), 1, "the skipped reply logged once:\n{}", text());
+}

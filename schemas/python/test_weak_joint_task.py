@@ -1,6 +1,8 @@
 """The Python weak-joint subtask's linear map (Table I, joint torque row) against the
 formula written out independently here."""
 
+import contextlib
+import io
 import json
 import os
 import unittest
@@ -32,6 +34,23 @@ class WeakJointTaskTest(unittest.TestCase):
         self.assertAlmostEqual(c.error_norm, sigma, places=9)
         self.assertEqual((c.task_id, c.priority, c.state_seq), ("w", 2, 99))
         ss.encode(c)  # a valid message
+
+    def test_model_replies_that_do_not_decode_are_skipped(self):
+        with open(os.path.join(HERE, "..", "golden", "model.bin"), "rb") as f:
+            good = f.read()
+        wrong_kind = ss.encode(ss.Command(seq=1, q_v=[], qdot_v=[], combiner_id="main"))
+        skipped = {}
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr):
+            self.assertIsNone(wj.first_model([b"not a Model", wrong_kind, b"not a Model"], skipped))
+            model = wj.first_model([b"not a Model", good, wrong_kind], skipped)
+        self.assertEqual(model, ss.decode(ss.Model, good))
+        self.assertEqual(sum(skipped.values()), 4)
+        self.assertEqual(len(skipped), 2)
+        lines = stderr.getvalue().splitlines()
+        self.assertEqual(len(lines), 2, lines)  # each reason once
+        self.assertIn("skipped a Model reply that does not decode: schema version 28526", lines[0])
+        self.assertIn("payload is a Command (2), expected Model", lines[1])
 
     def test_arguments_are_checked(self):
         for bad in (["--priority", "0"], ["--gain", "-1"], ["--id", "a/b"], ["--id", ""], ["--id", "a\tb"], ["--id", "a@b"]):

@@ -8,8 +8,9 @@ It keeps the static torque of one joint at σ_d (0 by default), as a joint torqu
     λ = Λ (σ_d − σ) − η.
 
 It follows "Writing a subtask in any language" in schemas/README.md step by step: K
-from the hardware's Model (``strata/{robot}/model``, queried until it answers), the
-liveliness token ``strata/{robot}/alive/task/{id}`` before the first Contribution, every
+from the hardware's Model (``strata/{robot}/model``, queried until a reply decodes;
+replies that do not are skipped), the liveliness token ``strata/{robot}/alive/task/{id}``
+before it subscribes to State (the combiner refuses an id without one), every
 State on ``strata/{robot}/state`` answered once on ``strata/{robot}/tasks/{id}`` with
 its seq (a repeated State gets the same bytes again: the answer is a function of the
 State alone), the publisher settings of realtime or, with ``--lockstep``, lockstep, and
@@ -53,6 +54,43 @@ def contribution(state, task_id, priority, joint, stiffness, gain, desired):
     )
 
 
+def first_model(replies, skipped):
+    """The first of ``replies`` (payload bytes) that decodes as a Model, or None. Each
+    one that does not is counted in ``skipped`` (reason → count) and logged the first
+    time its reason comes: anyone can serve the key, so garbage must not end the wait."""
+    for data in replies:
+        try:
+            return ss.decode(ss.Model, data)
+        except ss.DecodeError as e:
+            reason = str(e)
+            if reason not in skipped:
+                print(f"weak_joint_task: skipped a Model reply that does not decode: {reason}", file=sys.stderr)
+            skipped[reason] = skipped.get(reason, 0) + 1
+    return None
+
+
+def wait_for_model(session, root, timeout):
+    """Queries ``{root}/model`` (0.5 s per query, 0.1 s apart) until a reply decodes as a
+    Model or ``timeout`` seconds pass (then None, and a line saying why)."""
+    skipped = {}
+    deadline = time.monotonic() + timeout
+    while True:
+        # No consolidation: zenoh's default keeps one reply per key, which may be the garbage.
+        replies = session.get(f"{root}/model", timeout=0.5, consolidation=zenoh.ConsolidationMode.NONE)
+        model = first_model((r.ok.payload.to_bytes() for r in replies if r.ok is not None), skipped)
+        if model is not None:
+            return model
+        if time.monotonic() > deadline:
+            if skipped:
+                reasons = "; ".join(skipped)
+                print(f"weak_joint_task: only undecodable replies on {root}/model within {timeout} s "
+                      f"({sum(skipped.values())} replies: {reasons})", file=sys.stderr)
+            else:
+                print(f"weak_joint_task: no Model on {root}/model within {timeout} s", file=sys.stderr)
+            return None
+        time.sleep(0.1)
+
+
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--connect", default="tcp/127.0.0.1:7447", help="router endpoint")
@@ -83,23 +121,9 @@ def main(argv=None):
     session = zenoh.open(config)
     root = f"strata/{args.robot}"
 
-    # The Model: a query of 0.5 s, 0.1 s apart, until one answers or the timeout passes.
-    model = None
-    deadline = time.monotonic() + args.model_timeout
-    while model is None:
-        for reply in session.get(f"{root}/model", timeout=0.5):
-            if reply.ok is not None:
-                try:
-                    model = ss.decode(ss.Model, reply.ok.payload.to_bytes())
-                except ss.DecodeError as e:
-                    print(f"weak_joint_task: the Model on {root}/model does not decode: {e}", file=sys.stderr)
-                    return 1
-                break
-        if model is None:
-            if time.monotonic() > deadline:
-                print(f"weak_joint_task: no Model on {root}/model within {args.model_timeout} s", file=sys.stderr)
-                return 1
-            time.sleep(0.1)
+    model = wait_for_model(session, root, args.model_timeout)
+    if model is None:
+        return 1
     stiffness = list(model.stiffness)
     joint = args.joint - 1
     if not 0 <= joint < len(stiffness):
@@ -114,7 +138,8 @@ def main(argv=None):
         priority=zenoh.Priority.REAL_TIME,
         congestion_control=zenoh.CongestionControl.BLOCK if args.lockstep else zenoh.CongestionControl.DROP,
     )
-    # The token first, then the answers.
+    # The token before the State subscription, so before the first answer: the combiner
+    # refuses the Contributions of an id that holds no token.
     token = session.liveliness().declare_token(f"{root}/alive/task/{args.id}")
 
     def on_state(sample):
