@@ -441,7 +441,9 @@ impl HardwareRules {
             let hi = (self.velocity[j] + amax * dt).min(vmax);
             let (lo, hi) = (lo.min(hi), hi.max(lo));
             let direct = (target[j] - self.applied[j]) / dt;
-            let next = if (lo..=hi).contains(&direct) {
+            // A combiner that clamps q̇_v to the same limit lands on it up to rounding.
+            let slack = 1e-9 * vmax;
+            let next = if (lo - slack..=hi + slack).contains(&direct) {
                 target[j]
             } else {
                 limited = true;
