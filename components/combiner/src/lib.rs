@@ -10,5 +10,7 @@
 
 pub mod machine;
 pub mod node;
+pub mod refusals;
 
 pub use machine::{Combined, Combiner, Config, Refusal};
+pub use refusals::RefusalCounts;

@@ -48,11 +48,12 @@
 //! A State whose seq is lower than the previous one means the hardware started over: the
 //! machine forgets every contribution and q_v (which restarts from that State's q).
 
+use crate::refusals::RefusalCounts;
 use nalgebra::DVector;
 use std::collections::BTreeMap;
 use strata_core::hierarchy::{integrate, projected_ranks, LimitState, StackError, MAX_MAGNITUDE};
 use strata_core::{solve, stack_levels, HierarchyOptions, JointLimits, Method, TaskRows};
-use strata_schemas::{Command, Contribution, Invalid, Rejection, State, Status, TaskStatus};
+use strata_schemas::{Command, Contribution, Invalid, State, Status, TaskStatus};
 
 /// Settings of the combination.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,8 +159,8 @@ pub struct Combiner {
     /// [`Combiner::status`] from `report_rows` (same order).
     report: Vec<TaskStatus>,
     report_rows: Vec<TaskRows>,
-    rejections: BTreeMap<(String, &'static str), (String, u64)>,
-    rejected_total: u64,
+    /// Every refusal, bounded however many ids a peer makes up.
+    refusals: RefusalCounts,
     deadline_misses: u64,
 }
 
@@ -196,8 +197,7 @@ impl Combiner {
             live: Vec::new(),
             report: Vec::new(),
             report_rows: Vec::new(),
-            rejections: BTreeMap::new(),
-            rejected_total: 0,
+            refusals: RefusalCounts::new(),
             deadline_misses: 0,
         }
     }
@@ -241,10 +241,8 @@ impl Combiner {
     }
 
     fn refuse(&mut self, task: &str, category: &'static str, detail: String) -> Refusal {
-        let slot = self.rejections.entry((task.to_owned(), category)).or_insert_with(|| (String::new(), 0));
-        slot.0 = detail.clone();
-        slot.1 += 1;
-        self.rejected_total += 1;
+        let known = self.tasks.contains_key(task);
+        self.refusals.record(task, category, &detail, known);
         Refusal { task: task.to_owned(), category, detail }
     }
 
@@ -489,7 +487,8 @@ impl Combiner {
         Ok(Combined { command: Command { seq: k, q_v: next, qdot_v, combiner_id: self.id.clone() }, live, joined, left, phases: solved, missed })
     }
 
-    /// Diagnostics: the tasks of the latest cycle and every refusal so far. Timing fields
+    /// Diagnostics: the tasks of the latest cycle and the refusals so far (per task and
+    /// category for at most a few task ids, the rest folded: [`RefusalCounts`]). Timing fields
     /// (`latency_ns`, `compute_ns`) are left 0 for the node to fill in.
     ///
     /// Each task's `projected_rank` (how many of its directions can act after projection
@@ -511,12 +510,8 @@ impl Combiner {
             compute_ns: 0,
             deadline_misses: self.deadline_misses,
             tasks,
-            rejected_total: self.rejected_total,
-            rejected: self
-                .rejections
-                .iter()
-                .map(|((task, cat), (detail, count))| Rejection { task_id: task.clone(), reason: format!("{cat}: {detail}"), count: *count })
-                .collect(),
+            rejected_total: self.refusals.total(),
+            rejected: self.refusals.rejections(),
         }
     }
 }
