@@ -9,6 +9,10 @@
 //!   work on the main thread, a clean end (docs/ARCHITECTURE.md §2, §8).
 //! - [`answered::Answered`]: the one rule for a State repeated by a lockstep hardware
 //!   (answered again, byte for byte).
+//! - [`backlog::BacklogFilter`]: the one rule for States that queued up while a node was
+//!   descheduled (the newest answered, the backlog skipped and counted; never in lockstep).
+//! - [`log::RateLimitedLog`]: log lines a flood of bad inputs cannot multiply (each kind
+//!   once, then a summary a second at most).
 //! - The command-line session options ([`BusArgs`]), the stop flag set by SIGINT/SIGTERM
 //!   ([`stop_flag`]), realtime scheduling ([`realtime`], [`apply_scheduling`]).
 //! - How a node ends ([`Exit`], one exit status per kind), config-file errors that name
@@ -16,10 +20,14 @@
 //!   the hardware's Model ([`wait_for_model`]).
 
 pub mod answered;
+pub mod backlog;
+pub mod log;
 pub mod node;
 pub mod realtime;
 
 pub use answered::{Answer, Answered, Older};
+pub use backlog::{Backlog, BacklogFilter};
+pub use log::RateLimitedLog;
 pub use node::NodeShell;
 
 use std::fmt;
