@@ -18,13 +18,14 @@
 //! an older one is a hardware that started over, combined anew.
 //!
 //! Status goes out on `strata/{robot}/status` at `--status-hz` (default 20) of wall time.
+//! Refused contributions are logged once per task and category, then summed up in at most
+//! one line a second ([`strata_runtime::RateLimitedLog`]).
 
 use crate::machine::{Combiner, Config};
-use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 use strata_bus::{Liveliness, Publisher, Role};
 use strata_core::{Method, RobotModel};
-use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
+use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older, RateLimitedLog};
 use strata_schemas::{Command, Contribution, State, Status};
 
 /// Options of `strata combiner`.
@@ -75,20 +76,6 @@ pub struct Args {
     pub model_timeout: f64,
 }
 
-/// Logs the first few refusals of each task and reason, then every 1000th.
-#[derive(Default)]
-struct RefusalLog(BTreeMap<(String, &'static str), u64>);
-
-impl RefusalLog {
-    fn log(&mut self, refusal: &crate::machine::Refusal) {
-        let count = self.0.entry((refusal.task.clone(), refusal.category)).or_insert(0);
-        *count += 1;
-        if *count <= 5 || *count % 1000 == 0 {
-            eprintln!("strata combiner: {refusal} (#{count} of this kind)");
-        }
-    }
-}
-
 fn ns(d: Duration) -> u64 {
     d.as_nanos().min(u64::MAX as u128) as u64
 }
@@ -135,7 +122,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         skipped: 0,
         latency_ns: 0,
         compute_ns: 0,
-        refusals: RefusalLog::default(),
+        refusals: RateLimitedLog::new("strata combiner", "refused contributions"),
     };
     let mut shell = NodeShell::new(bus, stop, responder);
     shell.watch_alive(Some(Role::Task), |r, l| r.alive(l))?;
@@ -177,9 +164,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let status_period = Duration::from_secs_f64(1.0 / args.status_hz);
     let mut next_status = Instant::now();
     let mut status_seq = 0u64;
-    let combiner = shell.run_until_stopped(|c| {
+    let mut combiner = shell.run_until_stopped(|c| {
         c.combine_if_due()?;
         let now = Instant::now();
+        c.refusals.flush(now);
         if now >= next_status {
             let mut status = c.machine.status(status_seq);
             status.latency_ns = c.latency_ns;
@@ -202,6 +190,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         };
         Ok(wake.min(next_status))
     })?;
+    combiner.refusals.finish(Instant::now());
     let cycles = combiner.machine.status(0).cycles;
     eprintln!("strata combiner {}: stopped after {cycles} cycles", args.id);
     Ok(())
@@ -225,7 +214,9 @@ struct Responder {
     skipped: u64,
     latency_ns: u64,
     compute_ns: u64,
-    refusals: RefusalLog,
+    /// Refused contributions: each task and category logged once, then summed up once a
+    /// second (a flood of bad payloads must not flood the log).
+    refusals: RateLimitedLog,
 }
 
 impl Responder {
@@ -250,7 +241,8 @@ impl Responder {
 
     fn contribution(&mut self, id: &str, payload: Result<Contribution, String>) -> Result<(), Exit> {
         if let Err(refusal) = self.machine.contribution(id, payload) {
-            self.refusals.log(&refusal);
+            self.refusals
+                .log(Instant::now(), &format!("task {}", refusal.task), refusal.category, || refusal.to_string());
         }
         self.combine_if_due()
     }

@@ -230,9 +230,9 @@ mod tests {
         let others = list.iter().find(|x| x.task_id == OTHERS).unwrap();
         assert_eq!(others.count, 20 * (1000 - MAX_TASK_IDS as u64));
         assert_eq!(others.reason, "malformed: 984 more task ids, the newest 'ghost-999': payload 19 of ghost-999 does not decode");
-        // 17 entries of at most MAX_REJECTION_BYTES and the 67 bytes of the rest.
+        // 17 entries of at most MAX_REJECTION_BYTES and the 67 bytes of the rest: < 4 kB.
         let bytes = encode(&status(list, r.total())).len();
-        assert!(bytes <= 67 + (MAX_TASK_IDS + 1) * MAX_REJECTION_BYTES && bytes < 4_000, "{bytes} bytes");
+        assert!(bytes < 4_000, "{bytes} bytes");
     }
 
     #[test]

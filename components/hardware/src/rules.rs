@@ -78,6 +78,19 @@ impl std::fmt::Display for Refusal {
     }
 }
 
+impl Refusal {
+    /// The kind of refusal, without its values: the key a rate-limited log counts under.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Refusal::Undecodable(_) => "undecodable",
+            Refusal::Invalid(_) => "invalid",
+            Refusal::BeyondLimit { .. } => "beyond limit",
+            Refusal::StepTooLarge { .. } => "step too large",
+            Refusal::WrongSeq { .. } => "wrong seq",
+        }
+    }
+}
+
 /// The safety check of a command against the joint limits and the last applied q_v: n,
 /// finite numbers, then per joint in order the position limits and the step bound.
 pub fn check_command(command: &Command, applied: &[f64], limits: &[JointLimits], max_step: f64) -> Result<(), Refusal> {

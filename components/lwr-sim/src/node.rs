@@ -357,6 +357,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mut rules = HardwareRules::new(rules_config, &q0);
     let ticks_total = args.duration.map(|d| (d / period).round() as u64);
     let mut schedule = TickSchedule::new(Instant::now(), Duration::from_secs_f64(period));
+    // Each kind of refusal is logged once, then summed up once a second at most.
+    let mut refusals = strata_runtime::RateLimitedLog::new("strata lwr-sim", "refused commands");
 
     loop {
         if stop.load(Ordering::SeqCst) || ticks_total.is_some_and(|t| rules.seq() >= t) {
@@ -387,10 +389,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 std::mem::take(&mut *queue)
             };
             for received in received {
-                if let Some(line) = rules.command(received.message).log_line() {
-                    eprintln!("strata lwr-sim: {line}");
+                let verdict = rules.command(received.message);
+                if let strata_hardware::Verdict::Refused { refusal, .. } = &verdict {
+                    refusals.log(Instant::now(), "", refusal.kind(), || verdict.log_line().unwrap_or_default());
                 }
             }
+            refusals.flush(Instant::now());
             if !args.lockstep || rules.has_command() {
                 break;
             }
