@@ -4,8 +4,10 @@
 //! hardware's Model for the base pose, subscribe to State, then declare
 //! `strata/{robot}/alive/estimator/{id}`.
 //!
-//! Every State, in seq order and none skipped (so that the estimate is the same function
-//! of the State sequence in every run): the tool position at q, mapped to the world with
+//! Every State in seq order (in lockstep none skipped, so that the estimate is the same
+//! function of the State sequence in every run; in realtime the States a newer one
+//! overtook while the process was descheduled are skipped and counted,
+//! [`strata_runtime::BacklogFilter`]): the tool position at q, mapped to the world with
 //! the Model's base pose, goes into the [`Estimator`]; the estimate is published as a
 //! Constraint (world frame) on `strata/{robot}/constraint/{id}` with `seq` = the State's
 //! seq, so that a task can tell which cycle an estimate answers. Each State is handled in
@@ -16,7 +18,8 @@
 //!
 //! With `--lockstep` the Constraint publisher never drops (the put waits when the link is
 //! congested), like every publisher of a lockstep set: a task waits for the Constraint of
-//! each State, and a dropped one would cost it `--constraint-wait`.
+//! each State, and a dropped one would cost it `--constraint-wait`; and no State is
+//! skipped as a backlog.
 
 use crate::config::Config;
 use crate::estimate::{Estimate, Estimator, Kind};
@@ -24,7 +27,7 @@ use nalgebra::Vector3;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use strata_bus::{Publisher, Role};
-use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
+use strata_runtime::{stop_flag, Answered, Backlog, BacklogFilter, BusArgs, Exit, NodeShell, Older, RateLimitedLog};
 use strata_schemas::{Constraint, ConstraintKind, State};
 
 /// Options of `strata estimator`.
@@ -42,8 +45,8 @@ pub struct Args {
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub model_timeout: f64,
     /// Lockstep run: publish every Constraint losslessly (a congested link makes the put
-    /// wait instead of dropping it), as every role of a lockstep set does (`strata run
-    /// --lockstep` sets it).
+    /// wait instead of dropping it), as every role of a lockstep set does, and answer every
+    /// State, none skipped as a backlog (`strata run --lockstep` sets it).
     #[arg(long)]
     pub lockstep: bool,
 }
@@ -79,10 +82,21 @@ struct Responder {
     last_kind: Kind,
     /// The last State answered and its Constraint.
     answered: Answered<Constraint>,
+    /// Which States queued up while the process was descheduled (realtime only).
+    backlog: BacklogFilter,
+    /// Skipped States: the first logged, then at most a summary a second.
+    skips: RateLimitedLog,
 }
 
 impl Responder {
-    fn state(&mut self, s: &State) -> Result<(), Exit> {
+    /// State `s`, which arrived at `arrival_ns` (Unix ns).
+    fn state(&mut self, s: &State, arrival_ns: u64) -> Result<(), Exit> {
+        // A State that a newer one overtook while this process was descheduled is skipped
+        // (never in lockstep): the newest one's tool position is as good for the fit.
+        if let Backlog::Skip { late_ns } = self.backlog.check(s.sent_ns, arrival_ns) {
+            self.skips.log(Instant::now(), "", "", || strata_runtime::backlog::skip_line(s.seq, late_ns));
+            return Ok(());
+        }
         let (id, base, estimator, last_kind) = (&self.id, &self.base, &mut self.estimator, &mut self.last_kind);
         let answer = self.answered.answer(s.seq, || {
             let p = base * nalgebra::Point3::from(s.tool_pose.position);
@@ -132,13 +146,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
         publisher: bus.publisher_for::<Constraint>(&key, args.lockstep)?,
         last_kind: Kind::Unknown,
         answered: Answered::new(Older::Ignore),
+        backlog: BacklogFilter::for_rate(model.rate_hz, args.lockstep),
+        skips: RateLimitedLog::new(&format!("strata estimator {id}"), "States skipped as a backlog"),
     };
     let mut shell = NodeShell::new(bus, stop, responder);
     // The token before the first answer, as for a task.
     shell.declare_alive(Role::Estimator, &id)?;
     let states = shell.keys().state();
     shell.subscribe::<State, _>(&states, |r, m| match m.message {
-        Ok(s) => r.state(&s),
+        Ok(s) => r.state(&s, strata_bus::unix_time_ns()),
         Err(e) => {
             eprintln!("strata estimator: a State payload does not decode: {e}");
             Ok(())
@@ -146,9 +162,14 @@ pub fn run(args: Args) -> Result<(), Exit> {
     })?;
     eprintln!("strata estimator {id}: publishing on {key}");
 
-    // Nothing is timed: the main thread only watches the stop flag.
-    shell.run_until_stopped(|_| Ok(Instant::now() + Duration::from_millis(100)))?;
-    eprintln!("strata estimator {id}: stopped");
+    // Nothing is timed but the summary of skipped States; the main thread watches the
+    // stop flag.
+    let mut r = shell.run_until_stopped(|r| {
+        r.skips.flush(Instant::now());
+        Ok(Instant::now() + Duration::from_millis(100))
+    })?;
+    r.skips.finish(Instant::now());
+    eprintln!("strata estimator {id}: stopped; {} States skipped as a backlog", r.backlog.skipped());
     Ok(())
 }
 

@@ -30,6 +30,12 @@
 //!   more than half a period).
 //! - `sent_ns = 0` (a hardware that does not stamp its States) disables the rule, and a
 //!   filter made for lockstep never skips (a deterministic run answers every State).
+//!   Nor does one that has seen a State stamped like the one before it: a realtime
+//!   hardware stamps every State anew, a lockstep one republishes the State it waits on
+//!   with its stamp — and there, a late State has no newer one behind it (the hardware
+//!   waits for its answer). A node started without `--lockstep` in a lockstep set so
+//!   turns the rule off by itself, at the latest when the hardware waits for the
+//!   combiner's first Command.
 //!
 //! ## Why `sent_ns` and not the State's `time`
 //!
@@ -65,6 +71,14 @@ pub enum Backlog {
     Skip { late_ns: u64 },
 }
 
+/// The log line of State `seq`, skipped `late_ns` later than the window's fastest.
+pub fn skip_line(seq: u64, late_ns: u64) -> String {
+    format!(
+        "State {seq} arrived {:.1} ms later than the fastest of the last 2 s, after a newer one had been published: skipped as a backlog (counted in the stop line)",
+        late_ns as f64 / 1e6
+    )
+}
+
 /// The backlog rule of the module docs, fed every State's `sent_ns` and arrival time.
 #[derive(Debug, Clone)]
 pub struct BacklogFilter {
@@ -79,6 +93,8 @@ pub struct BacklogFilter {
     buckets: VecDeque<(u64, i128)>,
     /// The previous State's lateness and whether it was skipped.
     previous: Option<(i128, bool)>,
+    /// The previous State's `sent_ns`.
+    last_sent: u64,
     skipped: u64,
 }
 
@@ -92,6 +108,7 @@ impl BacklogFilter {
             threshold_ns: (LATE_PERIODS * period_ns as f64) as i128,
             buckets: VecDeque::with_capacity(BUCKETS + 1),
             previous: None,
+            last_sent: 0,
             skipped: 0,
         }
     }
@@ -99,6 +116,9 @@ impl BacklogFilter {
     /// One State, published at `sent_ns` by the hardware's clock, arriving at
     /// `arrival_ns` by this host's (both Unix ns): answer it or skip it.
     pub fn check(&mut self, sent_ns: u64, arrival_ns: u64) -> Backlog {
+        if sent_ns != 0 && sent_ns == std::mem::replace(&mut self.last_sent, sent_ns) {
+            self.off = true; // a lockstep hardware's republication
+        }
         if self.off || sent_ns == 0 || arrival_ns == 0 {
             self.previous = None;
             return Backlog::Answer;
@@ -123,6 +143,16 @@ impl BacklogFilter {
             Backlog::Skip { late_ns: late.clamp(0, u64::MAX as i128) as u64 }
         } else {
             Backlog::Answer
+        }
+    }
+
+    /// A filter for a hardware ticking at `rate_hz` (the Model's rate); a rate that is not
+    /// a positive finite number disables the rule, as `lockstep` does.
+    pub fn for_rate(rate_hz: f64, lockstep: bool) -> Self {
+        if rate_hz > 0.0 && rate_hz.is_finite() {
+            Self::new(Duration::from_secs_f64(1.0 / rate_hz), lockstep)
+        } else {
+            Self::new(Duration::ZERO, true)
         }
     }
 
@@ -272,6 +302,21 @@ mod tests {
             assert_eq!(lockstep.check(T0 + 1000 * P, T0 + 1000 * P + i * 50 * MS), Backlog::Answer);
         }
         assert_eq!((unstamped.skipped(), lockstep.skipped()), (0, 0));
+        // A State republished with its stamp (a lockstep hardware waiting) turns the rule
+        // off for good, whatever the filter was made for.
+        let mut f = BacklogFilter::new(Duration::from_nanos(P), false);
+        assert_eq!(f.check(T0, T0 + 80_000), Backlog::Answer);
+        assert_eq!(f.check(T0, T0 + 50 * MS), Backlog::Answer, "the republication");
+        assert_eq!(f.check(T0 + P, T0 + P + 20 * MS), Backlog::Answer, "late, but nothing newer behind it in lockstep");
+        // So does a filter for an unusable rate; a usable one skips the old State.
+        for rate in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let mut f = BacklogFilter::for_rate(rate, false);
+            assert_eq!(f.check(T0, T0 + 80_000), Backlog::Answer);
+            assert_eq!(f.check(T0 + P, T0 + P + 80 * MS), Backlog::Answer, "rate {rate}");
+        }
+        let mut f = BacklogFilter::for_rate(500.0, false);
+        assert_eq!(f.check(T0, T0 + 80_000), Backlog::Answer);
+        assert!(matches!(f.check(T0 + P, T0 + P + 80 * MS), Backlog::Skip { .. }));
     }
 
     #[test]

@@ -14,6 +14,12 @@
 //! computed anew from the task's current inputs (see `Responder::answer`), and so is an
 //! older one (the hardware started over).
 //!
+//! Under overload the task answers the newest State, not a burst of old ones: when the
+//! process was descheduled and States queued up, those a newer State had overtaken on
+//! arrival are skipped ([`strata_runtime::BacklogFilter`], from `State.sent_ns`; never
+//! with `--lockstep`). The first skip is logged, then at most a summary a second, and the
+//! stop line gives the count.
+//!
 //! `from_constraint` (Table VI): σ_d = magnitude·d with d from the newest Constraint whose
 //! seq (the State it answers) is at most the State's seq, turned from the world into the
 //! robot base frame with the Model's base pose. With `--lockstep` the task answers State k
@@ -30,7 +36,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use strata_bus::Role;
 use strata_core::{Base, Feedback, RobotModel, RobotState, Task, TaskSpec};
-use strata_runtime::{stop_flag, BusArgs, Exit, NodeShell};
+use strata_runtime::{stop_flag, Backlog, BacklogFilter, BusArgs, Exit, NodeShell, RateLimitedLog};
 use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 
 /// Options of `strata task`.
@@ -47,8 +53,9 @@ pub struct Args {
     /// How long to wait for the hardware's Model (s).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub model_timeout: f64,
-    /// With from_constraint: answer State k only with the Constraint of State k, waiting
-    /// for it (deterministic lockstep runs; `strata run --lockstep` sets it).
+    /// Deterministic lockstep run (`strata run --lockstep` sets it): answer every State,
+    /// none skipped as a backlog, and, with from_constraint, State k only with the
+    /// Constraint of State k, waiting for it.
     #[arg(long)]
     pub lockstep: bool,
     /// With from_constraint: a Constraint more than N cycles older than the State counts
@@ -235,10 +242,22 @@ struct Responder {
     /// The newest State not answered yet (lockstep, waiting for its Constraint).
     pending: Option<Box<State>>,
     waiting_since: Option<Instant>,
+    /// Which States queued up while the process was descheduled (realtime only).
+    backlog: BacklogFilter,
+    /// Skipped States: the first logged, then at most a summary a second.
+    skips: RateLimitedLog,
 }
 
 impl Responder {
-    fn state(&mut self, s: State) -> Result<(), Exit> {
+    /// State `s`, which arrived at `arrival_ns` (Unix ns).
+    fn state(&mut self, s: State, arrival_ns: u64) -> Result<(), Exit> {
+        // A State that a newer one overtook while this process was descheduled is skipped:
+        // the newest is answered, not a burst of old ones (never in lockstep).
+        if let Backlog::Skip { late_ns } = self.backlog.check(s.sent_ns, arrival_ns) {
+            let seq = s.seq;
+            self.skips.log(Instant::now(), "", "", || strata_runtime::backlog::skip_line(seq, late_ns));
+            return Ok(());
+        }
         // Each State is answered as it arrives (zenoh keeps one publisher's samples in
         // order; a lower seq than the last one is a hardware that started over). Only a
         // State still waiting for its Constraint is replaced by a newer one.
@@ -364,6 +383,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
         last_error: None,
         pending: None,
         waiting_since: None,
+        backlog: BacklogFilter::for_rate(model_msg.rate_hz, args.lockstep),
+        skips: RateLimitedLog::new(&format!("strata task {id}"), "States skipped as a backlog"),
     };
     let mut shell = NodeShell::new(bus, stop, responder);
     if let Some(fc) = &from_constraint {
@@ -383,19 +404,21 @@ pub fn run(args: Args) -> Result<(), Exit> {
     shell.declare_alive(Role::Task, &id)?;
     let key = shell.keys().state();
     shell.subscribe::<State, _>(&key, |r, m| match m.message {
-        Ok(s) => r.state(s),
+        Ok(s) => r.state(s, strata_bus::unix_time_ns()),
         Err(e) => {
             eprintln!("strata task: a State payload does not decode: {e}");
             Ok(())
         }
     })?;
 
-    shell.run_until_stopped(|r| {
+    let mut r = shell.run_until_stopped(|r| {
         // A lockstep wait for a Constraint that never comes ends here.
         r.answer()?;
+        r.skips.flush(Instant::now());
         Ok(Instant::now() + Duration::from_millis(if r.pending.is_some() { 5 } else { 100 }))
     })?;
-    eprintln!("strata task {id}: stopped");
+    r.skips.finish(Instant::now());
+    eprintln!("strata task {id}: stopped; {} States skipped as a backlog", r.backlog.skipped());
     Ok(())
 }
 
