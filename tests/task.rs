@@ -185,3 +185,58 @@ fn a_bad_task_file_exits_2_naming_file_line_and_key() {
     let log = set.procs[j].log_text();
     assert!(log.contains("bad.toml:4: gain: -1 is not a positive number"), "{log}");
 }
+
+/// Realtime: a task stopped for 50 ms (SIGSTOP) finds ≈ 25 States queued when it resumes;
+/// it answers the newest, skips the rest as a backlog (its stop line counts them), and the
+/// set goes on.
+#[test]
+fn a_task_stopped_for_50_ms_skips_the_backlog_and_answers_the_newest_state() {
+    let mut set = Set::start("backlog");
+    let bus = set.client();
+    let rec = Recorder::new(&bus);
+    set.sim(&Q0, &[]);
+    let text = format!("id = \"joints\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = {}\n", list(&Q0));
+    let file = set.file("joints.toml", &text);
+    let task = set.spawn("task-joints", "task", &["--config", &file]);
+    rec.wait_alive(&["joints"], Duration::from_secs(30));
+    let combiner = set.spawn("combiner", "combiner", &[]);
+    rec.until("the task in the stack", Duration::from_secs(60), |_, ev| matches!(ev, Ev::Status(s) if s.cycles > 500 && s.tasks.len() == 1).then_some(()));
+    let mut behind = Vec::new();
+    for _ in 0..3 {
+        set.proc(task).signal("STOP");
+        std::thread::sleep(Duration::from_millis(50));
+        set.proc(task).signal("CONT");
+        let resumed = std::time::Instant::now();
+        // The first answer after the resume, against the newest State the test has seen.
+        let mut newest = 0;
+        let first = rec.until("an answer after SIGCONT", Duration::from_secs(10), |at, ev| match ev {
+            Ev::State(s) => {
+                newest = newest.max(s.seq);
+                None
+            }
+            Ev::Contribution(_, c) if *at > resumed => Some(c.state_seq),
+            _ => None,
+        });
+        behind.push(newest.saturating_sub(first));
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    println!("first answer after each resume: {behind:?} States behind the newest seen");
+    rec.until("the task back in the stack", Duration::from_secs(20), |_, ev| matches!(ev, Ev::Status(s) if s.tasks.len() == 1).then_some(()));
+    assert!(set.proc(combiner).running(), "the combiner stopped");
+    assert_eq!(set.proc(task).terminate(Duration::from_secs(10)), Some(0), "task exit status on SIGTERM");
+    let log = set.procs[task].log_text();
+    let skipped: u64 = log
+        .lines()
+        .find_map(|l| {
+            l.strip_prefix("strata task joints: stopped; ")?
+                .strip_suffix(" States skipped as a backlog")?
+                .parse()
+                .ok()
+        })
+        .unwrap_or_else(|| panic!("no stop line with the count:\n{log}"));
+    println!("{skipped} States skipped as a backlog");
+    assert!(skipped >= 3, "{skipped} States skipped after three 50 ms stops:\n{log}");
+    assert!(log.contains("skipped as a backlog (counted in the stop line)"), "the first skip is logged:\n{log}");
+    // Without the rule the first answer is to the oldest queued State, ≈ 25 behind.
+    assert!(behind.iter().any(|b| *b <= 5), "the first answer after a resume was always ≥ 6 States old: {behind:?}");
+}
