@@ -236,7 +236,7 @@ fn a_task_stopped_for_50_ms_skips_the_backlog_and_answers_the_newest_state() {
         .unwrap_or_else(|| panic!("no stop line with the count:\n{log}"));
     println!("{skipped} States skipped as a backlog");
     assert!(skipped >= 3, "{skipped} States skipped after three 50 ms stops:\n{log}");
-    assert!(log.contains("skipped as a backlog (counted in the stop line)"), "the first skip is logged:\n{log}");
+    assert!(log.contains("skipped as a backlog; the stop line counts every skip"), "the first skip is logged:\n{log}");
     // Without the rule the first answer is to the oldest queued State, ≈ 25 behind.
     assert!(behind.iter().any(|b| *b <= 5), "the first answer after a resume was always ≥ 6 States old: {behind:?}");
 }

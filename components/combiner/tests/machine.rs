@@ -156,6 +156,42 @@ fn malformed_inconsistent_and_duplicate_inputs_are_refused_and_counted() {
     assert!(c.cycle(&state(1, &q)).is_ok());
 }
 
+/// A peer publishing junk under 1000 made-up ids, 20 rounds: the Status stays a few kB
+/// (it grew to 96 kB before the counts were bounded), the counts add up, and a real task's
+/// duplicate id, refused after the flood, is still reported under its own id.
+#[test]
+fn refusals_under_a_thousand_made_up_ids_keep_the_status_bounded() {
+    let mut c = Combiner::new(limits(), DT, Config::default());
+    let q = start_q();
+    let good = joint_task("joints", 1, 0, &q, &ALL, &[0.0; 7], 1.0);
+    c.contribution("joints", Ok(good.clone())).unwrap();
+    for _ in 0..20 {
+        for i in 0..1000 {
+            assert!(c.contribution(&format!("ghost-{i}"), Err("payload of 4 bytes is too short".into())).is_err());
+        }
+    }
+    let mut twin = good.clone();
+    twin.lambda[0] += 0.5;
+    assert_eq!(c.contribution("joints", Ok(twin)).unwrap_err().category, "duplicate id");
+    c.cycle(&state(0, &q)).unwrap();
+    let status = c.status(1);
+    assert_eq!(status.rejected_total, 20_001);
+    assert_eq!(status.rejected.iter().map(|r| r.count).sum::<u64>(), status.rejected_total);
+    assert!(status.rejected.len() <= strata_combiner::refusals::MAX_TASK_IDS + 1, "{} entries", status.rejected.len());
+    assert!(status
+        .rejected
+        .iter()
+        .any(|r| r.task_id == "joints" && r.reason.starts_with("duplicate id") && r.count == 1));
+    let others = status
+        .rejected
+        .iter()
+        .find(|r| r.task_id == strata_combiner::refusals::OTHERS)
+        .expect("the folded ids");
+    assert!(others.reason.starts_with("malformed: 985 more task ids"), "{}", others.reason);
+    let bytes = strata_schemas::encode(&status).len();
+    assert!(bytes < 4_000, "Status of {bytes} bytes");
+}
+
 #[test]
 fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back() {
     let mut c = Combiner::new(limits(), DT, Config { max_age: 2, ..Config::default() });

@@ -74,7 +74,7 @@ pub enum Backlog {
 /// The log line of State `seq`, skipped `late_ns` later than the window's fastest.
 pub fn skip_line(seq: u64, late_ns: u64) -> String {
     format!(
-        "State {seq} arrived {:.1} ms later than the fastest of the last 2 s, after a newer one had been published: skipped as a backlog (counted in the stop line)",
+        "State {seq} arrived {:.1} ms later than the fastest of the last 2 s, after a newer one had been published: skipped as a backlog; the stop line counts every skip",
         late_ns as f64 / 1e6
     )
 }
