@@ -97,7 +97,7 @@ pub enum Refusal {
 }
 
 impl Refusal {
-    /// The kind of refusal, for counting and rate-limited logs.
+    /// The kind of refusal, without its values: the key a rate-limited log counts under.
     pub fn kind(&self) -> &'static str {
         match self {
             Refusal::Undecodable(_) => "undecodable",
