@@ -204,8 +204,16 @@ mod tests {
         shell.declare_alive(Role::Task, "echo").unwrap();
         let done = Arc::new(AtomicBool::new(false));
         let feeder = feed(input, done.clone());
+        // Stop once an answer came and the timed work ran (on a busy machine the answer can
+        // come before the main loop's first turn).
+        let turns = Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let turned = turns.clone();
         let stopper = std::thread::spawn(move || {
             let answer = rx.recv_timeout(Duration::from_secs(10)).expect("an answer within 10 s");
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while turned.load(Ordering::SeqCst) == 0 && Instant::now() < deadline {
+                std::thread::sleep(Duration::from_millis(1));
+            }
             done.store(true, Ordering::SeqCst);
             stop.store(true, Ordering::SeqCst);
             answer
@@ -214,6 +222,7 @@ mod tests {
         let echo = shell
             .run_until_stopped(|e| {
                 e.timed += 1;
+                turns.fetch_add(1, Ordering::SeqCst);
                 Ok(Instant::now() + Duration::from_millis(5))
             })
             .expect("a clean stop");
