@@ -12,15 +12,18 @@
 //! - The command-line session options ([`BusArgs`]), the stop flag set by SIGINT/SIGTERM
 //!   ([`stop_flag`]), realtime scheduling ([`realtime`], [`apply_scheduling`]).
 //! - How a node ends ([`Exit`], one exit status per kind), config-file errors that name
-//!   the file and line ([`ConfigError`], [`line_of`], [`toml_number`]), and waiting for
+//!   the file and line ([`ConfigError`], [`line_of`], [`toml_number`]; a checked value's
+//!   [`Problem`] placed by its key, [`key_line`]), and waiting for
 //!   the hardware's Model ([`wait_for_model`]).
 
 pub mod answered;
 pub mod node;
 pub mod realtime;
+pub mod toml_keys;
 
 pub use answered::{Answer, Answered, Older};
 pub use node::NodeShell;
+pub use toml_keys::{key_at, key_line};
 
 use std::fmt;
 use std::path::PathBuf;
@@ -56,6 +59,39 @@ impl fmt::Display for ConfigError {
 }
 
 impl std::error::Error for ConfigError {}
+
+/// A value a component refuses, found by a check of parsed values: the dotted key at
+/// fault (`controller.stiffness`) and why. [`Problem::in_file`] places it in the text it
+/// came from; [`Problem::under`] names it from an enclosing file (`hardware.` in a
+/// deploy file).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub key: String,
+    pub reason: String,
+}
+
+impl Problem {
+    pub fn new(key: impl Into<String>, reason: impl Into<String>) -> Problem {
+        Problem { key: key.into(), reason: reason.into() }
+    }
+
+    /// The same problem with its key inside table `prefix`.
+    pub fn under(self, prefix: &str) -> Problem {
+        let key = if self.key.is_empty() { prefix.to_owned() } else { format!("{prefix}.{}", self.key) };
+        Problem { key, ..self }
+    }
+
+    /// The error of `file`, whose text is `text`, at the line of the key ([`key_line`]).
+    pub fn in_file(self, file: &str, text: &str) -> ConfigError {
+        ConfigError { file: file.to_owned(), line: key_line(text, &self.key), key: self.key, message: self.reason }
+    }
+}
+
+impl fmt::Display for Problem {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}: {}", self.key, self.reason)
+    }
+}
 
 /// The 1-based line of byte `offset` in `text` (a TOML span's start), for [`ConfigError`].
 pub fn line_of(text: &str, offset: usize) -> usize {
