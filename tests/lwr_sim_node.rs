@@ -257,6 +257,16 @@ fn a_bad_config_file_is_refused_naming_file_and_line() {
     let (code, stderr, path) = refused("bad-scene.toml", "[controller]\nrate_hz = 500.0\n[scene]\nkind = \"flexible_surface\"\nstiffness = 3.0\n");
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains(&format!("{path}:3:")) && stderr.contains("stiffness"), "{stderr}");
+    // What the check refuses (NodeConfig::check, the launcher's too): the line and the key.
+    let (code, stderr, path) = refused("bad-q0.toml", "watchdog = 5\nq0 = [0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 3.0]\n");
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains(&format!("{path}:2: q0: entry 6: 3 is outside the limits")), "{stderr}");
+    let (code, stderr, path) = refused("bad-k.toml", "[controller]\nrate_hz = 500.0\nstiffness = [400.0, 400.0]\n");
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains(&format!("{path}:3: controller.stiffness: has 2 entries")), "{stderr}");
+    let (code, stderr, path) = refused("bad-step.toml", "max_step_rad = 0\n");
+    assert_eq!(code, Some(2), "{stderr}");
+    assert!(stderr.contains(&format!("{path}:1: max_step_rad:")), "{stderr}");
 }
 
 #[test]

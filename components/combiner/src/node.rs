@@ -24,8 +24,15 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 use strata_bus::{Liveliness, Publisher, Role};
 use strata_core::{Method, RobotModel};
-use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older};
+use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older, Problem};
 use strata_schemas::{Command, Contribution, State, Status};
+
+/// The defaults of the options a deploy file's `[combiner]` may set.
+pub const DEFAULT_MAX_AGE: u64 = 2;
+pub const DEFAULT_MAX_STALL: u64 = 25;
+pub const DEFAULT_BLEND_S: f64 = 0.3;
+pub const DEFAULT_DAMPING: f64 = 0.0;
+pub const DEFAULT_STATUS_HZ: f64 = 20.0;
 
 /// Options of `strata combiner`.
 #[derive(clap::Args, Debug)]
@@ -37,15 +44,15 @@ pub struct Args {
     pub method: String,
     /// A task whose newest contribution is this many cycles behind the newest one of any
     /// task is left out (a hung task).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = DEFAULT_MAX_AGE)]
     pub max_age: u64,
     /// A task whose newest contribution is this many cycles behind the State is left out
     /// even when every task is that late (a stall of the whole pipeline is bridged with
     /// the last contributions until then).
-    #[arg(long, default_value_t = 25)]
+    #[arg(long, default_value_t = DEFAULT_MAX_STALL)]
     pub max_stall: u64,
     /// Blend time on every add/remove (s); 0 switches at once.
-    #[arg(long, default_value_t = 0.3, value_name = "S")]
+    #[arg(long, default_value_t = DEFAULT_BLEND_S, value_name = "S")]
     pub blend_s: f64,
     /// Wait for every live task's contribution to State k before answering it.
     #[arg(long)]
@@ -62,10 +69,10 @@ pub struct Args {
     #[arg(long, default_value_t = 1000.0, value_name = "MS")]
     pub lockstep_timeout_ms: f64,
     /// Damping of every pseudo-inverse (0: none).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = DEFAULT_DAMPING)]
     pub damping: f64,
     /// Status messages per second.
-    #[arg(long, default_value_t = 20.0)]
+    #[arg(long, default_value_t = DEFAULT_STATUS_HZ)]
     pub status_hz: f64,
     /// Id of this combiner in its liveliness token.
     #[arg(long, default_value = "main")]
@@ -93,18 +100,27 @@ fn ns(d: Duration) -> u64 {
     d.as_nanos().min(u64::MAX as u128) as u64
 }
 
+/// What `strata combiner` refuses in its settings before it starts, keyed as a deploy
+/// file's `[combiner]` writes them (`blend_s` = `--blend-s`): the launcher checks a deploy
+/// file with it. Gives the method.
+pub fn check_settings(method: &str, blend_s: f64, damping: f64, status_hz: f64) -> Result<Method, Problem> {
+    let method: Method = method.parse().map_err(|e| Problem::new("method", e))?;
+    if !(blend_s >= 0.0 && blend_s.is_finite()) {
+        return Err(Problem::new("blend_s", format!("{blend_s} is not a non-negative number of seconds")));
+    }
+    if !(damping >= 0.0 && damping.is_finite()) {
+        return Err(Problem::new("damping", format!("{damping} is not a non-negative number")));
+    }
+    if !(status_hz >= 10.0 && status_hz.is_finite()) {
+        return Err(Problem::new("status_hz", format!("{status_hz} is below 10 (Status at 10 Hz at least: docs/ARCHITECTURE.md §4)")));
+    }
+    Ok(method)
+}
+
 /// Runs the node until SIGINT/SIGTERM.
 pub fn run(args: Args) -> Result<(), Exit> {
-    let method: Method = args.method.parse().map_err(Exit::Input)?;
-    if !(args.blend_s >= 0.0 && args.blend_s.is_finite()) {
-        return Err(Exit::Input(format!("--blend-s {} is not a non-negative number", args.blend_s)));
-    }
-    if !(args.damping >= 0.0 && args.damping.is_finite()) {
-        return Err(Exit::Input(format!("--damping {} is not a non-negative number", args.damping)));
-    }
-    if !(args.status_hz >= 10.0 && args.status_hz.is_finite()) {
-        return Err(Exit::Input(format!("--status-hz {} is below 10 (Status at 10 Hz at least: docs/ARCHITECTURE.md §4)", args.status_hz)));
-    }
+    let method = check_settings(&args.method, args.blend_s, args.damping, args.status_hz)
+        .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
     let bus = args.bus.open()?;

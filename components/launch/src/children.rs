@@ -141,6 +141,16 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
         comb.extend(owned(&["--listen", &m.combiner, "--connect", &m.hardware]));
     }
     comb.extend(owned(&["--method", &set.method, "--max-age", &set.max_age.to_string(), "--blend-s", &format!("{:?}", set.blend_s)]));
+    let given = [
+        ("--max-stall", set.max_stall.map(|v| v.to_string())),
+        ("--damping", set.damping.map(|v| format!("{v:?}"))),
+        ("--status-hz", set.status_hz.map(|v| format!("{v:?}"))),
+    ];
+    for (option, value) in given {
+        if let Some(v) = value {
+            comb.extend([option.to_owned(), v]);
+        }
+    }
     if launch.lockstep {
         comb.push("--lockstep".into());
         for t in &set.tasks {
@@ -325,6 +335,19 @@ mod tests {
         assert_eq!(line(&s[2]), "task --robot arm2 --connect tcp/127.0.0.1:1 --config c/b.toml --cpus 1");
         assert_eq!(line(&s[4]), "combiner --robot arm2 --connect tcp/127.0.0.1:1 --method eq27 --max-age 3 --blend-s 0.5 --cpus 1");
         assert_eq!(line(&router_spec(&launch(false, false))), "router --listen tcp/127.0.0.1:1 --cpus 1");
+    }
+
+    /// `max_stall`, `damping` and `status_hz` reach the combiner only when the file gives
+    /// them.
+    #[test]
+    fn the_combiners_other_settings_pass_when_given() {
+        let mut set = set();
+        (set.max_stall, set.status_hz) = (Some(40), Some(50.0));
+        let s = specs(&set, Path::new("c"), &launch(false, false));
+        assert_eq!(
+            line(&s[4]),
+            "combiner --robot arm2 --connect tcp/127.0.0.1:1 --method eq27 --max-age 3 --blend-s 0.5 --max-stall 40 --status-hz 50.0 --cpus 1"
+        );
     }
 
     #[test]

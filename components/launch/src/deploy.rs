@@ -16,6 +16,7 @@
 //! method = "eq26"
 //! max_age = 2
 //! blend_s = 0.3
+//! # max_stall, damping, status_hz: as `strata combiner --max-stall` etc.
 //!
 //! [estimator]                    # optional; exactly a `strata estimator --config` file
 //! id = "door"
@@ -28,8 +29,13 @@
 //!
 //! The `[hardware]`, `[estimator]` and every `[[task]]` section are cut out of the text
 //! with their line numbers kept (other lines blanked) and checked by the component's own
-//! parser, so every error names the deploy file, the line and the key. A task that takes
-//! σ_d `from_constraint` must name the set's estimator.
+//! parser and checks — the hardware's [`NodeConfig::check`], the combiner's
+//! [`check_settings`], a task's resolution against the robot — so that nothing starts
+//! with a value one of them would refuse, and every error is one line
+//! `file:line: key: message` with the key dotted from the deploy file's root
+//! (`hardware.controller.stiffness`, `task.circle.gain`; a task without an id is
+//! `task[i]`, 0-based). A task that takes σ_d `from_constraint` must name the set's
+//! estimator.
 //!
 //! The robot is the hardware's: `[hardware] urdf` and `tool_link`
 //! ([`strata_lwr_sim::node::NodeConfig::robot`]); its model is built once here and every
@@ -40,8 +46,10 @@
 use serde::Deserialize;
 use std::path::Path;
 use std::sync::Arc;
+use strata_combiner::node::{check_settings, DEFAULT_BLEND_S, DEFAULT_DAMPING, DEFAULT_MAX_AGE, DEFAULT_STATUS_HZ};
 use strata_core::RobotModel;
-use strata_lwr_sim::node::RobotDescription;
+use strata_lwr_sim::node::{NodeConfig, RobotDescription};
+use strata_runtime::{key_line, ConfigError, Problem};
 use strata_task::RawConfig;
 use toml::{Spanned, Value};
 
@@ -62,6 +70,11 @@ pub struct Deploy {
     pub method: String,
     pub max_age: u64,
     pub blend_s: f64,
+    /// `max_stall`, `damping`, `status_hz` of `[combiner]`, when the file gives them (the
+    /// combiner's defaults otherwise).
+    pub max_stall: Option<u64>,
+    pub damping: Option<f64>,
+    pub status_hz: Option<f64>,
     pub tasks: Vec<DeployTask>,
     /// σ_d along base x of the first wrench task acting on x (N), if any.
     pub force_target_n: Option<f64>,
@@ -108,14 +121,28 @@ struct RawDeploy {
 #[serde(deny_unknown_fields)]
 struct RawCombiner {
     #[serde(default)]
-    method: Option<Spanned<String>>,
+    method: Option<String>,
     #[serde(default)]
-    max_age: Option<Spanned<i64>>,
+    max_age: Option<i64>,
     #[serde(default)]
-    blend_s: Option<Spanned<f64>>,
+    max_stall: Option<i64>,
+    #[serde(default)]
+    blend_s: Option<f64>,
+    #[serde(default)]
+    damping: Option<f64>,
+    #[serde(default)]
+    status_hz: Option<f64>,
 }
 
 use strata_runtime::line_of;
+
+/// An error of a section's own parser (its keys relative to the section) as one of the
+/// deploy file `file`: the key under `prefix`, the line of the section's header where the
+/// parser gives none.
+fn in_section(e: ConfigError, file: &str, prefix: &str, header: Option<usize>) -> String {
+    let key = if e.key.is_empty() { prefix.to_owned() } else { format!("{prefix}.{}", e.key) };
+    ConfigError { file: file.to_owned(), line: e.line.or(header), key, message: e.message }.to_string()
+}
 
 mod sections;
 use sections::sections;
@@ -211,31 +238,25 @@ impl Deploy {
             None => 0.0,
         };
         let c = raw.combiner.unwrap_or_default();
-        let method = match &c.method {
-            Some(m) if !["eq26", "eq27"].contains(&m.get_ref().as_str()) => {
-                return Err(at(m.span(), "combiner.method", &format!("'{}': expected \"eq26\" or \"eq27\"", m.get_ref())))
-            }
-            Some(m) => m.get_ref().clone(),
-            None => "eq26".into(),
+        let in_file = |p: Problem| p.in_file(file, text).to_string();
+        let cycles = |key: &str, v: Option<i64>| match v {
+            Some(v) if v < 0 => Err(in_file(Problem::new(format!("combiner.{key}"), format!("{v}: expected a number of cycles ≥ 0")))),
+            v => Ok(v.map(|v| v as u64)),
         };
-        let max_age = match &c.max_age {
-            Some(a) if *a.get_ref() < 0 => return Err(at(a.span(), "combiner.max_age", "expected a number of cycles ≥ 0")),
-            Some(a) => *a.get_ref() as u64,
-            None => 2,
-        };
-        let blend_s = match &c.blend_s {
-            Some(b) if !(b.get_ref().is_finite() && *b.get_ref() >= 0.0) => return Err(at(b.span(), "combiner.blend_s", "expected a number of seconds ≥ 0")),
-            Some(b) => *b.get_ref(),
-            None => 0.3,
-        };
+        let max_age = cycles("max_age", c.max_age)?.unwrap_or(DEFAULT_MAX_AGE);
+        let max_stall = cycles("max_stall", c.max_stall)?;
+        let method = c.method.unwrap_or_else(|| "eq26".into());
+        let blend_s = c.blend_s.unwrap_or(DEFAULT_BLEND_S);
+        check_settings(&method, blend_s, c.damping.unwrap_or(DEFAULT_DAMPING), c.status_hz.unwrap_or(DEFAULT_STATUS_HZ))
+            .map_err(|p| in_file(p.under("combiner")))?;
         let (hw, est, task_sections) = sections(text);
         let (hw_padded, mut hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
-        let node = strata_lwr_sim::node::NodeConfig::parse(&hw_padded).map_err(|e| format!("{file}{e}"))?;
-        node.sim_config().map_err(|e| format!("{file}: hardware{e}"))?;
+        let node = NodeConfig::parse(&hw_padded).map_err(|e| in_section(e, file, "hardware", key_line(text, "hardware")))?;
         let dir = Path::new(file).parent().unwrap_or(Path::new(""));
         let urdf_at = || root_key_line(&hw_padded, "urdf").map(|l| format!("{file}:{l}")).unwrap_or_else(|| file.to_owned());
         let robot = node.robot(dir).map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
         let model = robot.model().map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
+        node.check(&model).map_err(|p| in_file(p.under("hardware")))?;
         if let Some(urdf) = node.urdf.as_ref().filter(|u| u.is_relative()) {
             let absolute = std::fs::canonicalize(dir.join(urdf)).map_err(|e| format!("{}: hardware.urdf: {}: {e}", urdf_at(), urdf.display()))?;
             hardware_text = with_absolute_urdf(&hardware_text, &absolute)
@@ -250,26 +271,34 @@ impl Deploy {
         }
         let estimator = match &est {
             Some((padded, plain)) => {
-                let c = strata_estimator::config::Config::parse(file, padded).map_err(|e| e.to_string())?;
+                let c = strata_estimator::config::Config::parse(file, padded).map_err(|e| in_section(e, file, "estimator", key_line(text, "estimator")))?;
                 Some((c.id, plain.clone()))
             }
             None => None,
         };
         let mut tasks: Vec<DeployTask> = Vec::new();
-        for (padded, plain) in &task_sections {
-            let cfg = RawConfig::parse(file, padded).map_err(|e| e.to_string())?;
-            let resolved = cfg.resolve(&model, None, None).map_err(|e| e.to_string())?;
+        for (i, ((padded, plain), table)) in task_sections.iter().zip(&raw.task).enumerate() {
+            // Named by its id as `--set` names it, by its index when it has none.
+            let prefix = match table.get("id").and_then(|v| v.as_str()) {
+                Some(id) => format!("task.{id}"),
+                None => format!("task[{i}]"),
+            };
+            let named = |e: ConfigError| in_section(e, file, &prefix, key_line(text, &format!("task[{i}]")));
+            let problem = |key: &str, reason: String| {
+                ConfigError { file: file.to_owned(), line: key_line(text, &format!("task[{i}].{key}")), key: format!("{prefix}.{key}"), message: reason }
+                    .to_string()
+            };
+            let cfg = RawConfig::parse(file, padded).map_err(named)?;
+            let resolved = cfg.resolve(&model, None, None).map_err(named)?;
             if let Some(fc) = &resolved.from_constraint {
                 match &estimator {
                     Some((id, _)) if *id == fc.estimator => {}
-                    Some((id, _)) => {
-                        return Err(format!("{file}: task '{}': from_constraint.estimator: '{}' is not the set's estimator '{id}'", cfg.id, fc.estimator))
-                    }
-                    None => return Err(format!("{file}: task '{}': from_constraint.estimator: '{}', but the set has no [estimator]", cfg.id, fc.estimator)),
+                    Some((id, _)) => return Err(problem("from_constraint.estimator", format!("'{}' is not the set's estimator '{id}'", fc.estimator))),
+                    None => return Err(problem("from_constraint.estimator", format!("'{}', but the set has no [estimator]", fc.estimator))),
                 }
             }
             if tasks.iter().any(|t| t.id == cfg.id) {
-                return Err(format!("{file}: task: id '{}' is used twice", cfg.id));
+                return Err(problem("id", format!("'{}' is used twice", cfg.id)));
             }
             tasks.push(DeployTask { id: cfg.id.clone(), priority: cfg.priority, text: plain.clone() });
         }
@@ -285,6 +314,9 @@ impl Deploy {
             method,
             max_age,
             blend_s,
+            max_stall,
+            damping: c.damping,
+            status_hz: c.status_hz,
             tasks,
             force_target_n,
             contact_scene,
@@ -323,7 +355,7 @@ mod tests {
         assert_eq!(d.tasks.len(), 2);
         let bad = set.replace("window_m = 0.2", "window_m = -1");
         let e = Deploy::parse("s.toml", &bad).unwrap_err();
-        assert!(e.starts_with("s.toml:14: window_m:"), "{e}");
+        assert!(e.starts_with("s.toml:14: estimator.window_m:"), "{e}");
         let fc = "type = \"wrench\"\ngain = 2.5\nfrom_constraint = { estimator = \"drawer\", magnitude = 10.0 }\n[task.subspace]\naxes = [0]\n";
         let wrong = set.replace("type = \"wrench\"\ngain = 2.5\n[task.subspace]\naxes = [0]\n[task.desired]\nbase = [8.0]\nin = \"subspace\"\n", fc);
         let e = Deploy::parse("s.toml", &wrong).unwrap_err();
@@ -347,7 +379,7 @@ mod tests {
     fn errors_name_file_line_and_key() {
         let bad = SET.replace("priority = 2", "priority = \"high\"");
         let e = Deploy::parse("s.toml", &bad).unwrap_err();
-        assert!(e.starts_with("s.toml:25: priority:"), "{e}");
+        assert!(e.starts_with("s.toml:25: task.j.priority:"), "{e}");
         let bad = SET.replace("method = \"eq26\"", "method = \"eq99\"");
         let e = Deploy::parse("s.toml", &bad).unwrap_err();
         assert!(e.starts_with("s.toml:10: combiner.method:"), "{e}");
@@ -355,10 +387,107 @@ mod tests {
         assert!(Deploy::parse("s.toml", &bad).is_err());
         let bad = SET.replace("axes = [0]", "axes = [9]");
         let e = Deploy::parse("s.toml", &bad).unwrap_err();
-        assert!(e.starts_with("s.toml:18: subspace.axes:"), "{e}");
+        assert!(e.starts_with("s.toml:18: task.w.subspace.axes:"), "{e}");
         let bad = SET.replace("q0 =", "qq0 =");
         let e = Deploy::parse("s.toml", &bad).unwrap_err();
-        assert!(e.starts_with("s.toml:5:") && e.contains("qq0"), "{e}");
+        assert!(e.starts_with("s.toml:5: hardware.qq0:") && e.contains("unknown field"), "{e}");
+    }
+
+    /// A set giving every value the checks look at, each one valid.
+    const FULL: &str = "name = \"s\"\nduration_s = 2\n\n[hardware]\nq0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2, 0.0]\nwatchdog = 5\nmax_step_rad = 0.02\nmax_lag = 2\nmax_qdot_v = 2.0\nmax_qddot_v = [100, 100, 100, 100, 100, 100, 100]\n[hardware.controller]\nrate_hz = 500\nstiffness = [400, 400, 400, 400, 400, 400, 400]\ndamping_ratio = [0.7, 0.7, 0.7, 0.7, 0.7, 0.7, 0.7]\n[hardware.scene]\nkind = \"flexible_surface\"\nstiffness_n_per_m = 2000\n\n[combiner]\nmethod = \"eq26\"\nmax_age = 2\nmax_stall = 25\nblend_s = 0.3\ndamping = 0.0\nstatus_hz = 20\n\n[[task]]\nid = \"w\"\npriority = 1\ntype = \"wrench\"\ngain = 2.5\n[task.subspace]\naxes = [0]\n[task.desired]\nbase = [8.0]\nin = \"subspace\"\n\n[[task]]\nid = \"j\"\npriority = 2\ntype = \"joint_position\"\ngain = 0.6\n[task.desired]\nbase = 0.0\n";
+
+    /// Every value a component would refuse at its start is refused by the deploy check
+    /// (which starts nothing: no router, no bus), as `file:line: key: reason` with the
+    /// deploy file's line of the key and the key dotted from its root. Each case: the
+    /// line(s) replaced, their replacement, the text on the line the error must name,
+    /// the key and a piece of the reason.
+    #[test]
+    fn every_value_a_component_refuses_is_refused_with_its_line_and_key() {
+        let d = Deploy::parse("t.toml", FULL).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!((d.max_stall, d.damping, d.status_hz), (Some(25), Some(0.0), Some(20.0)));
+        let q0 = "q0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2, 0.0]";
+        let stiffness = "stiffness = [400, 400, 400, 400, 400, 400, 400]";
+        let scene = "kind = \"flexible_surface\"\nstiffness_n_per_m = 2000";
+        #[rustfmt::skip]
+        let cases: &[(&str, &str, &str, &str, &str)] = &[
+            // The hardware: its start, the rules' bounds, the controller, the scene.
+            (q0, "q0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2, 3.1]", "q0 =", "hardware.q0", "entry 6: 3.1 is outside the limits"),
+            (q0, "q0 = [0.0, 2.2, 0.0, 1.0, 0.0, 0.2, 0.0]", "q0 =", "hardware.q0", "entry 1: 2.2 is outside the limits"),
+            (q0, "q0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2]", "q0 =", "hardware.q0", "has 6 entries, the robot 7 joints"),
+            (q0, "q0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2, nan]", "q0 =", "hardware.q0", "entry 6: NaN is not a finite number"),
+            (q0, "q0 = \"home\"", "q0 =", "hardware.q0", "invalid type"),
+            ("watchdog = 5", "watchdog = -1", "watchdog", "hardware.watchdog", "expected a whole number ≥ 0, found -1"),
+            ("watchdog = 5", "watchdog = 1.5", "watchdog", "hardware.watchdog", "expected a whole number ≥ 0"),
+            ("max_lag = 2", "max_lag = -2", "max_lag", "hardware.max_lag", "expected a whole number ≥ 0, found -2"),
+            ("max_step_rad = 0.02", "max_step_rad = -0.1", "max_step_rad", "hardware.max_step_rad", "must be a positive number"),
+            ("max_step_rad = 0.02", "max_step_rad = 0", "max_step_rad", "hardware.max_step_rad", "must be a positive number"),
+            ("max_step_rad = 0.02", "max_step_rad = nan", "max_step_rad", "hardware.max_step_rad", "must be a positive number"),
+            ("max_qdot_v = 2.0", "max_qdot_v = 0", "max_qdot_v", "hardware.max_qdot_v", "0 is not a positive finite bound"),
+            ("max_qdot_v = 2.0", "max_qdot_v = [1, 2]", "max_qdot_v", "hardware.max_qdot_v", "needs 1 or 7 values"),
+            ("max_qdot_v = 2.0", "max_qdot_v = \"fast\"", "max_qdot_v", "hardware.max_qdot_v", "did not match"),
+            ("max_qddot_v = [100, 100, 100, 100, 100, 100, 100]", "max_qddot_v = [100, 100, 100, -1, 100, 100, 100]", "max_qddot_v", "hardware.max_qddot_v", "entry 3: -1 is not a positive finite bound"),
+            ("max_qddot_v = [100, 100, 100, 100, 100, 100, 100]", "max_qddot_v = inf", "max_qddot_v", "hardware.max_qddot_v", "inf is not a positive finite bound"),
+            ("rate_hz = 500", "rate_hz = 0", "rate_hz", "hardware.controller.rate_hz", "must be a positive number of Hz"),
+            ("rate_hz = 500", "rate_hz = inf", "rate_hz", "hardware.controller.rate_hz", "must be a positive number of Hz"),
+            ("rate_hz = 500", "substeps = 0", "substeps", "hardware.controller.substeps", "at least 1"),
+            (stiffness, "stiffness = [400, 400, -400, 400, 400, 400, 400]", "stiffness", "hardware.controller.stiffness", "entry 2: -400 is not a finite number ≥ 0"),
+            (stiffness, "stiffness = [400, 400, 400, 400, 400, 400]", "stiffness", "hardware.controller.stiffness", "has 6 entries, the robot 7 joints"),
+            (stiffness, "stiffness = 400", "stiffness", "hardware.controller.stiffness", "invalid type"),
+            ("rate_hz = 500", "damping = [1, 1, 1, 1, 1, 1, -1]", "damping =", "hardware.controller.damping", "entry 6: -1 is not a finite number ≥ 0"),
+            ("damping_ratio = [0.7, 0.7, 0.7, 0.7, 0.7, 0.7, 0.7]", "damping_ratio = [0.7, 0.7]", "damping_ratio", "hardware.controller.damping_ratio", "has 2 entries"),
+            ("rate_hz = 500", "gravity_model_error = -1", "gravity_model_error", "hardware.controller.gravity_model_error", "above -1"),
+            ("rate_hz = 500", "tool_mass_kg = -0.5", "tool_mass_kg", "hardware.controller.tool_mass_kg", "non-negative"),
+            ("rate_hz = 500", "base_pose = { xyz = [0, 0, nan] }", "base_pose", "hardware.controller.base_pose.xyz", "must be finite"),
+            ("rate_hz = 500", "bogus = 1", "bogus", "hardware.controller.bogus", "unknown field"),
+            (scene, "kind = \"flexible_surface\"\nstiffness_n_per_m = -5", "stiffness_n_per_m", "hardware.scene.stiffness_n_per_m", "must be positive, got -5"),
+            (scene, "kind = \"table\"\nsize = [0.8, 0]", "size", "hardware.scene.size", "must be positive, got 0"),
+            // A default at fault is placed at the table that would hold it.
+            (scene, "kind = \"paper\"\npen_radius = 0.1", "[hardware.scene]", "hardware.scene.pen_length", "must exceed the pen's diameter"),
+            (scene, "kind = \"obstacle\"\nsurface = { name = \"obstacle\" }", "surface", "hardware.scene.surface.name", "different names"),
+            (scene, "kind = \"door\"\nhinge_axis = [0, 1, 0]", "hinge_axis", "hardware.scene.hinge_axis", "orthogonal to base y"),
+            (scene, "kind = \"door\"\ngrasp = { linear_stiffness = 0 }", "grasp", "hardware.scene.grasp.linear_stiffness", "must be positive"),
+            (scene, "kind = \"door\"\nhandle_position = [0.5, 0.0, 0.5]", "handle_position", "hardware.scene.handle_position", "from the tool at q0"),
+            (scene, "kind = \"drawer\"\naxis = [0, 0, 0]", "axis", "hardware.scene.axis", "non-zero finite vector"),
+            (scene, "kind = \"person_push\"\nlink = 8", "link", "hardware.scene.link", "must be 1..=7, got 8"),
+            (scene, "kind = \"swimming_pool\"", "kind", "hardware.scene.kind", "unknown variant"),
+            // The combiner.
+            ("method = \"eq26\"", "method = \"eq99\"", "method", "combiner.method", "unknown method 'eq99'"),
+            ("max_age = 2", "max_age = -1", "max_age", "combiner.max_age", "-1: expected a number of cycles ≥ 0"),
+            ("max_stall = 25", "max_stall = -3", "max_stall", "combiner.max_stall", "-3: expected a number of cycles ≥ 0"),
+            ("blend_s = 0.3", "blend_s = -0.1", "blend_s", "combiner.blend_s", "not a non-negative number"),
+            ("damping = 0.0", "damping = -1.0", "damping = -1", "combiner.damping", "not a non-negative number"),
+            ("status_hz = 20", "status_hz = 5", "status_hz", "combiner.status_hz", "below 10"),
+            // The tasks: a missing key is placed at the task's [[task]] header.
+            ("type = \"wrench\"\n", "", "[[task]]", "task.w.type", "missing (required)"),
+            ("id = \"w\"\n", "", "[[task]]", "task[0].id", "missing (required)"),
+            ("gain = 2.5", "gain = -1", "gain = -1", "task.w.gain", "not a positive number"),
+            ("priority = 2", "priority = 0", "priority = 0", "task.j.priority", "not a priority"),
+            ("type = \"joint_position\"", "type = \"joint_speed\"", "joint_speed", "task.j.type", "unknown task type"),
+            ("id = \"j\"", "id = \"w\"", "id = \"w\"\npriority = 2", "task.w.id", "used twice"),
+        ];
+        for &(old, new, marker, key, reason) in cases {
+            assert!(FULL.contains(old), "{old}");
+            let text = FULL.replacen(old, new, 1);
+            let line = line_of(&text, text.find(marker).unwrap_or_else(|| panic!("{marker}")));
+            let e = Deploy::parse("t.toml", &text).err().unwrap_or_else(|| panic!("{new}: accepted"));
+            let prefix = format!("t.toml:{line}: {key}: ");
+            assert!(e.starts_with(&prefix) && e.contains(reason), "{new}: expected {prefix}…{reason}…, got\n{e}");
+        }
+    }
+
+    /// The checks refuse none of the shipped sets.
+    #[test]
+    fn every_deploy_set_passes_the_check() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                Deploy::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 10, "{n} sets in {}", dir.display());
     }
 
     #[test]

@@ -63,8 +63,8 @@ impl Tracker {
     /// A tracker for a set whose scene is a door or a drawer (`None` otherwise).
     /// `hardware_text` is the set's `[hardware]` section, `model` its robot's model.
     pub fn for_set(hardware_text: &str, model: &strata_core::RobotModel, estimator: Option<String>, duration: f64) -> Result<Option<Tracker>, String> {
-        let node = strata_lwr_sim::node::NodeConfig::parse(hardware_text)?;
-        let sim = node.sim_config()?;
+        let node = strata_lwr_sim::node::NodeConfig::parse(hardware_text).map_err(|e| e.to_string())?;
+        let sim = node.sim_config().map_err(|e| e.to_string())?;
         let (object, revolute) = match &node.scene {
             SceneConfig::Door(d) => (d.name.clone(), true),
             SceneConfig::Drawer(d) => (d.name.clone(), false),

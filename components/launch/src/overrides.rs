@@ -212,12 +212,12 @@ mod tests {
     fn errors_name_the_set_or_the_files_line() {
         let e = apply(SET, &["task.j.gain=\"big\"".into()]).unwrap();
         let err = crate::deploy::Deploy::parse("s.toml", &e.text).map_err(|x| e.map_error("s.toml", &x)).unwrap_err();
-        assert!(err.starts_with("s.toml: --set task.j.gain=\"big\": gain:"), "{err}");
+        assert!(err.starts_with("s.toml: --set task.j.gain=\"big\": task.j.gain:"), "{err}");
         // An inserted line shifts the text; errors elsewhere still name the file's line.
         let bad = SET.replace("priority = 2", "priority = \"second\"");
         let e = apply(&bad, &["hardware.watchdog=7".into()]).unwrap();
         let err = crate::deploy::Deploy::parse("s.toml", &e.text).map_err(|x| e.map_error("s.toml", &x)).unwrap_err();
-        assert!(err.starts_with("s.toml:22: priority:"), "{err}");
+        assert!(err.starts_with("s.toml:22: task.j.priority:"), "{err}");
         let err = apply(SET, &["task.nope.gain=1".into()]).err().unwrap();
         assert!(err.contains("task.nope") && err.contains("j, w"), "{err}");
         assert!(apply(SET, &["gain".into()]).is_err());

@@ -22,6 +22,7 @@
 //! Everything is deterministic: the same configuration and the same sequence of q_v give
 //! bit-identical results (no wall clock, no randomness, single-threaded rapier).
 
+pub mod config;
 pub mod node;
 pub mod scene;
 
@@ -34,6 +35,7 @@ use serde::Deserialize;
 use std::fmt;
 use strata_core::kinematics::{forward_kinematics, gravity_torques, joint_space_inertia, Placements};
 use strata_core::model::{JointKind, RobotModel};
+pub use strata_runtime::Problem;
 
 /// Number of joints of the LWR-IV.
 pub const LWR_DOF: usize = 7;
@@ -160,13 +162,14 @@ impl SimConfig {
         1.0 / self.rate_hz
     }
 
-    fn check(&self, n: usize) -> Result<(), SimError> {
-        let err = |s: String| Err(SimError(s));
+    /// What the simulator refuses in a configuration for a robot of `n` joints, the scene
+    /// included (its keys under `scene.`); [`LwrSim::from_urdf`] refuses the same.
+    pub fn check(&self, n: usize) -> Result<(), Problem> {
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
-            return err(format!("rate_hz must be positive, got {}", self.rate_hz));
+            return Err(Problem::new("rate_hz", format!("must be a positive number of Hz, got {}", self.rate_hz)));
         }
         if self.substeps == 0 {
-            return err("substeps must be at least 1".into());
+            return Err(Problem::new("substeps", "must be at least 1"));
         }
         let mut vectors: Vec<(&str, &[f64])> = vec![("stiffness", &self.stiffness), ("damping_ratio", &self.damping_ratio), ("armature", &self.armature)];
         if let Some(d) = &self.damping {
@@ -178,22 +181,43 @@ impl SimConfig {
         }
         for (name, v) in vectors {
             if v.len() != n {
-                return err(format!("{name} has {} entries, the robot {n} joints", v.len()));
+                return Err(Problem::new(name, format!("has {} entries, the robot {n} joints", v.len())));
             }
-            if v.iter().any(|x| !x.is_finite() || *x < 0.0) {
-                return err(format!("{name} must be finite and non-negative: {v:?}"));
+            if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !(x.is_finite() && **x >= 0.0)) {
+                return Err(Problem::new(name, format!("entry {i}: {x} is not a finite number ≥ 0")));
             }
         }
         if !(self.gravity_model_error.is_finite() && self.gravity_model_error > -1.0) {
-            return err(format!("gravity_model_error must be finite and above -1, got {}", self.gravity_model_error));
+            return Err(Problem::new("gravity_model_error", format!("must be finite and above -1, got {}", self.gravity_model_error)));
         }
         if !(self.tool_mass_kg.is_finite() && self.tool_mass_kg >= 0.0) {
-            return err(format!("tool_mass_kg must be finite and non-negative, got {}", self.tool_mass_kg));
+            return Err(Problem::new("tool_mass_kg", format!("must be finite and non-negative, got {}", self.tool_mass_kg)));
         }
-        if self.gravity.iter().chain(&self.base_pose.xyz).chain(&self.base_pose.rpy).any(|x| !x.is_finite()) {
-            return err("gravity and base_pose must be finite".into());
+        for (name, v) in [("gravity", &self.gravity), ("base_pose.xyz", &self.base_pose.xyz), ("base_pose.rpy", &self.base_pose.rpy)] {
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(Problem::new(name, format!("must be finite, got {v:?}")));
+            }
         }
-        Ok(())
+        self.scene.check(n).map_err(|p| p.under("scene"))
+    }
+}
+
+/// What the simulator refuses in a start configuration `q0` of a robot of `n` joints.
+pub fn check_q0(q0: &[f64], n: usize) -> Result<(), Problem> {
+    if q0.len() != n {
+        return Err(Problem::new("q0", format!("has {} entries, the robot {n} joints", q0.len())));
+    }
+    match q0.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        Some((i, x)) => Err(Problem::new("q0", format!("entry {i}: {x} is not a finite number"))),
+        None => Ok(()),
+    }
+}
+
+/// What the simulator refuses in a robot: any joint but a revolute one.
+pub fn check_joints(model: &RobotModel) -> Result<(), Problem> {
+    match model.joints.iter().find(|j| j.kind != JointKind::Revolute) {
+        Some(j) => Err(Problem::new("urdf", format!("joint {} is not revolute: only revolute joints are simulated", j.name))),
+        None => Ok(()),
     }
 }
 
@@ -208,6 +232,12 @@ impl fmt::Display for SimError {
 }
 
 impl std::error::Error for SimError {}
+
+impl From<Problem> for SimError {
+    fn from(p: Problem) -> Self {
+        SimError(p.to_string())
+    }
+}
 
 /// What one controller tick produced: the state at the end of the tick.
 #[derive(Debug, Clone, PartialEq)]
@@ -285,12 +315,8 @@ impl LwrSim {
         let model = RobotModel::from_urdf_str(urdf, None, Some(tool)).map_err(|e| SimError(e.to_string()))?;
         let n = model.dof();
         config.check(n)?;
-        if q0.len() != n || q0.iter().any(|x| !x.is_finite()) {
-            return Err(SimError(format!("q0 must hold {n} finite values, got {q0:?}")));
-        }
-        if model.joints.iter().any(|j| j.kind != JointKind::Revolute) {
-            return Err(SimError("only revolute joints are simulated".into()));
-        }
+        check_q0(q0, n)?;
+        check_joints(&model)?;
         let mount = config.base_pose.isometry();
         let gravity_world = Vector3::from(config.gravity);
         let gravity_base = mount.rotation.inverse() * gravity_world;

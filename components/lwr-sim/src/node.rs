@@ -14,8 +14,7 @@
 //! All poses, Jacobians and wrenches in State are in the robot's base frame (the URDF
 //! root), the frame strata-core works in.
 
-use crate::{LwrSim, SimConfig, Step};
-use serde::Deserialize;
+use crate::{LwrSim, Step};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Condvar, Mutex};
@@ -27,6 +26,7 @@ use strata_hardware::{HardwareRules, RulesConfig, TickSchedule};
 use strata_runtime::{stop_flag, BusArgs, Exit};
 use strata_schemas::{Command, ContactTruth, Matrix, Model, ObjectJointTruth, Pose, State, Truth};
 
+pub use crate::config::{NodeConfig, PerJoint, RobotDescription};
 pub use strata_hardware::{check_command, Refusal};
 
 /// Options of `strata lwr-sim`.
@@ -47,175 +47,6 @@ pub struct Args {
     /// Id of this hardware in its liveliness token.
     #[arg(long, default_value = "lwr-sim")]
     pub id: String,
-}
-
-/// The node's config file.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct NodeConfig {
-    /// The robot's URDF file; a relative path is taken from the directory of the config
-    /// file (the deploy file's, under `strata run`). Default: the LWR-IV Strata ships
-    /// (deploy/robots/kuka_lwr4.urdf, embedded in the binary).
-    #[serde(default)]
-    pub urdf: Option<PathBuf>,
-    /// The tool link of that URDF, whose pose, Jacobian and wrench State reports (default:
-    /// the URDF's deepest link).
-    #[serde(default)]
-    pub tool_link: Option<String>,
-    /// Initial joint positions, rad (default: the scene's suggested start).
-    #[serde(default)]
-    pub q0: Option<Vec<f64>>,
-    /// Ticks without a valid command that are tolerated; one more and the node holds its q_v
-    /// (default 5: 10 ms at 500 Hz).
-    #[serde(default = "default_watchdog")]
-    pub watchdog: u32,
-    /// Largest accepted |q_v(k+1) − q_v(k)| per joint, rad: a larger step is refused.
-    #[serde(default = "default_max_step")]
-    pub max_step_rad: f64,
-    /// Realtime: a Command is applied only if it answers the newest State or one at most
-    /// this many ticks older (default 2).
-    #[serde(default = "default_max_lag")]
-    pub max_lag: u64,
-    /// Bound on the set point's velocity |q̇_v| per joint, rad/s: one number for every
-    /// joint or one per joint (default: the URDF's joint velocity limits, for the LWR-IV
-    /// its published axis speeds). A faster set point is limited to it and flagged
-    /// SETPOINT_LIMITED.
-    #[serde(default)]
-    pub max_qdot_v: Option<PerJoint>,
-    /// Bound on the set point's acceleration |q̈_v| per joint, rad/s²: one number or one per
-    /// joint (default 100).
-    #[serde(default = "default_max_qddot_v")]
-    pub max_qddot_v: PerJoint,
-    /// The built-in controller and the plant ([`SimConfig`]; its scene comes from
-    /// `[scene]`).
-    #[serde(default)]
-    pub controller: SimConfig,
-    /// The scene (`kind = "free_space"` etc.).
-    #[serde(default)]
-    pub scene: crate::SceneConfig,
-}
-
-fn default_watchdog() -> u32 {
-    5
-}
-fn default_max_step() -> f64 {
-    0.02
-}
-fn default_max_lag() -> u64 {
-    2
-}
-fn default_max_qddot_v() -> PerJoint {
-    PerJoint::All(100.0)
-}
-
-/// A bound given for every joint at once or joint by joint.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(untagged)]
-pub enum PerJoint {
-    /// The same value for every joint.
-    All(f64),
-    /// One value per joint, in chain order.
-    Each(Vec<f64>),
-}
-
-impl PerJoint {
-    /// The value of each of `n` joints; `None` when a list has the wrong length.
-    pub fn per_joint(&self, n: usize) -> Option<Vec<f64>> {
-        match self {
-            PerJoint::All(v) => Some(vec![*v; n]),
-            PerJoint::Each(v) => (v.len() == n).then(|| v.clone()),
-        }
-    }
-}
-
-impl Default for NodeConfig {
-    fn default() -> Self {
-        NodeConfig {
-            urdf: None,
-            tool_link: None,
-            q0: None,
-            watchdog: default_watchdog(),
-            max_step_rad: default_max_step(),
-            max_lag: default_max_lag(),
-            max_qdot_v: None,
-            max_qddot_v: default_max_qddot_v(),
-            controller: SimConfig::default(),
-            scene: crate::SceneConfig::default(),
-        }
-    }
-}
-
-impl NodeConfig {
-    /// Reads a config file; errors name the file and the line.
-    pub fn load(path: &std::path::Path) -> Result<Self, Exit> {
-        let text = std::fs::read_to_string(path).map_err(|e| Exit::Input(format!("{}: {e}", path.display())))?;
-        Self::parse(&text).map_err(|e| Exit::Input(format!("{}{e}", path.display())))
-    }
-
-    /// Parses config text; the error starts with ":LINE: " where toml gives a place.
-    pub fn parse(text: &str) -> Result<Self, String> {
-        toml::from_str::<NodeConfig>(text).map_err(|e| toml_error(text, &e))
-    }
-
-    /// The robot this hardware is: its URDF text (read from `urdf`, relative to `dir`, or
-    /// the bundled LWR-IV) and its tool link. The error names the file.
-    pub fn robot(&self, dir: &std::path::Path) -> Result<RobotDescription, String> {
-        match &self.urdf {
-            None => Ok(RobotDescription {
-                urdf: strata_robots::KUKA_LWR4_URDF.to_owned(),
-                source: strata_robots::KUKA_LWR4_FILE.to_owned(),
-                tool_link: self.tool_link.clone(),
-            }),
-            Some(file) => {
-                let path = if file.is_absolute() { file.clone() } else { dir.join(file) };
-                let urdf = std::fs::read_to_string(&path).map_err(|e| format!("urdf {}: {e}", path.display()))?;
-                Ok(RobotDescription { urdf, source: path.display().to_string(), tool_link: self.tool_link.clone() })
-            }
-        }
-    }
-
-    /// The simulator configuration: `[controller]` with `[scene]` as its scene. Parsing
-    /// already checked every field with its line; `[controller]` must not hold a scene.
-    pub fn sim_config(&self) -> Result<SimConfig, String> {
-        if self.controller.scene != crate::SceneConfig::default() {
-            return Err(": [controller]: the scene goes in its own [scene] table".into());
-        }
-        let mut config = self.controller.clone();
-        config.scene = self.scene.clone();
-        Ok(config)
-    }
-}
-
-/// A robot as the hardware's config names it (see [`NodeConfig::robot`]).
-#[derive(Debug, Clone, PartialEq)]
-pub struct RobotDescription {
-    /// The URDF text.
-    pub urdf: String,
-    /// Where it came from (a path, or the bundled file's name), for messages.
-    pub source: String,
-    /// The tool link; `None` = the URDF's deepest link.
-    pub tool_link: Option<String>,
-}
-
-impl RobotDescription {
-    /// The kinematic model of the chain from the URDF's root to the tool link.
-    pub fn model(&self) -> Result<RobotModel, String> {
-        RobotModel::from_urdf_str(&self.urdf, None, self.tool_link.as_deref()).map_err(|e| match (&e, &self.tool_link) {
-            (strata_core::model::ModelError::UnknownLink(l), Some(tool)) if l == tool => format!("tool_link = \"{tool}\": {}: {e}", self.source),
-            _ => format!("{}: {e}", self.source),
-        })
-    }
-}
-
-/// "file:LINE: message" from a toml error.
-fn toml_error(text: &str, e: &toml::de::Error) -> String {
-    match e.span() {
-        Some(span) => {
-            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
-            format!(":{line}: {}", e.message())
-        }
-        None => format!(": {}", e.message()),
-    }
 }
 
 /// The F/T wrench of a tick in the robot's base frame (the simulator reports it in the
@@ -276,10 +107,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         None => NodeConfig::default(),
     };
     let source = args.config.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "default config".into());
-    let sim_config = config.sim_config().map_err(|e| Exit::Input(format!("{source}{e}")))?;
-    if config.max_step_rad.is_nan() || config.max_step_rad <= 0.0 {
-        return Err(Exit::Input(format!("{source}: max_step_rad {} must be positive", config.max_step_rad)));
-    }
+    let sim_config = config.sim_config().map_err(|e| Exit::Input(format!("{source}: {e}")))?;
     if let Some(d) = args.duration {
         if !(d > 0.0 && d.is_finite()) {
             return Err(Exit::Input(format!("--duration {d} must be a positive number of seconds")));
@@ -290,6 +118,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let config_dir = args.config.as_ref().and_then(|p| p.parent()).map(|p| p.to_path_buf()).unwrap_or_default();
     let robot = config.robot(&config_dir).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
     let robot_model = robot.model().map_err(|e| Exit::Input(format!("{source}: {e}")))?;
+    config.check_file(&robot_model, args.config.as_deref())?;
     let tool_link = robot_model.frames[robot_model.tip].name.clone();
     let mut sim = LwrSim::from_urdf(&robot.urdf, &tool_link, sim_config, &q0).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
     let stop = stop_flag()?;

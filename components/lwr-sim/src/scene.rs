@@ -26,6 +26,7 @@ use rapier3d::utils::OrthonormalBasis;
 use serde::{Deserialize, Serialize};
 
 use crate::SimError;
+use strata_runtime::Problem;
 
 /// A start configuration for the front scenes: flange at (0.55, 0, 0.6) m in the base
 /// frame, tool z axis along +x (q2 = −13.7°, q4 = 91.0°, q6 = 14.7°; the elbow up).
@@ -578,28 +579,161 @@ fn from_rapier(v: Vector) -> Vector3<f64> {
     Vector3::new(v.x as f64, v.y as f64, v.z as f64)
 }
 
-fn unit(a: [f64; 3], what: &str) -> Result<Vector3<f64>, SimError> {
+fn unit(a: [f64; 3], key: &str) -> Result<Vector3<f64>, Problem> {
     let v = v3(a);
     let n = v.norm();
     if !(n.is_finite() && n > 1e-9) {
-        return Err(SimError(format!("{what} must be a non-zero finite vector, got {a:?}")));
+        return Err(Problem::new(key, format!("must be a non-zero finite vector, got {a:?}")));
     }
     Ok(v / n)
 }
 
-fn positive(x: f64, what: &str) -> Result<(), SimError> {
+fn positive(x: f64, key: &str) -> Result<(), Problem> {
     if x.is_finite() && x > 0.0 {
         Ok(())
     } else {
-        Err(SimError(format!("{what} must be positive, got {x}")))
+        Err(Problem::new(key, format!("must be positive, got {x}")))
     }
 }
 
-fn non_negative(x: f64, what: &str) -> Result<(), SimError> {
+fn non_negative(x: f64, key: &str) -> Result<(), Problem> {
     if x.is_finite() && x >= 0.0 {
         Ok(())
     } else {
-        Err(SimError(format!("{what} must be finite and non-negative, got {x}")))
+        Err(Problem::new(key, format!("must be finite and non-negative, got {x}")))
+    }
+}
+
+fn finite(v: &[f64], key: &str) -> Result<(), Problem> {
+    if v.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(Problem::new(key, format!("must be finite, got {v:?}")))
+    }
+}
+
+impl SceneConfig {
+    /// What the scene refuses in its config for a robot of `n` links (keys relative to the
+    /// `[scene]` table). Building it ([`LwrSim::from_urdf`]) checks this first; the one
+    /// fact that needs the arm at its start, where a handle is, is
+    /// [`SceneConfig::check_start`].
+    ///
+    /// [`LwrSim::from_urdf`]: crate::LwrSim::from_urdf
+    pub fn check(&self, n: usize) -> Result<(), Problem> {
+        match self {
+            SceneConfig::FreeSpace => Ok(()),
+            SceneConfig::FlexibleSurface(c) => c.check(),
+            SceneConfig::Table(p) => p.check(),
+            SceneConfig::Paper(p) => {
+                positive(p.pen_length, "pen_length")?;
+                positive(p.pen_radius, "pen_radius")?;
+                if p.pen_radius * 2.0 > p.pen_length {
+                    return Err(Problem::new("pen_length", "must exceed the pen's diameter"));
+                }
+                p.plane.check().map_err(|e| e.under("plane"))
+            }
+            SceneConfig::Obstacle(o) => {
+                for x in o.half_extents {
+                    positive(x, "half_extents")?;
+                }
+                non_negative(o.friction, "friction")?;
+                finite(&[o.appear_at_s], "appear_at_s")?;
+                if let Some(s) = &o.surface {
+                    if s.name == o.name {
+                        return Err(Problem::new("surface.name", "the obstacle and its surface need different names"));
+                    }
+                    s.check().map_err(|e| e.under("surface"))?;
+                }
+                if let Some(f) = &o.flexible_surface {
+                    if f.name == o.name || o.surface.as_ref().is_some_and(|s| s.name == f.name) {
+                        return Err(Problem::new("flexible_surface.name", "the obstacle and its surfaces need different names"));
+                    }
+                    f.check().map_err(|e| e.under("flexible_surface"))?;
+                }
+                Ok(())
+            }
+            SceneConfig::Door(d) => {
+                if unit(d.hinge_axis, "hinge_axis")?.dot(&Vector3::y()).abs() > 1e-6 {
+                    return Err(Problem::new("hinge_axis", "must be orthogonal to base y"));
+                }
+                positive(d.radius_m, "radius_m")?;
+                non_negative(d.stiffness_nm_per_rad, "stiffness_nm_per_rad")?;
+                non_negative(d.damping_nm_s_per_rad, "damping_nm_s_per_rad")?;
+                positive(d.max_angle_rad, "max_angle_rad")?;
+                positive(d.mass_kg, "mass_kg")?;
+                finite(&d.handle_position.unwrap_or_default(), "handle_position")?;
+                d.grasp.check().map_err(|e| e.under("grasp"))
+            }
+            SceneConfig::Drawer(d) => {
+                unit(d.axis, "axis")?;
+                positive(d.travel_m, "travel_m")?;
+                non_negative(d.friction_n, "friction_n")?;
+                non_negative(d.damping_n_s_per_m, "damping_n_s_per_m")?;
+                positive(d.mass_kg, "mass_kg")?;
+                finite(&d.handle_position.unwrap_or_default(), "handle_position")?;
+                d.grasp.check().map_err(|e| e.under("grasp"))
+            }
+            SceneConfig::PersonPush(p) => {
+                if !(1..=n).contains(&p.link) {
+                    return Err(Problem::new("link", format!("must be 1..={n}, got {}", p.link)));
+                }
+                unit(p.direction, "direction")?;
+                non_negative(p.magnitude_n, "magnitude_n")?;
+                non_negative(p.duration_s, "duration_s")?;
+                non_negative(p.ramp_s, "ramp_s")?;
+                finite(&[p.start_s], "start_s")?;
+                finite(&p.point, "point")
+            }
+        }
+    }
+
+    /// What the scene refuses in the arm's start: a door's or drawer's `handle_position`
+    /// more than 5 mm from the tool at q0 (`tool`, world frame; `mount` the base pose).
+    pub fn check_start(&self, mount: &Isometry3<f64>, tool: &Isometry3<f64>) -> Result<(), Problem> {
+        let expected = match self {
+            SceneConfig::Door(d) => d.handle_position,
+            SceneConfig::Drawer(d) => d.handle_position,
+            _ => None,
+        };
+        if let Some(h) = expected {
+            let p = mount * nalgebra::Point3::from(v3(h));
+            let d = (p.coords - tool.translation.vector).norm();
+            if d.is_nan() || d > 5e-3 {
+                return Err(Problem::new("handle_position", format!("{h:?} is {d:.3} m from the tool at q0: the handle must be grasped at the start")));
+            }
+        }
+        Ok(())
+    }
+}
+
+impl FlexibleSurface {
+    fn check(&self) -> Result<(), Problem> {
+        positive(self.stiffness_n_per_m, "stiffness_n_per_m")?;
+        non_negative(self.damping_n_s_per_m, "damping_n_s_per_m")?;
+        positive(self.mass_kg, "mass_kg")?;
+        positive(self.radius_m, "radius_m")?;
+        non_negative(self.friction, "friction")?;
+        finite(&self.position, "position")
+    }
+}
+
+impl Plane {
+    fn check(&self) -> Result<(), Problem> {
+        unit(self.normal, "normal")?;
+        positive(self.size[0], "size")?;
+        positive(self.size[1], "size")?;
+        positive(self.thickness, "thickness")?;
+        non_negative(self.friction, "friction")?;
+        finite(&self.position, "position")
+    }
+}
+
+impl Grasp {
+    fn check(&self) -> Result<(), Problem> {
+        positive(self.linear_stiffness, "linear_stiffness")?;
+        positive(self.angular_stiffness, "angular_stiffness")?;
+        non_negative(self.linear_damping, "linear_damping")?;
+        non_negative(self.angular_damping, "angular_damping")
     }
 }
 
@@ -638,7 +772,8 @@ impl Scene {
     }
 
     /// Builds `config` into `world`. `mount` is the base pose, `robot_bodies` every body
-    /// of the arm, `tool` the tool link's body, `links[i]` the body of link i + 1.
+    /// of the arm, `tool` the tool link's body, `links[i]` the body of link i + 1. Refuses what
+    /// [`SceneConfig::check`] and [`SceneConfig::check_start`] refuse.
     pub(crate) fn build(
         config: &SceneConfig,
         world: &mut PhysicsWorld,
@@ -647,6 +782,7 @@ impl Scene {
         tool: RigidBodyHandle,
         links: &[RigidBodyHandle],
     ) -> Result<Scene, SimError> {
+        config.check(links.len())?;
         let mut scene = Scene {
             config: config.clone(),
             objects: Vec::new(),
@@ -664,11 +800,6 @@ impl Scene {
             SceneConfig::FlexibleSurface(c) => scene.add_flexible_surface(world, mount, c)?,
             SceneConfig::Table(p) => scene.add_plane(world, mount, p)?,
             SceneConfig::Paper(p) => {
-                positive(p.pen_length, "pen_length")?;
-                positive(p.pen_radius, "pen_radius")?;
-                if p.pen_radius * 2.0 > p.pen_length {
-                    return Err(SimError("pen_length must exceed the pen's diameter".into()));
-                }
                 scene.add_plane(world, mount, &p.plane)?;
                 // A massless capsule along the tool z axis, its rounded tip at pen_length.
                 let half = p.pen_length / 2.0 - p.pen_radius;
@@ -679,13 +810,6 @@ impl Scene {
                 world.colliders.insert_with_parent(pen, tool, &mut world.bodies);
             }
             SceneConfig::Obstacle(o) => {
-                positive(o.half_extents[0], "half_extents")?;
-                positive(o.half_extents[1], "half_extents")?;
-                positive(o.half_extents[2], "half_extents")?;
-                non_negative(o.friction, "friction")?;
-                if !o.appear_at_s.is_finite() {
-                    return Err(SimError("appear_at_s must be finite".into()));
-                }
                 let pose = Isometry3::from_parts(Translation3::from(point(o.position).coords), rot);
                 let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
                 let [hx, hy, hz] = o.half_extents;
@@ -698,31 +822,15 @@ impl Scene {
                 obj.appear_at = Some(o.appear_at_s);
                 scene.objects.push(obj);
                 if let Some(s) = &o.surface {
-                    if s.name == o.name {
-                        return Err(SimError("the obstacle and its surface need different names".into()));
-                    }
                     scene.add_plane(world, mount, s)?;
                 }
                 if let Some(f) = &o.flexible_surface {
-                    if f.name == o.name || o.surface.as_ref().is_some_and(|s| s.name == f.name) {
-                        return Err(SimError("the obstacle and its surfaces need different names".into()));
-                    }
                     scene.add_flexible_surface(world, mount, f)?;
                 }
             }
             SceneConfig::Door(d) => {
-                let axis = rot * unit(d.hinge_axis, "hinge_axis")?;
-                let y = rot * Vector3::y();
-                if axis.dot(&y).abs() > 1e-6 {
-                    return Err(SimError("hinge_axis must be orthogonal to base y".into()));
-                }
-                positive(d.radius_m, "radius_m")?;
-                non_negative(d.stiffness_nm_per_rad, "stiffness_nm_per_rad")?;
-                non_negative(d.damping_nm_s_per_rad, "damping_nm_s_per_rad")?;
-                positive(d.max_angle_rad, "max_angle_rad")?;
-                positive(d.mass_kg, "mass_kg")?;
                 let tool_pose = pose_of(world, tool);
-                check_handle(d.handle_position, mount, &tool_pose)?;
+                config.check_start(mount, &tool_pose)?;
                 let handle = tool_pose.translation.vector;
                 let Hinge { point: hinge, axis: ax, towards_handle: towards } = d.hinge(&rot, &handle)?;
                 let frame = nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
@@ -755,12 +863,8 @@ impl Scene {
             }
             SceneConfig::Drawer(d) => {
                 let axis = rot * unit(d.axis, "axis")?;
-                positive(d.travel_m, "travel_m")?;
-                non_negative(d.friction_n, "friction_n")?;
-                non_negative(d.damping_n_s_per_m, "damping_n_s_per_m")?;
-                positive(d.mass_kg, "mass_kg")?;
                 let tool_pose = pose_of(world, tool);
-                check_handle(d.handle_position, mount, &tool_pose)?;
+                config.check_start(mount, &tool_pose)?;
                 // Drawer frame: origin at the handle at rest, x = the opening direction.
                 let frame = rotation_between(&Vector3::x(), &axis);
                 let pose = Isometry3::from_parts(Translation3::from(tool_pose.translation.vector), frame);
@@ -788,23 +892,8 @@ impl Scene {
                 scene.add_grasp(world, &d.name, body, pose, JointKind::Prismatic, axis, local, &d.grasp)?;
             }
             SceneConfig::PersonPush(p) => {
-                if !(1..=links.len()).contains(&p.link) {
-                    return Err(SimError(format!("link must be 1..={}, got {}", links.len(), p.link)));
-                }
                 let dir = rot * unit(p.direction, "direction")?;
-                non_negative(p.magnitude_n, "magnitude_n")?;
-                non_negative(p.duration_s, "duration_s")?;
-                non_negative(p.ramp_s, "ramp_s")?;
-                if !p.start_s.is_finite() || p.point.iter().any(|x| !x.is_finite()) {
-                    return Err(SimError("start_s and point must be finite".into()));
-                }
                 scene.push = Some((p.clone(), links[p.link - 1], dir));
-            }
-        }
-        let names: Vec<&String> = scene.objects.iter().map(|o| &o.name).collect();
-        for (i, n) in names.iter().enumerate() {
-            if names[..i].contains(n) {
-                return Err(SimError(format!("two scene objects are named {n}")));
             }
         }
         if !scene.objects.is_empty() {
@@ -822,11 +911,6 @@ impl Scene {
     fn add_flexible_surface(&mut self, world: &mut PhysicsWorld, mount: &Isometry3<f64>, c: &FlexibleSurface) -> Result<(), SimError> {
         let rot = mount.rotation;
         let point = |p: [f64; 3]| mount * nalgebra::Point3::from(v3(p));
-        positive(c.stiffness_n_per_m, "stiffness_n_per_m")?;
-        non_negative(c.damping_n_s_per_m, "damping_n_s_per_m")?;
-        positive(c.mass_kg, "mass_kg")?;
-        positive(c.radius_m, "radius_m")?;
-        non_negative(c.friction, "friction")?;
         let x = rot * Vector3::x();
         let centre = point(c.position).coords + x * c.radius_m;
         // The body frame: origin at the sphere's centre, axes = base axes.
@@ -857,10 +941,6 @@ impl Scene {
 
     fn add_plane(&mut self, world: &mut PhysicsWorld, mount: &Isometry3<f64>, p: &Plane) -> Result<(), SimError> {
         let n = mount.rotation * unit(p.normal, "normal")?;
-        positive(p.size[0], "size")?;
-        positive(p.size[1], "size")?;
-        positive(p.thickness, "thickness")?;
-        non_negative(p.friction, "friction")?;
         // Body frame: origin at the face centre, local −x = the outward normal.
         let r = rotation_between(&-Vector3::x(), &n);
         let centre = mount * nalgebra::Point3::from(v3(p.position));
@@ -887,10 +967,6 @@ impl Scene {
         local: Isometry3<f64>,
         g: &Grasp,
     ) -> Result<(), SimError> {
-        positive(g.linear_stiffness, "grasp.linear_stiffness")?;
-        positive(g.angular_stiffness, "grasp.angular_stiffness")?;
-        non_negative(g.linear_damping, "grasp.linear_damping")?;
-        non_negative(g.angular_damping, "grasp.angular_damping")?;
         let mut b = GenericJointBuilder::new(JointAxesMask::empty())
             .local_frame1(to_pose(&local))
             .local_frame2(Pose::IDENTITY)
@@ -1066,17 +1142,6 @@ impl Object {
 fn pose_of_rb(rb: &RigidBody) -> Isometry3<f64> {
     let iso: nalgebra::Isometry3<f32> = (*rb.position()).into();
     iso.cast::<f64>()
-}
-
-fn check_handle(expected: Option<[f64; 3]>, mount: &Isometry3<f64>, tool: &Isometry3<f64>) -> Result<(), SimError> {
-    if let Some(h) = expected {
-        let p = mount * nalgebra::Point3::from(v3(h));
-        let d = (p.coords - tool.translation.vector).norm();
-        if d.is_nan() || d > 5e-3 {
-            return Err(SimError(format!("handle_position {h:?} is {d:.3} m from the tool at q0: the handle must be grasped at the start")));
-        }
-    }
-    Ok(())
 }
 
 fn add6(acc: &mut [f64; 6], f: &Vector3<f64>, m: &Vector3<f64>, dt: f64) {
