@@ -343,7 +343,7 @@ fn set_overrides_reach_the_run_and_bad_ones_name_the_key() {
         .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
-    assert!(err.contains("surface_tracking.toml: --set task.circle.gain=\"fast\": gain:"), "{err}");
+    assert!(err.contains("surface_tracking.toml: --set task.circle.gain=\"fast\": task.circle.gain:"), "{err}");
     let o = strata()
         .args(["run", &repo("deploy/surface_tracking.toml"), "--out", d.join("bad").to_str().unwrap(), "--set", "task.nosuch.gain=1"])
         .output()
