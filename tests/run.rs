@@ -100,7 +100,7 @@ fn broken_task_fails_before_starting_anything() {
     let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on a broken file");
     let err = stderr_of(&d);
     assert_eq!(status.code(), Some(2), "{err}");
-    assert!(err.contains(&format!("broken.toml:{line}: priority:")), "{err}");
+    assert!(err.contains(&format!("broken.toml:{line}: task.joints_zero.priority:")), "{err}");
     assert!(!out.exists(), "something was started or written: {err}");
     // An error only the robot model shows (axis 9 of a 6-D pose) is also caught up front.
     let line = text.lines().position(|l| l.starts_with("axes = [1, 2, 4, 5]")).unwrap() + 1;
@@ -109,7 +109,7 @@ fn broken_task_fails_before_starting_anything() {
     let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on a broken file");
     let err = stderr_of(&d);
     assert_eq!(status.code(), Some(2), "{err}");
-    assert!(err.contains(&format!("broken.toml:{line}: subspace.axes:")), "{err}");
+    assert!(err.contains(&format!("broken.toml:{line}: task.circle.subspace.axes:")), "{err}");
     assert!(!out.exists(), "something was started or written: {err}");
     let _ = std::fs::remove_dir_all(&d);
 }
@@ -204,4 +204,90 @@ fn a_missing_urdf_fails_before_starting_anything() {
     assert!(err.contains("arms/missing.urdf"), "{err}");
     assert!(!out.exists(), "something was started or written: {err}");
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// Every value a component would refuse at its start stops `strata run` with status 2
+/// before anything starts (no child, nothing written), naming the file's line — or the
+/// `--set` that gave the value — and the dotted key.
+#[test]
+fn values_a_component_would_refuse_fail_before_starting_anything() {
+    let d = dir("refusable");
+    let out = d.join("out");
+    let refused = |file: &str, sets: &[&str]| {
+        let mut args = vec![file, "--lockstep", "--out", out.to_str().unwrap()];
+        for s in sets {
+            args.extend(["--set", s]);
+        }
+        let started = Instant::now();
+        let mut run = start_run(&d, &args);
+        let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on a refusable value");
+        let err = stderr_of(&d);
+        assert_eq!(status.code(), Some(2), "{sets:?}: {err}");
+        assert!(!out.exists(), "{sets:?}: something was started or written: {err}");
+        assert!(started.elapsed() < Duration::from_secs(10), "{sets:?}: took {:?}", started.elapsed());
+        err
+    };
+    let set = surface_tracking();
+    #[rustfmt::skip]
+    let cases = [
+        ("hardware.q0=[0.0, 0.0, 0.0, 1.5, 0.0, 0.6, 3.1]", "hardware.q0: entry 6: 3.1 is outside the limits"),
+        ("hardware.q0=[0.0, 0.0, 0.0, 1.5, 0.0, 0.6]", "hardware.q0: has 6 entries, the robot 7 joints"),
+        ("hardware.controller.stiffness=[400, 400, -400, 400, 400, 400, 400]", "hardware.controller.stiffness: entry 2: -400"),
+        ("hardware.controller.rate_hz=0", "hardware.controller.rate_hz: must be a positive number"),
+        ("hardware.max_step_rad=-0.5", "hardware.max_step_rad: must be a positive number"),
+        ("hardware.watchdog=-1", "hardware.watchdog: expected a whole number ≥ 0, found -1"),
+        ("hardware.max_lag=-1", "hardware.max_lag: expected a whole number ≥ 0, found -1"),
+        ("hardware.max_qdot_v=0", "hardware.max_qdot_v: 0 is not a positive finite bound"),
+        ("hardware.max_qddot_v=[1, 2]", "hardware.max_qddot_v: needs 1 or 7 values"),
+        ("hardware.scene.stiffness_n_per_m=-1", "hardware.scene.stiffness_n_per_m: must be positive"),
+        ("combiner.status_hz=5", "combiner.status_hz: 5 is below 10"),
+        ("combiner.damping=-1.0", "combiner.damping: -1 is not a non-negative number"),
+        ("task.circle.gain=-1", "task.circle.gain: -1 is not a positive number"),
+    ];
+    for (kv, reason) in cases {
+        let err = refused(&set, &[kv]);
+        assert!(err.contains(&format!("surface_tracking.toml: --set {kv}: {reason}")), "{kv}: {err}");
+    }
+    // In the file: its line. A task without its type: the line of its [[task]] header.
+    let text = std::fs::read_to_string(&set).unwrap();
+    let file = d.join("bad.toml");
+    let line_of = |t: &str, needle: &str| t.lines().position(|l| l.starts_with(needle)).unwrap() + 1;
+    let bad = text.replace("q0 = [0.0894, -0.6835, -0.0033, 1.4887, 0.1528, 0.6067, 0.0]", "q0 = [0.0894, -0.6835, -0.0033, 1.4887, 0.1528, 0.6067]");
+    std::fs::write(&file, &bad).unwrap();
+    let err = refused(file.to_str().unwrap(), &[]);
+    assert!(err.contains(&format!("bad.toml:{}: hardware.q0: has 6 entries", line_of(&bad, "q0 ="))), "{err}");
+    let bad = text.replace("type = \"pose\"\n", "");
+    std::fs::write(&file, &bad).unwrap();
+    let header = bad.lines().enumerate().filter(|(_, l)| l.starts_with("[[task]]")).nth(1).unwrap().0 + 1;
+    let err = refused(file.to_str().unwrap(), &[]);
+    assert!(err.contains(&format!("bad.toml:{header}: task.circle.type: missing (required)")), "{err}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A hardware that refuses every Command (here: a legal but tiny `max_step_rad`, so that
+/// every real step is too large) never ends a run by itself: in lockstep it waits for an
+/// acceptable Command, in realtime it holds. The launcher ends the run within 2 s of the
+/// first refused Command, status 1, quoting the hardware's refusal.
+#[test]
+fn a_hardware_that_refuses_every_command_ends_the_run_with_status_1() {
+    for mode in ["--lockstep", "--realtime"] {
+        let d = dir(&format!("refusing{mode}"));
+        let out = d.join("out");
+        let mut args = vec![surface_tracking(), "--duration".into(), "1000".into(), "--out".into(), out.display().to_string()];
+        args.extend(["--set".into(), "hardware.max_step_rad=1e-12".into(), "--no-plots".into()]);
+        if mode == "--lockstep" {
+            args.push(mode.into());
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let mut run = start_run(&d, &args);
+        let status = wait_or_kill(&mut run, Duration::from_secs(60)).expect("strata run did not end on a refusing hardware");
+        let err = stderr_of(&d);
+        assert_eq!(status.code(), Some(1), "{mode}: {err}");
+        assert!(err.contains("failed: the hardware refused every Command for 2.0 s: refused a command ("), "{mode}: {err}");
+        assert!(err.contains("beyond max_step_rad"), "{mode}: {err}");
+        assert_no_orphans(&out);
+        let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+        assert_eq!(m["completed"], false, "{mode}: {m}");
+        let _ = std::fs::remove_dir_all(&d);
+    }
 }

@@ -16,10 +16,12 @@
 //! `strata experiment` sweeps it ([`experiment`]).
 //!
 //! Exit status: 0 the run reached its duration; 1 a child exited on its own (named, with
-//! the tail of its log) or the set could not be started — except the estimator, whose
-//! tasks fall back to zero force: its exit is reported, counted (`estimator_exits`) and
-//! the run goes on; 2 the deploy file or an option is invalid (nothing was started); 130
-//! stopped by SIGINT/SIGTERM before the end.
+//! the tail of its log), the set could not be started, or the hardware refused every
+//! Command it was sent for 2 s (with its last logged refusal) — except the estimator,
+//! whose tasks fall back to zero force: its exit is reported, counted (`estimator_exits`)
+//! and the run goes on; 2 the deploy file or an option is invalid, including any value a
+//! component would refuse at its start (nothing was started: [`deploy`]); 130 stopped by
+//! SIGINT/SIGTERM before the end.
 
 pub mod accuracy;
 pub mod children;
@@ -94,12 +96,25 @@ pub struct Args {
 /// How long the set may take to publish its first State.
 const START_TIMEOUT: Duration = Duration::from_secs(60);
 
+/// How long the hardware may refuse every Command it is sent before the run is ended
+/// (a hardware that refuses everything never ends it: [`monitor::Applying`]).
+const REFUSED_FOR: Duration = Duration::from_secs(2);
+
+/// The last refusal the hardware logged (`refused a command (…)`), without the log
+/// line's `strata lwr-sim: `.
+fn last_refusal(log: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(log).ok()?;
+    let line = text.lines().rev().find(|l| l.contains("refused a command"))?;
+    Some(line.trim_start_matches("strata lwr-sim: ").to_owned())
+}
+
 /// How a run ended; each kind is one exit status (docs/ARCHITECTURE.md §9).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Ending {
     /// It reached its duration.
     Completed,
-    /// A child exited on its own, or the set could not be started.
+    /// A child exited on its own, the set could not be started, or the hardware refused
+    /// every Command.
     Failed,
     /// SIGINT or SIGTERM before the end.
     Interrupted,
@@ -385,6 +400,16 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             if m.states == 0 && run.wall0.elapsed() > START_TIMEOUT {
                 drop(m);
                 break (format!("failed: no State from lwr-sim within {START_TIMEOUT:?}"), Ending::Failed);
+            }
+            if let Some(refused) = m.applying.refused_for(Instant::now()).filter(|d| *d >= REFUSED_FOR) {
+                progress(&m, true);
+                drop(m);
+                let log = children.iter().find(|c| c.name == "lwr-sim").map(|c| c.log.clone()).unwrap_or_default();
+                let reason = match last_refusal(&log) {
+                    Some(r) => format!(": {r}"),
+                    None => format!(" ({} names no refusal)", log.display()),
+                };
+                break (format!("failed: the hardware refused every Command for {:.1} s{reason}", refused.as_secs_f64()), Ending::Failed);
             }
             if last_print.elapsed() > if tty { Duration::from_millis(200) } else { Duration::from_secs(2) } {
                 progress(&m, false);

@@ -1,12 +1,14 @@
 //! What the launcher's own subscriptions see: the progress line's time, cycles, tasks and
 //! contact force; the States (run length, settling, refused commands); the combiner's
-//! Status; the task contributions' error norms; the force statistics. The bus closures
-//! only forward into [`Monitor`], whose methods do the arithmetic.
+//! Status; the task contributions' error norms; the force statistics; whether the
+//! hardware applies the Commands it is sent ([`Applying`]). The bus closures only forward
+//! into [`Monitor`], whose methods do the arithmetic.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 use strata_bus::{Bus, BusError, Role, Subscription};
-use strata_schemas::{Contribution, State, Status, Truth};
+use strata_schemas::{Command, Contribution, State, Status, Truth};
 
 /// The contact force along base x of a Truth: the sum over the scene's objects of the
 /// force on each (the `force_*` metrics, the progress line, first contact).
@@ -47,6 +49,50 @@ impl ForceStats {
     }
 }
 
+/// Whether the hardware applies the Commands it is sent. A hardware that refuses every
+/// Command never ends the run by itself (in lockstep it waits for an acceptable one, in
+/// realtime it holds), so the launcher ends it ([`Applying::refused_for`]).
+///
+/// A Command counts as applied when a State names a newer `command_seq` than the one
+/// before. The clock starts at the first Command after the last one applied, never
+/// before the combiner sends anything: a set whose tasks take seconds to come up, or
+/// whose combiner waits for the Model, is not refusing anything.
+#[derive(Debug, Default, Clone)]
+pub struct Applying {
+    /// `command_seq` of the newest State.
+    command_seq: Option<u64>,
+    /// When the first Command since the last one applied arrived.
+    unapplied_since: Option<Instant>,
+    /// When the newest Command arrived.
+    last_command: Option<Instant>,
+}
+
+impl Applying {
+    /// Commands still count as being sent this long after the newest one (a lockstep
+    /// combiner repeats its answer to every republished State, every 50 ms).
+    pub const SENDING: Duration = Duration::from_secs(1);
+
+    pub fn on_state(&mut self, command_seq: u64) {
+        if self.command_seq != Some(command_seq) {
+            self.command_seq = Some(command_seq);
+            self.unapplied_since = None;
+        }
+    }
+
+    pub fn on_command(&mut self, now: Instant) {
+        self.unapplied_since.get_or_insert(now);
+        self.last_command = Some(now);
+    }
+
+    /// How long Commands have been arriving without one applied, at `now`; `None` while
+    /// the hardware applies them or nothing is being sent.
+    pub fn refused_for(&self, now: Instant) -> Option<Duration> {
+        let since = self.unapplied_since?;
+        let sending = self.last_command.is_some_and(|l| now.saturating_duration_since(l) < Self::SENDING);
+        sending.then(|| now.saturating_duration_since(since))
+    }
+}
+
 /// Per task: its priority and the error norm of every contribution, by the seq of the
 /// State it answers.
 pub type TaskErrors = BTreeMap<String, (u32, BTreeMap<u64, f64>)>;
@@ -76,6 +122,8 @@ pub struct Monitor {
     pub without_freedom: BTreeSet<String>,
     /// Warnings not yet printed: a task that joined (or came to be) with no freedom.
     pub warnings: Vec<String>,
+    /// Whether the hardware applies the Commands it is sent.
+    pub applying: Applying,
     /// Newest State and Truth seq seen (a repeated seq is counted once).
     last_state_seq: Option<u64>,
     last_truth_seq: Option<u64>,
@@ -89,6 +137,7 @@ impl Monitor {
     }
 
     pub fn on_state(&mut self, st: &State) {
+        self.applying.on_state(st.command_seq);
         self.time = self.time.max(st.time);
         self.states += 1;
         if self.last_state_seq.is_some_and(|s| st.seq <= s) {
@@ -137,6 +186,11 @@ impl Monitor {
         }
     }
 
+    /// A Command arrived at `now` (wall time).
+    pub fn on_command(&mut self, now: Instant) {
+        self.applying.on_command(now);
+    }
+
     pub fn on_contribution(&mut self, c: &Contribution) {
         let e = self.contributions.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
         e.0 = c.priority;
@@ -173,13 +227,19 @@ impl Monitor {
     }
 }
 
-/// Subscribes `monitor` to State, Status, Truth, every task's Contribution and the tasks'
-/// liveliness.
+/// Subscribes `monitor` to State, Command, Status, Truth, every task's Contribution and
+/// the tasks' liveliness.
 pub fn subscribe(bus: &Bus, monitor: &Arc<Mutex<Monitor>>) -> Result<Vec<Subscription>, BusError> {
     let m = monitor.clone();
     let states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| {
         if let Ok(st) = r.message {
             m.lock().unwrap().on_state(&st);
+        }
+    });
+    let m = monitor.clone();
+    let commands = bus.subscribe::<Command, _>(&bus.keys().command(), move |r| {
+        if r.message.is_ok() {
+            m.lock().unwrap().on_command(Instant::now());
         }
     });
     let m = monitor.clone();
@@ -202,7 +262,7 @@ pub fn subscribe(bus: &Bus, monitor: &Arc<Mutex<Monitor>>) -> Result<Vec<Subscri
     });
     let m = monitor.clone();
     let alive = bus.watch_alive(Some(Role::Task), move |l| m.lock().unwrap().on_alive(l.id, l.alive));
-    [states, status, truths, contributions, alive].into_iter().collect()
+    [states, commands, status, truths, contributions, alive].into_iter().collect()
 }
 
 #[cfg(test)]
@@ -256,6 +316,38 @@ mod tests {
         assert!(m.without_freedom.is_empty() && !m.progress_line().contains("no freedom"));
         m.on_status(status(&[("weak", 1, 0)]));
         assert_eq!(m.warnings.len(), 2, "no freedom again: warned again");
+    }
+
+    /// The clock of refused Commands runs only while Commands arrive and no State names a
+    /// newer one as applied: not during a startup without Commands, not in a healthy run.
+    #[test]
+    fn refusals_are_timed_from_the_first_command_not_applied() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let mut a = Applying::default();
+        // Startup: States without a Command applied, and no Command for a long time.
+        for ms in (0..10_000).step_by(100) {
+            a.on_state(State::NO_COMMAND);
+            assert_eq!(a.refused_for(at(ms)), None);
+        }
+        // The first Commands are applied at once (realtime: the next State names one).
+        for k in 0..50u64 {
+            a.on_command(at(10_000 + 2 * k));
+            a.on_state(k);
+            assert_eq!(a.refused_for(at(10_001 + 2 * k)), None);
+        }
+        // Then every Command is refused: the State keeps naming Command 49.
+        for ms in (10_200..13_000).step_by(50) {
+            a.on_command(at(ms));
+            a.on_state(49);
+        }
+        assert_eq!(a.refused_for(at(13_000)), Some(Duration::from_millis(2_800)));
+        // The combiner stops sending: nothing is being refused any more.
+        assert_eq!(a.refused_for(at(14_000)), None);
+        // One applied Command restarts the clock.
+        a.on_command(at(14_100));
+        a.on_state(50);
+        assert_eq!(a.refused_for(at(14_200)), None);
     }
 
     #[test]
