@@ -56,7 +56,9 @@ impl ForceStats {
 /// A Command counts as applied when a State names a newer `command_seq` than the one
 /// before. The clock starts at the first Command after the last one applied, never
 /// before the combiner sends anything: a set whose tasks take seconds to come up, or
-/// whose combiner waits for the Model, is not refusing anything.
+/// whose combiner waits for the Model, is not refusing anything. It starts again after a
+/// pause of [`Applying::SENDING`] without Commands (a combiner waiting for a task, a
+/// machine that stalled): only Commands that keep coming and keep being refused count.
 #[derive(Debug, Default, Clone)]
 pub struct Applying {
     /// `command_seq` of the newest State.
@@ -80,7 +82,12 @@ impl Applying {
     }
 
     pub fn on_command(&mut self, now: Instant) {
-        self.unapplied_since.get_or_insert(now);
+        let paused = self.last_command.is_none_or(|l| now.saturating_duration_since(l) >= Self::SENDING);
+        if paused {
+            self.unapplied_since = Some(now);
+        } else {
+            self.unapplied_since.get_or_insert(now);
+        }
         self.last_command = Some(now);
     }
 
@@ -344,8 +351,10 @@ mod tests {
         assert_eq!(a.refused_for(at(13_000)), Some(Duration::from_millis(2_800)));
         // The combiner stops sending: nothing is being refused any more.
         assert_eq!(a.refused_for(at(14_000)), None);
-        // One applied Command restarts the clock.
+        // It sends again after the pause: the clock starts anew.
         a.on_command(at(14_100));
+        assert_eq!(a.refused_for(at(14_100)), Some(Duration::ZERO));
+        // One applied Command stops it.
         a.on_state(50);
         assert_eq!(a.refused_for(at(14_200)), None);
     }
