@@ -289,6 +289,18 @@ mod tests {
         assert_eq!(check("[controller.scene]\nkind = \"table\"\n").key, "controller.scene");
     }
 
+    /// deploy/scripts/ start the hardware with these.
+    #[test]
+    fn the_shipped_hardware_configs_pass_the_check() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/hardware");
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let config = NodeConfig::load(&path).unwrap();
+            let model = config.robot(&dir).unwrap().model().unwrap();
+            config.check_file(&model, Some(&path)).unwrap();
+        }
+    }
+
     /// A robot of other than 7 joints needs its own q0: the scenes' suggested starts are
     /// the LWR-IV's.
     #[test]
