@@ -93,9 +93,27 @@ impl Config {
     }
 }
 
+/// Default `max_age`: 50 ms at 500 Hz, so that a task descheduled for a few ms under load
+/// keeps its place (docs/ARCHITECTURE.md §8).
+pub const DEFAULT_MAX_AGE: u64 = 25;
+/// Default `max_stall`.
+pub const DEFAULT_MAX_STALL: u64 = 50;
+/// Default `blend_s`, s.
+pub const DEFAULT_BLEND_S: f64 = 0.3;
+/// Default `damping`.
+pub const DEFAULT_DAMPING: f64 = 0.0;
+
 impl Default for Config {
     fn default() -> Self {
-        Config { method: Method::Eq26, max_age: 25, max_stall: 50, blend_s: 0.3, damping: 0.0, limit_margin: 1e-3, max_rows: 0 }
+        Config {
+            method: Method::Eq26,
+            max_age: DEFAULT_MAX_AGE,
+            max_stall: DEFAULT_MAX_STALL,
+            blend_s: DEFAULT_BLEND_S,
+            damping: DEFAULT_DAMPING,
+            limit_margin: 1e-3,
+            max_rows: 0,
+        }
     }
 }
 
