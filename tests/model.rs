@@ -190,7 +190,7 @@ fn three_tasks_start_despite_a_garbage_model_queryable() {
         let file = task_file(&set, id, i as u32 + 1);
         tasks.push(set.spawn(&format!("task-{id}"), "task", &["--config", &file]));
     }
-    let skipped = format!("strata: skipped a Model reply on strata/lwr/model that does not decode: {TEXT_REASON}");
+    let skipped = format!("skipped a Model reply on strata/lwr/model that does not decode: {TEXT_REASON}");
     for &t in &tasks {
         wait_for_log(&mut set, t, &skipped, Duration::from_secs(30));
     }

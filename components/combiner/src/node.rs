@@ -116,7 +116,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model_msg = strata_runtime::wait_for_model(&bus, args.model_timeout, &stop)?;
+    let model_msg = strata_runtime::wait_for_model_as(&bus, &format!("strata combiner {}", args.id), args.model_timeout, &stop)?;
     let model = RobotModel::from_urdf_str(&model_msg.urdf, Some(&model_msg.base_link), Some(&model_msg.tool_link))
         .map_err(|e| Exit::Failure(format!("the hardware's URDF: {e}")))?;
     if !(model_msg.rate_hz > 0.0 && model_msg.rate_hz.is_finite()) {

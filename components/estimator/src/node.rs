@@ -132,7 +132,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model = strata_runtime::wait_for_model(&bus, args.model_timeout, &stop)?;
+    let model = strata_runtime::wait_for_model_as(&bus, &format!("strata estimator {}", config.id), args.model_timeout, &stop)?;
     let base = model.base_pose.isometry();
     let mut cfg = config.estimator.clone();
     // The guess is written in the robot base frame; the estimate lives in the world.

@@ -354,7 +354,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let bus = args.bus.open()?;
-    let model_msg = strata_runtime::wait_for_model(&bus, args.model_timeout, &stop)?;
+    let who = format!("strata task {}", args.id.clone().unwrap_or_else(|| args.config.display().to_string()));
+    let model_msg = strata_runtime::wait_for_model_as(&bus, &who, args.model_timeout, &stop)?;
     let model = robot_model(&model_msg)?;
     let TaskConfig { id, spec, from_constraint } = raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref())?;
 
