@@ -37,13 +37,17 @@
 //!
 //! ## Blending
 //!
-//! The solution is blended over *phases*: every change of the live set (a task added or
-//! removed, or a priority changed) at cycle c starts a new phase whose weight rises
-//! with the smoothstep s(τ) = 3τ² − 2τ³, τ = (cycle − c)/B, B = blend_s/Δt cycles, while
-//! every older phase's weight shrinks by the factor (1 − s). Each phase with a non-zero
-//! weight is solved every cycle from the newest contributions of its tasks (a removed
-//! task's last one), and q̇_v = Σ wᵢ q̇_v,i. Once a phase reaches s = 1 every older one is
-//! dropped. A change during a blend thus continues smoothly from wherever the blend was.
+//! The solution is blended over *phases*, one per task set: every change of the live set
+//! (a task added or removed, or a priority changed) at cycle c makes the new set the
+//! target, whose weight rises from what it had at c, b_T (0 for a set not in the blend),
+//! as w_T = b_T + (1 − b_T)·s(τ), with the smoothstep s(τ) = 3τ² − 2τ³, τ = (cycle − c)/B,
+//! B = blend_s/Δt cycles, while every other phase's weight shrinks from its value at c by
+//! the factor (1 − s). Each phase with a non-zero weight is solved every cycle from the
+//! newest contributions of its tasks (a removed task's last one), and q̇_v = Σ wᵢ q̇_v,i.
+//! Once s = 1 the other phases are dropped. A change during a blend thus continues
+//! smoothly from wherever the blend was; and a task that leaves and comes back within the
+//! blend (late under load beyond `max_age`) only dips: its set was still almost all of
+//! the blend, and it returns to that weight, instead of a second blend from zero.
 //!
 //! A State whose seq is lower than the previous one means the hardware started over: the
 //! machine forgets every contribution and q_v (which restarts from that State's q).
@@ -177,7 +181,8 @@ type SetKey = Vec<(String, u32)>;
 #[derive(Debug, Clone)]
 struct Phase {
     set: SetKey,
-    start: u64,
+    /// Its weight when the last change started (the target's: what it had before).
+    base: f64,
 }
 
 /// The combiner's state.
@@ -190,7 +195,10 @@ pub struct Combiner {
     velocity: Vec<f64>,
     dt: f64,
     tasks: BTreeMap<String, Entry>,
+    /// The blend: every set with a weight, the target (the live set) last.
     phases: Vec<Phase>,
+    /// The cycle of the last change of the live set.
+    change: u64,
     q_v: Option<Vec<f64>>,
     cycles: u64,
     last_seq: Option<u64>,
@@ -236,7 +244,8 @@ impl Combiner {
             velocity,
             dt,
             tasks: BTreeMap::new(),
-            phases: vec![Phase { set: Vec::new(), start: 0 }],
+            phases: vec![Phase { set: Vec::new(), base: 1.0 }],
+            change: 0,
             q_v: None,
             cycles: 0,
             last_seq: None,
@@ -432,6 +441,17 @@ impl Combiner {
             .collect()
     }
 
+    /// The weight of every phase at this cycle (they sum to 1; the target last).
+    fn weights(&self, blend: f64) -> Vec<f64> {
+        let s = if blend == 0.0 { 1.0 } else { smoothstep((self.cycles - self.change) as f64 / blend) };
+        let last = self.phases.len().saturating_sub(1);
+        self.phases
+            .iter()
+            .enumerate()
+            .map(|(i, p)| if i == last { p.base + (1.0 - p.base) * s } else { p.base * (1.0 - s) })
+            .collect()
+    }
+
     fn blend_cycles(&self) -> f64 {
         if self.config.blend_s > 0.0 && self.dt > 0.0 {
             (self.config.blend_s / self.dt).max(1.0)
@@ -493,7 +513,8 @@ impl Combiner {
                 *entry = Entry { gone, ..Entry::default() };
             }
             self.tasks.retain(|_, e| !e.gone);
-            self.phases = vec![Phase { set: Vec::new(), start: self.cycles }];
+            self.phases = vec![Phase { set: Vec::new(), base: 1.0 }];
+            self.change = self.cycles;
             self.q_v = None;
             self.live.clear();
         }
@@ -538,23 +559,29 @@ impl Combiner {
             if blend == 0.0 || self.cycles == 0 {
                 self.phases.clear();
             }
-            self.phases.push(Phase { set: set.clone(), start: self.cycles });
+            // Every weight as it is now becomes a base; the new target keeps what it had.
+            let now = self.weights(blend);
+            let mut phases: Vec<Phase> = self
+                .phases
+                .drain(..)
+                .zip(now)
+                .filter(|(_, w)| *w > 0.0)
+                .map(|(p, w)| Phase { base: w, ..p })
+                .collect();
+            let had = phases.iter().position(|p| p.set == set).map_or(0.0, |i| phases.remove(i).base);
+            // Nothing else in the blend (the first cycle, or no blending): all at once.
+            let base = if phases.is_empty() { 1.0 } else { had };
+            phases.push(Phase { set: set.clone(), base });
+            self.phases = phases;
+            self.change = self.cycles;
         }
-        let s: Vec<f64> = self
-            .phases
-            .iter()
-            .enumerate()
-            .map(|(i, p)| if i == 0 || blend == 0.0 { 1.0 } else { smoothstep((self.cycles - p.start) as f64 / blend) })
-            .collect();
-        let settled = s.iter().rposition(|&v| v >= 1.0).unwrap_or(0);
-        let phases: Vec<Phase> = self.phases.drain(..).skip(settled).collect();
-        let s = &s[settled..];
-        let mut weights = vec![0.0; phases.len()];
-        let mut remaining = 1.0;
-        for i in (0..phases.len()).rev() {
-            weights[i] = s[i] * remaining;
-            remaining *= 1.0 - s[i];
+        let mut weights = self.weights(blend);
+        if weights.last() == Some(&1.0) && self.phases.len() > 1 {
+            // The blend is over: only the live set is left.
+            self.phases.drain(..self.phases.len() - 1);
+            weights = vec![1.0];
         }
+        let phases = std::mem::take(&mut self.phases);
         let mut qdot = DVector::zeros(n);
         let mut solved = 0;
         let mut refused = None;

@@ -160,3 +160,38 @@ fn q_v_is_integrated_over_the_states_skipped_since_the_last_answer() {
         assert!((next.command.q_v[0] - (0.3 + 0.1 * DT)).abs() < 1e-15, "flag {flag}: {}", next.command.q_v[0]);
     }
 }
+
+#[test]
+fn a_task_that_leaves_late_and_comes_back_within_the_blend_only_dips() {
+    // "a" (priority 1) wants joint 0 at +0.1 rad/s, "b" (priority 2) at −0.1: with both
+    // live q̇_0 = 0.1, without "a" −0.1. "a" stalls for 12 cycles (max_age 2: out after 3),
+    // then answers again. Its set was all of the blend when it left and returns to that
+    // weight: the set without it never weighs more than s(10 / 150) ≈ 1.3 % (it is out of
+    // the live set for 10 cycles).
+    let mut c = Combiner::new(limits(), DT, Config { max_age: 2, blend_s: 0.3, ..Config::default() });
+    c.alive("a", true);
+    c.alive("b", true);
+    let with_priority = |id: &str, seq: u64, priority: u32, v: f64| Contribution { priority, ..joint0(id, seq, v) };
+    let mut lowest = f64::INFINITY;
+    let mut left_and_joined = (false, false);
+    for k in 0..600 {
+        c.state_arrived(k);
+        if !(300..312).contains(&k) {
+            c.contribution("a", Ok(with_priority("a", k, 1, 0.1))).unwrap();
+        }
+        c.contribution("b", Ok(with_priority("b", k, 2, -0.1))).unwrap();
+        let out = c.cycle(&state(k)).unwrap();
+        left_and_joined.0 |= out.left == ["a"];
+        left_and_joined.1 |= out.joined == ["a"] && k > 300;
+        if k > 10 {
+            lowest = lowest.min(out.command.qdot_v[0]);
+        }
+    }
+    assert_eq!(left_and_joined, (true, true), "a left and came back");
+    // Out from State 302 (3 behind b) to 312: s(10/150) = 0.0128.
+    assert!(
+        lowest > 0.1 - 0.2 * 0.013,
+        "q̇_0 dipped to {lowest} (a fresh blend back from zero, as before, would dip to 0.04: the set without it peaks at 30 %)"
+    );
+    assert!(lowest < 0.1 - 1e-6, "a dip there is: {lowest}");
+}
