@@ -9,8 +9,9 @@
 //!
 //! ## Which tasks are live at cycle k
 //!
-//! A task is known from its liveliness token or its first valid contribution. It is live
-//! at cycle k (State seq k) if its newest valid contribution is
+//! A task is known from its liveliness token only (a contribution from an id without one
+//! is refused: a stray publisher takes no part). It is live at cycle k (State seq k) if it
+//! holds its token and its newest valid contribution is
 //! - no more than `max_age` cycles behind the newest contribution of any task
 //!   (s_max − state_seq ≤ max_age), and
 //! - no more than `max_stall` cycles behind the State itself (k − state_seq ≤ max_stall).
@@ -21,8 +22,8 @@
 //! contributions. Counting age against the State alone would drop every task at once in
 //! such a stall and blend twice (out, and back in) for what was one late burst.
 //! A task is removed at once when its token is withdrawn (contributions still in flight
-//! for States up to that moment are ignored; a later one brings it back, as a first
-//! contribution would).
+//! for States up to that moment are ignored; later ones are refused until the token is
+//! back).
 //!
 //! ## Duplicate ids
 //!
