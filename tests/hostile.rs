@@ -581,14 +581,16 @@ fn case_stall(set: &LiveRun) {
     // The set goes on: the real combiner's Commands are applied again after the stall.
     let back = applied.iter().filter(|(k, _, _)| after.iter().any(|s| s.seq == *k)).count();
     assert!(back * 2 >= after.len(), "case 3 (stall): only {back} new Commands applied in the {} States seen after the stale Command", after.len());
-    let log = set.log_text("lwr-sim");
-    assert!(
-        log.contains("refused a command (seq 1 answers a State more than max_lag"),
-        "case 3 (stall): the hardware's log does not show the Command for State 1 refused as stale"
-    );
+    // It arrived and was refused: the States right after it flag COMMAND_REJECTED. (Not its
+    // log line: the hardware logs only the first refusals of each kind.)
+    let flagged = after
+        .iter()
+        .filter(|s| s.at <= t_stale + Duration::from_millis(100) && s.flags & State::COMMAND_REJECTED != 0)
+        .count();
+    assert!(flagged > 0, "case 3 (stall): no State within 100 ms of the Command for State 1 flags COMMAND_REJECTED");
     println!(
         "case 3 (stall): combiner stopped 200 ms ({held} States with HOLD); {} new Commands applied over the run with lag 0/1/2: {lags:?}; \
-         the Command for State 1 (sent at State {}) refused as stale, {back} of {} States after it apply the real combiner's Commands",
+         the Command for State 1 (sent at State {}) never applied ({flagged} States flag COMMAND_REJECTED within 100 ms), {back} of {} States after it apply the real combiner's Commands",
         applied.len(),
         newest.seq,
         after.len()
