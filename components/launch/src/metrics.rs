@@ -69,8 +69,10 @@ impl Monitor {
             let (settled, _) = over(settle);
             tasks.insert(t.id.clone(), json!({"priority": priority, "rms_error_norm": all, "rms_error_norm_after_settle": settled, "samples": n}));
         }
+        // A task the set did not start counts if it held a token (added with `strata
+        // add-task`); contributions under ids that never did were refused by the combiner.
         for (id, (priority, samples)) in &self.contributions {
-            if !tasks.contains_key(id) {
+            if !tasks.contains_key(id) && self.ever_alive.contains(id) {
                 let (rms, n) = task_rms(samples.values());
                 tasks.insert(id.clone(), json!({"priority": priority, "rms_error_norm": rms, "samples": n, "added": true}));
             }
@@ -174,6 +176,8 @@ mod tests {
         m.settle_seq = Some(2);
         m.contributions.insert("a".into(), (1, BTreeMap::from([(1, 1.0), (2, 2.0), (3, 2.0), (4, 100.0)])));
         m.contributions.insert("x".into(), (4, BTreeMap::from([(7, 3.0), (8, 4.0)])));
+        m.contributions.insert("stray".into(), (1, BTreeMap::from([(7, 3.0)])));
+        m.ever_alive.insert("x".into());
         let out = m.metrics(&set);
         let a = &out["tasks"]["a"];
         assert_eq!(a["samples"], 3);
@@ -181,6 +185,7 @@ mod tests {
         assert_eq!(a["rms_error_norm_after_settle"], 2.0);
         let x = &out["tasks"]["x"];
         assert_eq!((x["samples"].as_u64(), x["added"].as_bool(), x["priority"].as_u64()), (Some(2), Some(true), Some(4)));
+        assert!(out["tasks"].get("stray").is_none(), "an id that never held a token is no task: {}", out["tasks"]);
         assert!(out["force_mean_n"].is_null(), "free space has no force figures");
     }
 

@@ -116,6 +116,8 @@ pub struct Monitor {
     pub hardware_rejected: u64,
     pub status: Option<Status>,
     pub alive: BTreeSet<String>,
+    /// Every task id that ever held a liveliness token (the combiner combines no other).
+    pub ever_alive: BTreeSet<String>,
     /// Contact force along base x of the newest Truth.
     pub contact_force_x: f64,
     pub force: ForceStats,
@@ -199,6 +201,11 @@ impl Monitor {
     }
 
     pub fn on_contribution(&mut self, c: &Contribution) {
+        // Ids that never held a token take no part (a stray or hostile publisher): kept only
+        // while few, so that made-up ids cannot grow the launcher.
+        if !self.ever_alive.contains(&c.task_id) && !self.contributions.contains_key(&c.task_id) && self.contributions.len() >= MAX_UNTOKENED {
+            return;
+        }
         let e = self.contributions.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
         e.0 = c.priority;
         e.1.insert(c.state_seq, c.error_norm);
@@ -206,6 +213,7 @@ impl Monitor {
 
     pub fn on_alive(&mut self, id: String, alive: bool) {
         if alive {
+            self.ever_alive.insert(id.clone());
             self.alive.insert(id);
         } else {
             self.alive.remove(&id);
@@ -233,6 +241,9 @@ impl Monitor {
         line
     }
 }
+
+/// How many task ids' contributions are kept before one is seen holding a token.
+const MAX_UNTOKENED: usize = 64;
 
 /// Subscribes `monitor` to State, Command, Status, Truth, every task's Contribution and
 /// the tasks' liveliness.
