@@ -489,18 +489,25 @@ fn case_tokenless(set: &LiveRun) {
     println!("case 5 (tokenless task): {sent} contributions sent in 2 s, {} refused «{}»; never listed in {} Status", r.count, r.reason, after.len());
 }
 
-/// Case 2: one valid contribution of 200 000 rows on a live id.
+/// Case 2: one valid contribution of 200 000 rows on a live id (12.8 MB: every Strata
+/// session drops a message over 4 MiB on receipt, strata_bus::MAX_MESSAGE_BYTES), then one
+/// of 40 000 rows (2.6 MB: it reaches the combiner, which refuses it before decoding).
 fn case_oversized(set: &LiveRun) {
     set.time_for("case 2 (size)", 1.5);
     let rows = 200_000u32;
     let seq = set.newest().seq;
-    let a = Matrix::from_row_major(rows, N as u32, vec![1e-3; rows as usize * N]).unwrap();
-    let big = Contribution { task_id: "joints_zero".into(), priority: 3, state_seq: seq, a, lambda: vec![0.0; rows as usize], error_norm: 0.0 };
+    let contribution = |rows: u32| {
+        let a = Matrix::from_row_major(rows, N as u32, vec![1e-3; rows as usize * N]).unwrap();
+        Contribution { task_id: "joints_zero".into(), priority: 3, state_seq: seq, a, lambda: vec![0.0; rows as usize], error_norm: 0.0 }
+    };
+    let (huge, big) = (contribution(rows), contribution(40_000));
+    assert!(encode(&huge).len() > strata_bus::MAX_MESSAGE_BYTES && encode(&big).len() < strata_bus::MAX_MESSAGE_BYTES);
     let bytes = encode(&big).len();
     // Lossless: the point is that it arrives.
     let publisher = set.bus.publisher_lossless::<Contribution>(&set.keys().task("joints_zero")).unwrap();
     let before = set.obs.last_status().expect("a Status");
     let t0 = Instant::now();
+    publisher.put(&huge).unwrap();
     publisher.put(&big).unwrap();
     let put = t0.elapsed();
     let expected = format!("malformed: payload of {bytes} bytes exceeds this receiver's limit");

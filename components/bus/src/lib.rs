@@ -46,6 +46,10 @@ pub enum SessionMode {
     Router,
 }
 
+/// The largest message a Strata session accepts from a link (zenoh's
+/// `transport/link/rx/max_message_size`; its default is 1 GiB).
+pub const MAX_MESSAGE_BYTES: usize = 4 * 1024 * 1024;
+
 /// Where a session comes from: a zenoh config file, or endpoints on the command line.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct BusOptions {
@@ -96,6 +100,13 @@ impl BusOptions {
                 config
                     .insert_json5("transport/link/tx/queue/size/real_time", "16")
                     .map_err(|e| setting("queue", e))?;
+                // No Strata message comes near 4 MiB (a State is ≈ 1 kB, a Model its URDF's
+                // text); zenoh's 1 GiB let one peer's 12.8 MB contribution hold up a router's
+                // link to the combiner for several cycles. Larger messages are dropped on
+                // receipt, before they take a link's time.
+                config
+                    .insert_json5("transport/link/rx/max_message_size", &MAX_MESSAGE_BYTES.to_string())
+                    .map_err(|e| setting("max_message_size", e))?;
                 config
             }
         };
@@ -505,6 +516,20 @@ mod tests {
             let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/zenoh")).join(file);
             let options = BusOptions { config: Some(path), ..BusOptions::client("lwr", DEFAULT_ENDPOINT) };
             assert_eq!(real_time_queue(&options.zenoh_config().unwrap()), "16", "deploy/zenoh/{file}");
+        }
+    }
+
+    #[test]
+    fn sessions_and_the_deploy_configs_refuse_messages_over_4_mib() {
+        let max = |config: &zenoh::Config| config.get_json("transport/link/rx/max_message_size").expect("the key exists");
+        assert_eq!(max(&zenoh::Config::default()), "1073741824", "zenoh's own default");
+        for options in [BusOptions::client("lwr", DEFAULT_ENDPOINT), BusOptions::router(DEFAULT_ENDPOINT)] {
+            assert_eq!(max(&options.zenoh_config().unwrap()), MAX_MESSAGE_BYTES.to_string(), "{:?}", options.mode);
+        }
+        for file in ["client.json5", "router.json5"] {
+            let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/zenoh")).join(file);
+            let options = BusOptions { config: Some(path), ..BusOptions::client("lwr", DEFAULT_ENDPOINT) };
+            assert_eq!(max(&options.zenoh_config().unwrap()), MAX_MESSAGE_BYTES.to_string(), "deploy/zenoh/{file}");
         }
     }
 }
