@@ -153,9 +153,12 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     }
     if launch.lockstep {
         comb.push("--lockstep".into());
-        for t in &set.tasks {
-            comb.extend(["--expect".to_owned(), t.id.clone()]);
-        }
+    }
+    // The first cycle waits for every task of the set, realtime too: tasks that come up at
+    // different times (a loaded machine starts processes tens of ms apart) would otherwise
+    // join one by one, each with a blend, while the first ones act alone.
+    for t in &set.tasks {
+        comb.extend(["--expect".to_owned(), t.id.clone()]);
     }
     comb.extend(launch.scheduling.iter().cloned());
     specs.push(ChildSpec { name: "combiner".into(), role: ChildRole::Combiner, args: comb });
@@ -333,7 +336,7 @@ mod tests {
         let s = specs(&set(), Path::new("c"), &launch(false, false));
         assert_eq!(line(&s[0]), "lwr-sim --robot arm2 --connect tcp/127.0.0.1:1 --config c/hardware.toml --cpus 1");
         assert_eq!(line(&s[2]), "task --robot arm2 --connect tcp/127.0.0.1:1 --config c/b.toml --cpus 1");
-        assert_eq!(line(&s[4]), "combiner --robot arm2 --connect tcp/127.0.0.1:1 --method eq27 --max-age 3 --blend-s 0.5 --cpus 1");
+        assert_eq!(line(&s[4]), "combiner --robot arm2 --connect tcp/127.0.0.1:1 --method eq27 --max-age 3 --blend-s 0.5 --expect a --expect b --cpus 1");
         assert_eq!(line(&router_spec(&launch(false, false))), "router --listen tcp/127.0.0.1:1 --cpus 1");
     }
 
@@ -346,7 +349,7 @@ mod tests {
         let s = specs(&set, Path::new("c"), &launch(false, false));
         assert_eq!(
             line(&s[4]),
-            "combiner --robot arm2 --connect tcp/127.0.0.1:1 --method eq27 --max-age 3 --blend-s 0.5 --max-stall 40 --status-hz 50.0 --cpus 1"
+            "combiner --robot arm2 --connect tcp/127.0.0.1:1 --method eq27 --max-age 3 --blend-s 0.5 --max-stall 40 --status-hz 50.0 --expect a --expect b --cpus 1"
         );
     }
 
