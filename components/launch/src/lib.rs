@@ -100,12 +100,23 @@ const START_TIMEOUT: Duration = Duration::from_secs(60);
 /// (a hardware that refuses everything never ends it: [`monitor::Applying`]).
 const REFUSED_FOR: Duration = Duration::from_secs(2);
 
-/// The last refusal the hardware logged (`refused a command (…)`), without the log
-/// line's `strata lwr-sim: `.
+/// The refusals the hardware logged (`refused a command (…)`), without the log line's
+/// `strata lwr-sim: `: its log names each kind once (the rest are counted in summaries),
+/// so every kind's line is quoted, the newest last — the cause and what followed from it
+/// (a lagging combiner's stale Commands) alike.
 fn last_refusal(log: &Path) -> Option<String> {
     let text = std::fs::read_to_string(log).ok()?;
-    let line = text.lines().rev().find(|l| l.contains("refused a command"))?;
-    Some(line.trim_start_matches("strata lwr-sim: ").to_owned())
+    let mut lines: Vec<&str> = Vec::new();
+    for line in text
+        .lines()
+        .filter(|l| l.contains("refused a command"))
+        .map(|l| l.trim_start_matches("strata lwr-sim: "))
+    {
+        lines.retain(|l| *l != line);
+        lines.push(line);
+    }
+    let newest = &lines[lines.len().saturating_sub(4)..];
+    (!newest.is_empty()).then(|| newest.join(" | "))
 }
 
 /// How a run ended; each kind is one exit status (docs/ARCHITECTURE.md §9).
