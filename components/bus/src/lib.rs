@@ -221,17 +221,7 @@ impl Bus {
         M: Message + Send + 'static,
         F: Fn(Received<M>) + Send + Sync + 'static,
     {
-        let inner = self
-            .session
-            .declare_subscriber(key.to_owned())
-            .callback(move |sample| {
-                let key = sample.key_expr().as_str().to_owned();
-                let message = decode::<M>(&sample.payload().to_bytes());
-                handler(Received { key, message });
-            })
-            .wait()
-            .map_err(zenoh_error)?;
-        Ok(Subscription { _inner: inner })
+        self.subscribe_with_limit(key, |_| usize::MAX, handler)
     }
 
     /// [`Bus::subscribe`] with a size limit per key, checked before anything is decoded: a

@@ -78,17 +78,7 @@ pub struct RefusalCounts {
     total: u64,
 }
 
-/// `text` cut to at most `max` bytes at a character boundary, "…" marking the cut.
-pub fn clip(text: &str, max: usize) -> String {
-    if text.len() <= max {
-        return text.to_owned();
-    }
-    let mut end = max.saturating_sub('…'.len_utf8());
-    while !text.is_char_boundary(end) {
-        end -= 1;
-    }
-    format!("{}…", &text[..end])
-}
+pub use strata_runtime::clip;
 
 impl RefusalCounts {
     /// No refusals yet.

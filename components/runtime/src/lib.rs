@@ -29,7 +29,7 @@ pub mod toml_keys;
 
 pub use answered::{Answer, Answered, Older};
 pub use backlog::{Backlog, BacklogFilter};
-pub use log::RateLimitedLog;
+pub use log::{clip, RateLimitedLog};
 pub use node::NodeShell;
 pub use toml_keys::{key_at, key_line};
 

@@ -56,7 +56,7 @@ pub struct RateLimitedLog {
 }
 
 /// `text` cut to at most `max` bytes at a character boundary, "…" marking the cut.
-fn clip(text: &str, max: usize) -> String {
+pub fn clip(text: &str, max: usize) -> String {
     if text.len() <= max {
         return text.to_owned();
     }
