@@ -1,6 +1,7 @@
 //! `strata`: one binary, one subcommand per role (docs/ARCHITECTURE.md §9), so that a deploy script can
 //! start every component by hand.
 
+mod certs;
 mod kin;
 mod router;
 mod solve;
@@ -38,6 +39,8 @@ enum Command {
     AddTask(strata_launch::control::AddArgs),
     /// Stop one task of a running `strata run` set.
     RemoveTask(strata_launch::control::RemoveArgs),
+    /// Make the secure profile's CA, one certificate per component and the access control of a set.
+    Certs(certs::Args),
     /// Reproduce a figure of the paper's section VI (fig3: stiffness sweep, fig4: speed sweep, fig5: ‖q̇_v‖ constrained vs relaxed) from lockstep runs.
     Experiment(strata_launch::experiment::Args),
 }
@@ -76,6 +79,7 @@ fn main() -> ExitCode {
         Command::Run(args) => ("strata run", quiet(strata_launch::run(args))),
         Command::AddTask(args) => ("strata add-task", quiet(strata_launch::control::add_task(args))),
         Command::RemoveTask(args) => ("strata remove-task", quiet(strata_launch::control::remove_task(args))),
+        Command::Certs(args) => ("strata certs", quiet(certs::run(args))),
         Command::Experiment(args) => ("strata experiment", quiet(strata_launch::experiment::run(args))),
     };
     finish(command, result)

@@ -24,13 +24,15 @@ pub struct Args {
     /// other roles. Default: any CPU.
     #[arg(long, value_name = "LIST")]
     cpus: Option<strata_runtime::realtime::CpuList>,
+    #[command(flatten)]
+    security: strata_runtime::SecurityArgs,
 }
 
 pub fn run(args: Args) -> Result<(), Exit> {
     let listen = if args.listen.is_empty() && args.zenoh.is_none() { vec![DEFAULT_ENDPOINT.to_owned()] } else { args.listen };
     // One router serves every robot of its network: its session names none.
-    let options =
-        BusOptions { robot: strata_bus::EVERY_ROBOT.into(), config: args.zenoh, mode: SessionMode::Router, connect: Vec::new(), listen: listen.clone() };
+    let mut options = BusOptions { config: args.zenoh, listen: listen.clone(), ..BusOptions::new(strata_bus::EVERY_ROBOT, SessionMode::Router) };
+    args.security.apply(&mut options, &strata_security::Identity::Router)?;
     let stop = stop_flag()?;
     strata_runtime::apply_scheduling(args.rt_priority, args.cpus.as_ref().map(|c| c.0.as_slice()))?;
     let bus = Bus::open(&options)?;

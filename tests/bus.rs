@@ -120,7 +120,7 @@ fn peers_linked_directly_get_every_sample_once_in_order_and_keep_going_without_t
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let direct = format!("tcp/127.0.0.1:{port}");
     let peer = |connect: Vec<String>, listen: Vec<String>| {
-        Bus::open(&BusOptions { robot: "lwr".into(), config: None, mode: SessionMode::Peer, connect, listen }).expect("peer session")
+        Bus::open(&BusOptions { connect, listen, ..BusOptions::new("lwr", SessionMode::Peer) }).expect("peer session")
     };
     let hardware = peer(vec![set.endpoint.clone()], vec![direct.clone()]);
     let task = peer(vec![set.endpoint.clone(), direct.clone()], Vec::new());

@@ -6,7 +6,11 @@
 #   deploy/scripts/start_set.sh [options] HARDWARE.toml TASK.toml...
 #     --lockstep          deterministic lockstep (hardware waits for commands, combiner for tasks)
 #     --duration S        simulated seconds (default: until Ctrl-C)
-#     --endpoint EP       router endpoint (default tcp/127.0.0.1:7447)
+#     --endpoint EP       router endpoint (default tcp/127.0.0.1:7447, tls/… with --certs)
+#     --certs DIR         the secure profile (docs/SECURITY.md): every component, the router
+#                         too, links over mutual TLS with its identity from DIR and applies
+#                         DIR/acl.json5; make DIR with `strata certs --set D.toml --out DIR`
+#                         for a deploy file D.toml whose tasks have the ids of TASK.toml…
 #     --method eq26|eq27  combiner method (default eq26)
 #     --logs DIR          one log per component (default out/scripts)
 #   STRATA=path/to/strata overrides the binary (default: `strata` on PATH, else
@@ -19,7 +23,7 @@ strata="${STRATA:-}"
 if [ -z "$strata" ]; then
   if command -v strata >/dev/null; then strata=strata; else strata="$here/target/release/strata"; fi
 fi
-lockstep=() duration=() endpoint="tcp/127.0.0.1:7447" method=eq26 logs=out/scripts
+lockstep=() duration=() endpoint="" method=eq26 logs=out/scripts security=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --lockstep) lockstep=(--lockstep); shift ;;
@@ -27,13 +31,17 @@ while [ $# -gt 0 ]; do
     --endpoint) endpoint="$2"; shift 2 ;;
     --method) method="$2"; shift 2 ;;
     --logs) logs="$2"; shift 2 ;;
-    -h|--help) sed -n '2,15p' "$0"; exit 0 ;;
+    --certs) security=(--certs "$2"); shift 2 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     -*) echo "start_set.sh: unknown option $1" >&2; exit 2 ;;
     *) break ;;
   esac
 done
 if [ $# -lt 2 ]; then echo "usage: start_set.sh [options] HARDWARE.toml TASK.toml..." >&2; exit 2; fi
 hardware="$1"; shift
+if [ -z "$endpoint" ]; then
+  if [ ${#security[@]} -gt 0 ]; then endpoint="tls/127.0.0.1:7447"; else endpoint="tcp/127.0.0.1:7447"; fi
+fi
 mkdir -p "$logs"
 : > "$logs/pids"
 
@@ -56,14 +64,14 @@ trap 'exit 130' INT TERM
 
 start() { # NAME ARGS...
   local name="$1"; shift
-  "$strata" "$@" 2>"$logs/$name.log" &
+  "$strata" "$@" "${security[@]}" 2>"$logs/$name.log" &
   pids+=($!)
   echo "$name $!" >> "$logs/pids"
   echo "start_set.sh: $name (pid $!): strata $*" >&2
 }
 
 start router router --listen "$endpoint"
-hostport="${endpoint#tcp/}"
+hostport="${endpoint#*/}"
 for _ in $(seq 100); do
   (exec 3<>"/dev/tcp/${hostport%:*}/${hostport##*:}") 2>/dev/null && break
   sleep 0.1

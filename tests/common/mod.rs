@@ -4,6 +4,8 @@
 //! test fails (the last lines of its log are printed then).
 #![allow(dead_code)]
 
+pub mod netns;
+
 use std::fs::File;
 use std::net::TcpListener;
 use std::path::PathBuf;
@@ -334,4 +336,38 @@ pub fn assert_gone(pids: &[(String, u32)]) {
         }
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+/// The example `name` of this build: `target/PROFILE/examples/NAME`, next to the `deps/`
+/// directory holding the test executable. `cargo test` builds examples; when only some
+/// tests were selected (`cargo test --test hosts`) and it is missing, it is built here with
+/// `cargo build --example NAME --profile test` (same target directory; `cargo test` builds
+/// examples with the test profile too). Parallel tests wait for one build.
+pub fn example_bin(name: &str) -> PathBuf {
+    static BUILDING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = BUILDING.lock().unwrap_or_else(|e| e.into_inner());
+    let exe = std::env::current_exe().expect("current_exe");
+    let profile_dir = exe.parent().and_then(|deps| deps.parent()).expect("test executable in target/PROFILE/deps/");
+    let bin = profile_dir.join("examples").join(name);
+    if bin.exists() {
+        return bin;
+    }
+    let target_dir = profile_dir.parent().expect("target directory");
+    let profile = match profile_dir.file_name().and_then(|n| n.to_str()) {
+        // `cargo test` builds examples with the test profile (into target/debug), so the
+        // crates this needs are those the tests were built with.
+        Some("debug") => "test",
+        Some(other) => other,
+        None => panic!("profile directory of {}", exe.display()),
+    };
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml");
+    eprintln!("{} is missing, building it", bin.display());
+    let status = Command::new(cargo)
+        .args(["build", "--example", name, "--profile", profile, "--manifest-path", manifest, "--target-dir"])
+        .arg(target_dir)
+        .status()
+        .unwrap_or_else(|e| panic!("cargo build --example {name}: {e}"));
+    assert!(status.success() && bin.exists(), "cargo build --example {name} failed ({status})");
+    bin
 }

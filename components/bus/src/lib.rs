@@ -63,17 +63,40 @@ pub struct BusOptions {
     pub connect: Vec<String>,
     /// Endpoints to listen on (router default: [`DEFAULT_ENDPOINT`]).
     pub listen: Vec<String>,
+    /// Mutual TLS on every link and an access-control policy (docs/SECURITY.md); `None`:
+    /// plain TCP, which only loopback endpoints may use unless `insecure`.
+    pub tls: Option<Tls>,
+    /// Allow plain TCP to other hosts (`--insecure`).
+    pub insecure: bool,
+}
+
+/// The files of one component's identity (`strata certs`, docs/SECURITY.md).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Tls {
+    /// The set's CA certificate: the only one this session trusts.
+    pub ca: PathBuf,
+    /// This component's certificate (common name = its role/id) and private key, which it
+    /// presents both when it listens and when it connects.
+    pub cert: PathBuf,
+    pub key: PathBuf,
+    /// zenoh's `access_control` section (JSON5), applied to every link of this session.
+    pub access_control: Option<PathBuf>,
 }
 
 impl BusOptions {
     /// A client of the router at `endpoint`.
     pub fn client(robot: &str, endpoint: &str) -> Self {
-        BusOptions { robot: robot.into(), config: None, mode: SessionMode::Client, connect: vec![endpoint.into()], listen: Vec::new() }
+        BusOptions { connect: vec![endpoint.into()], ..BusOptions::new(robot, SessionMode::Client) }
     }
 
     /// A router listening on `endpoint`.
     pub fn router(endpoint: &str) -> Self {
-        BusOptions { robot: EVERY_ROBOT.into(), config: None, mode: SessionMode::Router, connect: Vec::new(), listen: vec![endpoint.into()] }
+        BusOptions { listen: vec![endpoint.into()], ..BusOptions::new(EVERY_ROBOT, SessionMode::Router) }
+    }
+
+    /// A session of `mode` for `robot` with no endpoints, plain TCP.
+    pub fn new(robot: &str, mode: SessionMode) -> Self {
+        BusOptions { robot: robot.into(), config: None, mode, connect: Vec::new(), listen: Vec::new(), tls: None, insecure: false }
     }
 
     fn zenoh_config(&self) -> Result<zenoh::Config, BusError> {
@@ -122,7 +145,100 @@ impl BusOptions {
                 .insert_json5("listen/endpoints", &endpoints)
                 .map_err(|e| setting(&format!("listen {endpoints}"), e))?;
         }
+        if let Some(tls) = &self.tls {
+            apply_tls(&mut config, tls)?;
+        }
+        check_endpoints(&config, self.tls.is_some(), self.insecure)?;
         Ok(config)
+    }
+}
+
+/// Mutual TLS with `tls`'s identity on every link, and its access control.
+fn apply_tls(config: &mut zenoh::Config, tls: &Tls) -> Result<(), BusError> {
+    for p in [&tls.ca, &tls.cert, &tls.key] {
+        if !p.is_file() {
+            return Err(BusError::Config(format!("{}: no such file (make the set's certificates with `strata certs`)", p.display())));
+        }
+    }
+    let path = |p: &PathBuf| serde_json::to_string(&p.display().to_string()).expect("strings serialise");
+    let settings = [
+        ("root_ca_certificate", path(&tls.ca)),
+        ("listen_certificate", path(&tls.cert)),
+        ("listen_private_key", path(&tls.key)),
+        ("connect_certificate", path(&tls.cert)),
+        ("connect_private_key", path(&tls.key)),
+        // Both ends present a certificate from the set's CA, and a connecting node checks
+        // that the listener's certificate names the address it dialled.
+        ("enable_mtls", "true".to_owned()),
+        ("verify_name_on_connect", "true".to_owned()),
+        // A link whose certificate expires is closed rather than kept.
+        ("close_link_on_expiration", "true".to_owned()),
+    ];
+    for (key, value) in settings {
+        config
+            .insert_json5(&format!("transport/link/tls/{key}"), &value)
+            .map_err(|e| BusError::Config(format!("tls {key}: {e}")))?;
+    }
+    if let Some(acl) = &tls.access_control {
+        let text = std::fs::read_to_string(acl).map_err(|e| BusError::Config(format!("{}: {e}", acl.display())))?;
+        config.insert_json5("access_control", &text).map_err(|e| BusError::Config(format!("{}: {e}", acl.display())))?;
+    }
+    Ok(())
+}
+
+/// The host of an endpoint `proto/host:port[#…]` (`tcp/127.0.0.1:7447` → `127.0.0.1`).
+fn endpoint_host(endpoint: &str) -> Option<(&str, &str)> {
+    let (proto, rest) = endpoint.split_once('/')?;
+    let address = rest.split(['#', '?']).next().unwrap_or(rest);
+    let host = match address.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or(v6),
+        None => address.rsplit_once(':').map_or(address, |(h, _)| h),
+    };
+    Some((proto, host))
+}
+
+/// Whether `host` is this machine's loopback: 127.0.0.0/8, ::1 or localhost.
+pub fn is_loopback(host: &str) -> bool {
+    host == "localhost" || host.parse::<std::net::IpAddr>().is_ok_and(|a| a.is_loopback())
+}
+
+/// A secure session links over `tls/` only; a plain one only on loopback, unless
+/// `insecure` (docs/SECURITY.md).
+fn check_endpoints(config: &zenoh::Config, secure: bool, insecure: bool) -> Result<(), BusError> {
+    let mut endpoints = Vec::new();
+    for key in ["connect/endpoints", "listen/endpoints"] {
+        if let Ok(text) = config.get_json(key) {
+            if let Ok(value) = serde_json::from_str::<serde_json::Value>(&text) {
+                collect_strings(&value, &mut endpoints);
+            }
+        }
+    }
+    for e in &endpoints {
+        let Some((proto, host)) = endpoint_host(e) else { continue };
+        if secure && proto != "tls" {
+            return Err(BusError::Config(format!(
+                "endpoint {e}: a secure session links over tls/ only (e.g. tls/{host}:7447)"
+            )));
+        }
+        if !secure && !insecure && !is_loopback(host) {
+            return Err(BusError::Config(format!(
+                "endpoint {e} is not on loopback and the session is not secure: anyone who reaches it could \
+                 command the robot. Make the set's certificates (`strata certs --set FILE --out DIR`) and run \
+                 with `--certs DIR` (or `strata run --secure`), or pass `--insecure` to link in the clear anyway"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Every string in a JSON value (endpoint lists come as a list, or per mode as an object
+/// of lists).
+fn collect_strings(value: &serde_json::Value, out: &mut Vec<String>) {
+    match value {
+        serde_json::Value::String(s) => out.push(s.clone()),
+        serde_json::Value::Array(items) => items.iter().for_each(|v| collect_strings(v, out)),
+        serde_json::Value::Object(map) => map.values().for_each(|v| collect_strings(v, out)),
+        _ => {}
     }
 }
 

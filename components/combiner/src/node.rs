@@ -115,7 +115,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
-    let bus = args.bus.open()?;
+    let bus = args.bus.open_as(&strata_security::Identity::Combiner)?;
     let model_msg = strata_runtime::wait_for_model_as(&bus, &format!("strata combiner {}", args.id), args.model_timeout, &stop)?;
     let model = RobotModel::from_urdf_str(&model_msg.urdf, Some(&model_msg.base_link), Some(&model_msg.tool_link))
         .map_err(|e| Exit::Failure(format!("the hardware's URDF: {e}")))?;

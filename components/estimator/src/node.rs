@@ -131,7 +131,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         config.id = id.clone();
     }
     let stop = stop_flag()?;
-    let bus = args.bus.open()?;
+    let bus = args.bus.open_as(&strata_security::Identity::Estimator(config.id.clone()))?;
     let model = strata_runtime::wait_for_model_as(&bus, &format!("strata estimator {}", config.id), args.model_timeout, &stop)?;
     let base = model.base_pose.isometry();
     let mut cfg = config.estimator.clone();

@@ -42,9 +42,10 @@ pub struct Mesh {
 }
 
 impl Mesh {
-    /// Two loopback endpoints on ports that were free a moment ago.
-    pub fn on_free_ports() -> Mesh {
-        Mesh { hardware: free_endpoint(), combiner: free_endpoint() }
+    /// Two loopback endpoints (`scheme` `tcp` or `tls`) on ports that were free a moment
+    /// ago.
+    pub fn on_free_ports(scheme: &str) -> Mesh {
+        Mesh { hardware: free_endpoint(scheme), combiner: free_endpoint(scheme) }
     }
 }
 
@@ -59,6 +60,9 @@ pub struct Launch {
     pub lockstep: bool,
     /// `--rt-priority` / `--cpus` as given to `strata run`, for every child of the set.
     pub scheduling: Vec<String>,
+    /// `--certs DIR` (the secure profile) or `--insecure`, for every child, the router
+    /// included; empty on loopback in the clear.
+    pub security: Vec<String>,
 }
 
 /// How a task joins: with the set at the start, or added to a running set by
@@ -79,12 +83,15 @@ fn owned(v: &[&str]) -> Vec<String> {
 pub fn router_spec(launch: &Launch) -> ChildSpec {
     let mut args = owned(&["router", "--listen", &launch.endpoint]);
     args.extend(launch.scheduling.iter().cloned());
+    args.extend(launch.security.iter().cloned());
     ChildSpec { name: "router".into(), role: ChildRole::Router, args }
 }
 
 /// The first arguments of every component: its role, `--robot NAME`, `--connect ROUTER`.
 fn component(launch: &Launch, role: &str) -> Vec<String> {
-    owned(&[role, "--robot", &launch.robot, "--connect", &launch.endpoint])
+    let mut args = owned(&[role, "--robot", &launch.robot, "--connect", &launch.endpoint]);
+    args.extend(launch.security.iter().cloned());
+    args
 }
 
 /// One task, with its config file `config` (`--id` given when it is [`Joining::Added`]).
@@ -177,12 +184,12 @@ pub fn scheduling_args(rt_priority: Option<u8>, cpus: Option<&strata_runtime::re
     a
 }
 
-/// A loopback endpoint on a port that was free a moment ago.
-pub fn free_endpoint() -> String {
+/// A loopback endpoint (`scheme` `tcp` or `tls`) on a port that was free a moment ago.
+pub fn free_endpoint(scheme: &str) -> String {
     let port = TcpListener::bind("127.0.0.1:0").map(|l| l.local_addr().map(|a| a.port()));
     match port {
-        Ok(Ok(port)) => format!("tcp/127.0.0.1:{port}"),
-        _ => "tcp/127.0.0.1:0".to_owned(),
+        Ok(Ok(port)) => format!("{scheme}/127.0.0.1:{port}"),
+        _ => format!("{scheme}/127.0.0.1:0"),
     }
 }
 
@@ -300,6 +307,7 @@ mod tests {
             mesh: mesh.then(|| Mesh { hardware: "tcp/127.0.0.1:2".into(), combiner: "tcp/127.0.0.1:3".into() }),
             lockstep,
             scheduling: vec!["--cpus".into(), "1".into()],
+            security: Vec::new(),
         }
     }
 

@@ -121,6 +121,13 @@ fn open(t: &Target) -> Result<Bus, Exit> {
             Ok(e) => bus.connect.push(e.trim().to_owned()),
             Err(e) => return Err(Exit::Failure(format!("{}: {e} (is a `strata run --out {}` running?)", p.display(), dir.display()))),
         }
+        // A secure run: its certificates, presented as `operator` (unless --certs or
+        // --identity say otherwise).
+        if bus.security.certs.is_none() {
+            if let Ok(certs) = std::fs::read_to_string(crate::secure::security_file(dir)) {
+                bus.security.certs = Some(PathBuf::from(certs.trim()));
+            }
+        }
         // The run's robot, unless --robot names another than the default. (A run older
         // than DIR/robot is the default's.)
         if bus.robot == crate::deploy::DEFAULT_ROBOT {
@@ -129,7 +136,7 @@ fn open(t: &Target) -> Result<Bus, Exit> {
             }
         }
     }
-    bus.open().map_err(|e| match e {
+    bus.open_as(&strata_security::Identity::Operator).map_err(|e| match e {
         Exit::Input(m) => Exit::Input(format!("no running set: {m}")),
         other => Exit::Failure(format!("no running set: {other}")),
     })

@@ -83,6 +83,10 @@ pub struct Deploy {
     /// The `[estimator]` section: (its id, the section as a `strata estimator --config`
     /// file).
     pub estimator: Option<(String, String)>,
+    /// `[security]`: the secure profile, and the ids that may join later.
+    pub security: crate::placement::Security,
+    /// `[hosts]` and `[placement]`: where each component runs, for a set across hosts.
+    pub placement: Option<crate::placement::Placement>,
 }
 
 /// One `[[task]]`.
@@ -115,6 +119,16 @@ struct RawDeploy {
     #[serde(default)]
     #[allow(dead_code)]
     estimator: Option<toml::Table>,
+    // Read by crate::placement.
+    #[serde(default)]
+    #[allow(dead_code)]
+    security: Option<toml::Table>,
+    #[serde(default)]
+    #[allow(dead_code)]
+    hosts: Option<toml::Table>,
+    #[serde(default)]
+    #[allow(dead_code)]
+    placement: Option<toml::Table>,
 }
 
 #[derive(Deserialize, Default)]
@@ -303,6 +317,8 @@ impl Deploy {
             tasks.push(DeployTask { id: cfg.id.clone(), priority: cfg.priority, text: plain.clone() });
         }
         let force_target_n = raw.task.iter().find_map(force_target);
+        let ids: Vec<String> = tasks.iter().map(|t| t.id.clone()).collect();
+        let (security, placement) = crate::placement::parse(file, text, &ids)?;
         Ok(Deploy {
             name,
             robot_name,
@@ -321,6 +337,8 @@ impl Deploy {
             force_target_n,
             contact_scene,
             estimator,
+            security,
+            placement,
         })
     }
 }

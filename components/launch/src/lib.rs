@@ -32,8 +32,10 @@ pub mod mechanism;
 pub mod metrics;
 pub mod monitor;
 pub mod overrides;
+pub mod placement;
 pub mod plot;
 pub mod record;
+pub mod secure;
 pub mod series;
 
 use children::{Child, Joining, Launch, Mesh};
@@ -48,7 +50,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{Bus, BusOptions, Subscription};
-use strata_runtime::Exit;
+use strata_runtime::{Exit, Identity};
 
 /// Options of `strata run`.
 #[derive(clap::Args, Debug)]
@@ -91,6 +93,24 @@ pub struct Args {
     /// (`task.wrench_x.feedback=model_damped`). Repeatable.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+    /// Run the set in the secure profile (docs/SECURITY.md): mutual TLS on every link,
+    /// one certificate per component (common name = its role/id), the set's access
+    /// control at every node. The same as `[security] secure = true`.
+    #[arg(long)]
+    pub secure: bool,
+    /// The certificate directory of a secure run (`strata certs`); identities it lacks
+    /// are made where it holds the CA's key [default: a new CA in OUT/certs].
+    #[arg(long, value_name = "DIR")]
+    pub certs: Option<PathBuf>,
+    /// Start only the part of the set placed on this host (`[hosts]`, `[placement]`):
+    /// the hardware's host runs the launcher (progress, recording, metrics); another
+    /// host's part ends when the hardware goes.
+    #[arg(long, value_name = "NAME")]
+    pub host: Option<String>,
+    /// Link in the clear (tcp/) to hosts not on loopback: anyone who reaches the set's
+    /// endpoints can then command the robot.
+    #[arg(long, conflicts_with = "secure")]
+    pub insecure: bool,
 }
 
 /// How long the set may take to publish its first State.
@@ -135,6 +155,7 @@ enum Ending {
 struct Run<'a> {
     args: &'a Args,
     set: &'a Deploy,
+    site: Site,
     /// Simulated seconds to run.
     duration: f64,
     /// The strata binary, started for every child.
@@ -143,6 +164,69 @@ struct Run<'a> {
     config_dir: PathBuf,
     logs: PathBuf,
     wall0: Instant,
+}
+
+/// What of the set this `strata run` starts, and how it links.
+struct Site {
+    /// The secure profile: mutual TLS and access control.
+    secure: bool,
+    /// `tls` or `tcp`.
+    scheme: &'static str,
+    /// The host this run is the part of (`--host`), for a set across hosts.
+    host: Option<String>,
+}
+
+impl Site {
+    /// Checks `--secure`, `--host` and `--insecure` against the set's `[security]`,
+    /// `[hosts]` and `[placement]`.
+    fn of(args: &Args, set: &Deploy) -> Result<Site, Exit> {
+        let secure = args.secure || set.security.secure;
+        if secure && args.insecure {
+            return Err(Exit::Input(format!("--insecure: {} asks for the secure profile ([security] secure = true)", args.file.display())));
+        }
+        let site = Site { secure, scheme: if secure { "tls" } else { "tcp" }, host: args.host.clone() };
+        match (&set.placement, &args.host) {
+            (None, None) => Ok(site),
+            (None, Some(h)) => Err(Exit::Input(format!("--host {h}: {} places nothing on hosts (it has no [hosts])", args.file.display()))),
+            (Some(p), None) => {
+                let names: Vec<&str> = p.hosts.iter().map(|h| h.name.as_str()).collect();
+                Err(Exit::Input(format!(
+                    "{} runs across hosts ({}): start each part on its host with `strata run {} --host NAME` (deploy/scripts/start_host.sh)",
+                    args.file.display(),
+                    names.join(", "),
+                    args.file.display()
+                )))
+            }
+            (Some(p), Some(h)) => {
+                if p.host(h).is_none() {
+                    let names: Vec<&str> = p.hosts.iter().map(|h| h.name.as_str()).collect();
+                    return Err(Exit::Input(format!("--host {h}: not a host of {} (hosts: {})", args.file.display(), names.join(", "))));
+                }
+                if let Some(far) = p.hosts.iter().find(|h| !strata_bus::is_loopback(&h.address)).filter(|_| !secure && !args.insecure) {
+                    return Err(Exit::Input(format!(
+                        "{}: hosts.{}.address {} is not loopback and the set is not secure: anyone who reaches it could command the robot. \
+                         Run with --secure (or [security] secure = true) and --certs DIR from `strata certs --set {} --out DIR`, or pass --insecure",
+                        args.file.display(),
+                        far.name,
+                        far.address,
+                        args.file.display()
+                    )));
+                }
+                if secure && args.certs.is_none() {
+                    return Err(Exit::Input(format!(
+                        "--certs: a secure set across hosts needs one certificate directory for all of them: make it with `strata certs --set {} --out DIR` and give every host its part",
+                        args.file.display()
+                    )));
+                }
+                Ok(site)
+            }
+        }
+    }
+
+    /// Whether a component placed on `host` starts here.
+    fn here(&self, host: &str) -> bool {
+        self.host.as_deref().is_none_or(|h| h == host)
+    }
 }
 
 /// What the collectors gathered, at the end of a run that started.
@@ -167,6 +251,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     if !(duration.is_finite() && duration > 0.0) {
         return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {duration}")));
     }
+    let site = Site::of(&args, &set)?;
     let out = args.out.clone().unwrap_or_else(|| Path::new("out").join(&set.name));
     let (config_dir, logs) = (out.join("config"), out.join("logs"));
     for d in [&config_dir, &logs] {
@@ -175,7 +260,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     write_configs(&set, &deploy_text, &config_dir).map_err(Exit::Failure)?;
     let exe = std::env::current_exe().map_err(|e| Exit::Failure(format!("cannot find the strata binary: {e}")))?;
     let stop = strata_runtime::stop_flag()?;
-    let run = Run { args: &args, set: &set, duration, exe, out, config_dir, logs, wall0: Instant::now() };
+    let run = Run { args: &args, set: &set, site, duration, exe, out, config_dir, logs, wall0: Instant::now() };
     let mut children: Vec<Child> = Vec::new();
     let (outcome, ending, collected) = drive(&run, &stop, &mut children);
     // Components first (so none sees the router vanish), then the router.
@@ -217,26 +302,140 @@ fn write_configs(set: &Deploy, deploy_text: &str, config_dir: &Path) -> Result<(
     Ok(())
 }
 
-/// Starts the router on a free loopback port and waits until it accepts connections;
-/// returns its endpoint.
-fn start_router(run: &Run, children: &mut Vec<Child>) -> Result<String, String> {
+/// Starts the router listening on `listen` (`tcp/` or `tls/` HOST:PORT) and waits until
+/// it accepts connections.
+fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec<Child>) -> Result<(), String> {
+    let scheduling = children::scheduling_args(run.args.rt_priority, run.args.cpus.as_ref());
+    let launch = Launch { robot: run.set.robot_name.clone(), endpoint: listen.to_owned(), mesh: None, lockstep: false, scheduling, security: security.to_vec() };
+    children.push(Child::spawn(&run.exe, &children::router_spec(&launch), &run.logs)?);
+    children::write_children(&run.out, children);
+    let address = listen.split_once('/').map_or(listen, |(_, a)| a);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let router = children.len() - 1;
+    while std::net::TcpStream::connect(address).is_err() {
+        if children[router].poll().is_some() || Instant::now() > deadline {
+            return Err(format!("the router did not come up on {listen}; {}", children[router].tail_text()));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(())
+}
+
+/// A loopback endpoint on a port free a moment ago, for the router.
+fn loopback_endpoint(scheme: &str) -> Result<String, String> {
     let port = TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .map_err(|e| format!("no free loopback port: {e}"))?
         .port();
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let scheduling = children::scheduling_args(run.args.rt_priority, run.args.cpus.as_ref());
-    let spec = children::router_spec(&Launch { robot: run.set.robot_name.clone(), endpoint: endpoint.clone(), mesh: None, lockstep: false, scheduling });
-    children.push(Child::spawn(&run.exe, &spec, &run.logs)?);
-    children::write_children(&run.out, children);
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        if children[0].poll().is_some() || Instant::now() > deadline {
-            return Err(format!("the router did not come up on {endpoint}; {}", children[0].tail_text()));
-        }
-        std::thread::sleep(Duration::from_millis(20));
+    Ok(format!("{scheme}/127.0.0.1:{port}"))
+}
+
+/// The secure profile's part of every child's command line (`--certs DIR`, or
+/// `--insecure`), with the certificate directory made ready for what starts here.
+fn security_args(run: &Run) -> Result<(Vec<String>, Option<PathBuf>), String> {
+    if !run.site.secure {
+        return Ok((if run.args.insecure { vec!["--insecure".to_owned()] } else { Vec::new() }, None));
     }
-    Ok(endpoint)
+    let dir = run.args.certs.clone().unwrap_or_else(|| run.out.join("certs"));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let dir = std::fs::canonicalize(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let set = run.set;
+    let mut needed = vec![Identity::Launcher];
+    let placement = set.placement.as_ref();
+    let here = |host: Option<&String>| host.is_none_or(|h| run.site.here(h));
+    if here(placement.map(|p| &p.router)) {
+        needed.push(Identity::Router);
+    }
+    if here(placement.map(|p| &p.hardware)) {
+        needed.push(Identity::Hardware);
+    }
+    if here(placement.map(|p| &p.combiner)) {
+        needed.push(Identity::Combiner);
+    }
+    for t in &set.tasks {
+        if here(placement.map(|p| p.task_host(&t.id).to_owned()).as_ref()) {
+            needed.push(Identity::Task(t.id.clone()));
+        }
+    }
+    if let Some((id, _)) = set.estimator.as_ref().filter(|_| here(placement.map(|p| &p.estimator))) {
+        needed.push(Identity::Estimator(id.clone()));
+    }
+    let done = secure::prepare(set, &run.args.file.display().to_string(), &dir, &needed)?;
+    eprintln!("strata run: secure profile: {done}");
+    let _ = std::fs::write(secure::security_file(&run.out), format!("{}\n", dir.display()));
+    Ok((vec!["--certs".to_owned(), dir.display().to_string()], Some(dir)))
+}
+
+/// Whether the child `spec` is placed on this run's host.
+fn placed_here(run: &Run, spec: &children::ChildSpec) -> bool {
+    let Some(p) = &run.set.placement else { return true };
+    let host = match spec.role {
+        children::ChildRole::Router => &p.router,
+        children::ChildRole::Hardware => &p.hardware,
+        children::ChildRole::Combiner => &p.combiner,
+        children::ChildRole::Estimator => &p.estimator,
+        children::ChildRole::Task => p.task_host(spec.name.strip_prefix("task-").unwrap_or(&spec.name)),
+    };
+    run.site.here(host)
+}
+
+/// A session of the launcher's own (`--certs`: as `launcher`).
+fn launcher_bus(run: &Run, endpoint: &str, certs: Option<&PathBuf>) -> Result<Bus, String> {
+    let mut options = BusOptions::client(&run.set.robot_name, endpoint);
+    let security = strata_runtime::SecurityArgs { certs: certs.cloned(), identity: None, insecure: run.args.insecure };
+    security.apply(&mut options, &Identity::Launcher).map_err(|e| e.to_string())?;
+    Bus::open(&options).map_err(|e| format!("cannot open a bus session: {e}"))
+}
+
+/// The part of a set across hosts that does not hold the hardware: its components run
+/// until the hardware's liveliness token, once seen, goes (the launcher on the hardware's
+/// host has ended the run), a child exits on its own, or SIGINT/SIGTERM.
+fn run_part(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>, bus: Bus, specs: Vec<children::ChildSpec>) -> Ended {
+    let (seen, gone) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicBool::new(false)));
+    let (s, g) = (seen.clone(), gone.clone());
+    let _watch = match bus.watch_alive(Some(strata_bus::Role::Hardware), move |l| {
+        if l.alive {
+            s.store(true, Ordering::SeqCst);
+        } else if s.load(Ordering::SeqCst) {
+            g.store(true, Ordering::SeqCst);
+        }
+    }) {
+        Ok(w) => w,
+        Err(e) => return (format!("failed: cannot watch the hardware: {e}"), Ending::Failed, None),
+    };
+    for spec in &specs {
+        match Child::spawn(&run.exe, spec, &run.logs) {
+            Ok(c) => children.push(c),
+            Err(e) => return (format!("failed: {e}"), Ending::Failed, None),
+        }
+    }
+    children::write_children(&run.out, children);
+    let host = run.site.host.as_deref().unwrap_or_default();
+    let names: Vec<&str> = children.iter().map(|c| c.name.as_str()).collect();
+    eprintln!("strata run: part {host} of {}: {}; logs in {}; ends when the hardware goes", run.set.name, names.join(", "), run.logs.display());
+    let mut said = false;
+    let ended = loop {
+        std::thread::sleep(Duration::from_millis(50));
+        if stop.load(Ordering::SeqCst) {
+            break ("interrupted".to_owned(), Ending::Interrupted);
+        }
+        if seen.load(Ordering::SeqCst) && !said {
+            said = true;
+            eprintln!("strata run: part {host}: the hardware is up");
+        }
+        if gone.load(Ordering::SeqCst) {
+            break ("completed: the hardware went".to_owned(), Ending::Completed);
+        }
+        if let Some(i) = (0..children.len()).find(|&i| children[i].poll().is_some()) {
+            let c = &children[i];
+            eprintln!("strata run: {} (pid {}) exited on its own ({}); last lines of {}:", c.name, c.pid(), c.exited.unwrap(), c.log.display());
+            for l in c.tail(15) {
+                eprintln!("    {l}");
+            }
+            break (format!("failed: {} exited on its own ({})", c.name, c.exited.unwrap()), Ending::Failed);
+        }
+    };
+    (ended.0, ended.1, None)
 }
 
 /// The recorder of every message of the run (`None` with `--record off`) and its
@@ -295,15 +494,46 @@ impl Collectors {
 fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     let failed = |m: String| (m, Ending::Failed, None);
     let (args, set) = (run.args, run.set);
-    let endpoint = match start_router(run, children) {
-        Ok(e) => e,
+    let (security, certs) = match security_args(run) {
+        Ok(s) => s,
         Err(e) => return failed(e),
     };
-    // Our own subscriptions, before anything publishes.
-    let bus = match Bus::open(&BusOptions::client(&set.robot_name, &endpoint)) {
-        Ok(b) => b,
-        Err(e) => return failed(format!("cannot open a bus session: {e}")),
+    let scheme = run.site.scheme;
+    // The router: on a free loopback port, or on its host's address across hosts.
+    let endpoint = match &set.placement {
+        None => match loopback_endpoint(scheme).and_then(|e| start_router(run, &e, &security, children).map(|()| e)) {
+            Ok(e) => e,
+            Err(e) => return failed(e),
+        },
+        Some(p) => {
+            if run.site.here(&p.router) {
+                let listen = format!("{scheme}/{}:{}", p.host(&p.router).map_or("", |h| h.address.as_str()), placement::ROUTER_PORT);
+                if let Err(e) = start_router(run, &listen, &security, children) {
+                    return failed(e);
+                }
+            }
+            p.router_endpoint(run.site.host.as_deref().unwrap_or_default(), scheme)
+        }
     };
+    // Our own subscriptions, before anything publishes.
+    let bus = match launcher_bus(run, &endpoint, certs.as_ref()) {
+        Ok(b) => b,
+        Err(e) => return failed(e),
+    };
+    // In a set across hosts every component is a client of the router (one listening
+    // node per set); on loopback the cycle's ends link directly (a mesh) by default.
+    let launch = Launch {
+        robot: set.robot_name.clone(),
+        endpoint: endpoint.clone(),
+        mesh: (args.topology == "mesh" && set.placement.is_none()).then(|| Mesh::on_free_ports(scheme)),
+        lockstep: args.lockstep,
+        scheduling: children::scheduling_args(args.rt_priority, args.cpus.as_ref()),
+        security,
+    };
+    let specs: Vec<children::ChildSpec> = children::specs(set, &run.config_dir, &launch).into_iter().filter(|s| placed_here(run, s)).collect();
+    if set.placement.as_ref().is_some_and(|p| !run.site.here(&p.hardware)) {
+        return run_part(run, stop, children, bus, specs);
+    }
     // The recording first, so that it holds every message from the first State on.
     let (recorder, recording_sub) = match start_recording(run, &bus) {
         Ok(r) => r,
@@ -321,16 +551,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         Err(e) => return failed(e),
     };
     let monitor = collectors.monitor.clone();
-    // The set. In a mesh the hardware and the combiner listen on their own ports and the
-    // cycle's other ends link to them directly.
-    let launch = Launch {
-        robot: set.robot_name.clone(),
-        endpoint: endpoint.clone(),
-        mesh: (args.topology == "mesh").then(Mesh::on_free_ports),
-        lockstep: args.lockstep,
-        scheduling: children::scheduling_args(args.rt_priority, args.cpus.as_ref()),
-    };
-    for spec in children::specs(set, &run.config_dir, &launch) {
+    for spec in specs {
         match Child::spawn(&run.exe, &spec, &run.logs) {
             Ok(c) => children.push(c),
             Err(e) => return failed(e),
@@ -461,6 +682,10 @@ fn control_request(request: control::Request, run: &Run, launch: &Launch, childr
             let spec = children::task_spec(launch, &id, &path, Joining::Added);
             let result = if running(children, &spec.name).is_some() {
                 Err(format!("add-task: a task '{id}' is already running; give another --id"))
+            } else if run.site.secure && !secure::members(run.set).tasks.contains(&id) {
+                Err(format!(
+                    "add-task: '{id}' cannot join this secure set: the access control of its running nodes names only its tasks and [security] joinable_tasks; add '{id}' there and restart the set"
+                ))
             } else {
                 std::fs::write(&path, &text)
                     .map_err(|e| format!("add-task: {}: {e}", path.display()))

@@ -129,7 +129,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mut sim = LwrSim::from_urdf(&robot.urdf, &tool_link, sim_config, &q0).map_err(|e| Exit::Input(format!("{source}: {e}")))?;
     let stop = stop_flag()?;
 
-    let bus = args.bus.open()?;
+    let bus = args.bus.open_as(&strata_security::Identity::Hardware)?;
     let keys = bus.keys().clone();
     let model = sim.model().clone();
     let period = sim.config().period();

@@ -20,6 +20,7 @@
 //!   [`Problem`] placed by its key, [`key_line`]), and waiting for
 //!   the hardware's Model ([`wait_for_model`]).
 
+pub mod acl_log;
 pub mod answered;
 pub mod backlog;
 pub mod log;
@@ -28,6 +29,7 @@ pub mod realtime;
 pub mod toml_keys;
 
 pub use answered::{Answer, Answered, Older};
+pub use strata_security::Identity;
 pub use backlog::{Backlog, BacklogFilter};
 pub use log::{clip, RateLimitedLog};
 pub use node::NodeShell;
@@ -36,7 +38,8 @@ pub use toml_keys::{key_at, key_line};
 use std::fmt;
 use std::path::PathBuf;
 use std::time::Duration;
-use strata_bus::{Bus, BusError, BusOptions, SessionMode, DEFAULT_ENDPOINT};
+use strata_bus::{Bus, BusError, BusOptions, SessionMode, Tls, DEFAULT_ENDPOINT};
+use strata_security::CertDir;
 
 /// An error in a component's config file, shown as `file:line: key: message`: one type
 /// for every role's parser (task, estimator), so that all of them report alike.
@@ -184,6 +187,58 @@ pub struct BusArgs {
     /// stay on one CPU (see strata_runtime::realtime). Default: any CPU.
     #[arg(long, value_name = "LIST")]
     pub cpus: Option<realtime::CpuList>,
+    #[command(flatten)]
+    pub security: SecurityArgs,
+}
+
+/// The secure profile's options (docs/SECURITY.md), shared by every role and the router.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SecurityArgs {
+    /// Link over mutual TLS with this component's identity from DIR (made by `strata
+    /// certs`: DIR/ca.crt, DIR/<role>[/<id>].crt and .key) and apply the set's access
+    /// control DIR/acl.json5 to every link. Endpoints are then `tls/HOST:PORT`.
+    #[arg(long, value_name = "DIR")]
+    pub certs: Option<PathBuf>,
+    /// With --certs: the identity to present, a certificate's common name (e.g.
+    /// `operator`, `task/circle`) [default: this component's role and id].
+    #[arg(long, value_name = "CN", requires = "certs")]
+    pub identity: Option<String>,
+    /// Link in the clear (tcp/) to endpoints that are not on loopback. Without it, such an
+    /// endpoint is refused unless --certs is given: anyone who reaches a plain endpoint
+    /// can command the robot.
+    #[arg(long, conflicts_with = "certs")]
+    pub insecure: bool,
+}
+
+impl SecurityArgs {
+    /// The files of `identity` (or of `--identity`) in `--certs DIR`, if given.
+    pub fn tls(&self, identity: &Identity) -> Result<Option<Tls>, Exit> {
+        let Some(dir) = &self.certs else { return Ok(None) };
+        let identity = match &self.identity {
+            Some(cn) => Identity::parse(cn).map_err(|e| Exit::Input(format!("--identity: {e}")))?,
+            None => identity.clone(),
+        };
+        let files = CertDir::new(dir);
+        let acl = files.acl();
+        if !acl.is_file() {
+            return Err(Exit::Input(format!(
+                "{}: no access control in the certificate directory (make it with `strata certs --set FILE --out {}`)",
+                acl.display(),
+                dir.display()
+            )));
+        }
+        Ok(Some(Tls { ca: files.ca_cert(), cert: files.cert(&identity), key: files.key(&identity), access_control: Some(acl) }))
+    }
+
+    /// Puts the secure profile into `options`, and logs the access control's refusals.
+    pub fn apply(&self, options: &mut BusOptions, identity: &Identity) -> Result<(), Exit> {
+        options.insecure = self.insecure;
+        options.tls = self.tls(identity)?;
+        if options.tls.is_some() {
+            acl_log::install(&identity.common_name());
+        }
+        Ok(())
+    }
 }
 
 impl BusArgs {
@@ -193,16 +248,17 @@ impl BusArgs {
         // A component that listens, or links to more than one endpoint, must be a peer:
         // a client holds exactly one session, to one router.
         let mode = if self.listen.is_empty() && connect.len() <= 1 { SessionMode::Client } else { SessionMode::Peer };
-        BusOptions { robot: self.robot.clone(), config: self.zenoh.clone(), mode, connect, listen: self.listen.clone() }
+        BusOptions { config: self.zenoh.clone(), connect, listen: self.listen.clone(), ..BusOptions::new(&self.robot, mode) }
     }
 
-    /// Opens the session, naming the endpoint when no router answers. With
-    /// `--rt-priority` the process first switches to SCHED_FIFO, so that zenoh's threads
-    /// inherit it.
-    pub fn open(&self) -> Result<Bus, Exit> {
+    /// Opens the session as `identity` (the certificate it presents with `--certs`),
+    /// naming the endpoint when no router answers. With `--rt-priority` the process first
+    /// switches to SCHED_FIFO, so that zenoh's threads inherit it.
+    pub fn open_as(&self, identity: &Identity) -> Result<Bus, Exit> {
         strata_bus::keys::check_id(&self.robot).map_err(|e| Exit::Input(format!("--robot: {e}")))?;
         apply_scheduling(self.rt_priority, self.cpus.as_ref().map(|c| c.0.as_slice()))?;
-        let options = self.options();
+        let mut options = self.options();
+        self.security.apply(&mut options, identity)?;
         match Bus::open(&options) {
             // A direct link is an optimisation: when its port is taken (another set grabbed
             // it between the launcher picking it and this process binding it), go on

@@ -156,7 +156,7 @@ mod tests {
     /// A session of its own (a peer that links to nobody), under a robot name no other
     /// test uses.
     fn lone_bus(robot: &str) -> Bus {
-        Bus::open(&BusOptions { robot: robot.into(), config: None, mode: SessionMode::Peer, connect: Vec::new(), listen: Vec::new() }).expect("a local session")
+        Bus::open(&BusOptions::new(robot, SessionMode::Peer)).expect("a local session")
     }
 
     fn command(seq: u64) -> Command {
