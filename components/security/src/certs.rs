@@ -531,16 +531,16 @@ mod tests {
         assert!(err.contains(&path_of(dir.key(&Identity::Hardware))), "{err}");
 
         // A certificate made without a host now asked for.
-        let err = issue_all(&dir, &[circle.clone()], &["10.1.2.4".into()]).unwrap_err();
+        let err = issue_all(&dir, std::slice::from_ref(&circle), &["10.1.2.4".into()]).unwrap_err();
         assert!(err.contains("10.1.2.4") && err.contains(&path_of(dir.cert(&circle))), "{err}");
 
         // A certificate from another CA.
         let other = tempfile::tempdir().unwrap();
         let other_dir = CertDir::new(other.path());
-        issue_all(&other_dir, &[circle.clone()], &[]).unwrap();
+        issue_all(&other_dir, std::slice::from_ref(&circle), &[]).unwrap();
         fs::copy(other_dir.cert(&circle), dir.cert(&circle)).unwrap();
         fs::copy(other_dir.key(&circle), dir.key(&circle)).unwrap();
-        let err = issue_all(&dir, &[circle.clone()], &[]).unwrap_err();
+        let err = issue_all(&dir, std::slice::from_ref(&circle), &[]).unwrap_err();
         assert!(err.contains("not signed"), "{err}");
     }
 }
