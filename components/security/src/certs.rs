@@ -16,10 +16,7 @@
 //! a crash leaves either the old file or the new one.
 
 use crate::{CertDir, Identity};
-use rcgen::{
-    BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
-    KeyUsagePurpose,
-};
+use rcgen::{BasicConstraints, CertificateParams, DistinguishedName, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
 use std::collections::BTreeSet;
 use std::fs::{self, DirBuilder, OpenOptions};
 use std::io::Write;
@@ -105,9 +102,8 @@ pub fn issue_all(dir: &CertDir, identities: &[Identity], hosts: &[String]) -> Re
 /// node of the set.
 pub fn issue(dir: &CertDir, identity: &Identity, hosts: &[String]) -> Result<(), String> {
     let names = alt_names(hosts)?;
-    let ca = load_ca(dir)?.ok_or_else(|| {
-        format!("{}: no CA there ({} and {} are missing)", dir.dir.display(), dir.ca_key().display(), dir.ca_cert().display())
-    })?;
+    let ca =
+        load_ca(dir)?.ok_or_else(|| format!("{}: no CA there ({} and {} are missing)", dir.dir.display(), dir.ca_key().display(), dir.ca_cert().display()))?;
     write_identity(dir, &ca, identity, &names)
 }
 
@@ -147,8 +143,7 @@ fn load_ca(dir: &CertDir) -> Result<Option<Ca>, String> {
     check_key_matches(&key, &cert, &key_path, &cert_path)?;
     let not_after = cert.validity().not_after.to_datetime();
     let issuer_key = read_key(&key_path)?;
-    let issuer = Issuer::from_ca_cert_pem(&cert_pem, issuer_key)
-        .map_err(|e| format!("{}: cannot sign with this CA: {e}", cert_path.display()))?;
+    let issuer = Issuer::from_ca_cert_pem(&cert_pem, issuer_key).map_err(|e| format!("{}: cannot sign with this CA: {e}", cert_path.display()))?;
     Ok(Some(Ca { key, cert_pem, issuer, not_after }))
 }
 
@@ -300,8 +295,7 @@ fn read_key(path: &Path) -> Result<KeyPair, String> {
 
 fn read_pem_cert(path: &Path) -> Result<x509_parser::pem::Pem, String> {
     let bytes = fs::read(path).map_err(|e| format!("{}: cannot read: {e}", path.display()))?;
-    let (_, pem) = x509_parser::pem::parse_x509_pem(&bytes)
-        .map_err(|e| format!("{}: not a certificate in PEM: {e}", path.display()))?;
+    let (_, pem) = x509_parser::pem::parse_x509_pem(&bytes).map_err(|e| format!("{}: not a certificate in PEM: {e}", path.display()))?;
     if pem.label != "CERTIFICATE" {
         return Err(format!("{}: holds a '{}', not a CERTIFICATE", path.display(), pem.label));
     }
@@ -313,8 +307,14 @@ fn parse_cert<'a>(pem: &'a x509_parser::pem::Pem, path: &Path) -> Result<X509Cer
 }
 
 fn common_name(cert: &X509Certificate<'_>, path: &Path) -> Result<String, String> {
-    let cn = cert.subject().iter_common_name().next().ok_or_else(|| format!("{}: no common name", path.display()))?;
-    cn.as_str().map(str::to_owned).map_err(|e| format!("{}: unreadable common name: {e}", path.display()))
+    let cn = cert
+        .subject()
+        .iter_common_name()
+        .next()
+        .ok_or_else(|| format!("{}: no common name", path.display()))?;
+    cn.as_str()
+        .map(str::to_owned)
+        .map_err(|e| format!("{}: unreadable common name: {e}", path.display()))
 }
 
 fn check_key_matches(key: &KeyPair, cert: &X509Certificate<'_>, key_path: &Path, cert_path: &Path) -> Result<(), String> {
@@ -396,15 +396,7 @@ mod tests {
         let cert_der = der(cert);
         let ee = webpki::EndEntityCert::try_from(&cert_der).unwrap();
         for usage in [webpki::KeyUsage::server_auth(), webpki::KeyUsage::client_auth()] {
-            ee.verify_for_usage(
-                webpki::ALL_VERIFICATION_ALGS,
-                std::slice::from_ref(&anchor),
-                &[],
-                UnixTime::now(),
-                usage,
-                None,
-                None,
-            )?;
+            ee.verify_for_usage(webpki::ALL_VERIFICATION_ALGS, std::slice::from_ref(&anchor), &[], UnixTime::now(), usage, None, None)?;
         }
         Ok(())
     }
@@ -539,16 +531,16 @@ mod tests {
         assert!(err.contains(&path_of(dir.key(&Identity::Hardware))), "{err}");
 
         // A certificate made without a host now asked for.
-        let err = issue_all(&dir, &[circle.clone()], &["10.1.2.4".into()]).unwrap_err();
+        let err = issue_all(&dir, std::slice::from_ref(&circle), &["10.1.2.4".into()]).unwrap_err();
         assert!(err.contains("10.1.2.4") && err.contains(&path_of(dir.cert(&circle))), "{err}");
 
         // A certificate from another CA.
         let other = tempfile::tempdir().unwrap();
         let other_dir = CertDir::new(other.path());
-        issue_all(&other_dir, &[circle.clone()], &[]).unwrap();
+        issue_all(&other_dir, std::slice::from_ref(&circle), &[]).unwrap();
         fs::copy(other_dir.cert(&circle), dir.cert(&circle)).unwrap();
         fs::copy(other_dir.key(&circle), dir.key(&circle)).unwrap();
-        let err = issue_all(&dir, &[circle.clone()], &[]).unwrap_err();
+        let err = issue_all(&dir, std::slice::from_ref(&circle), &[]).unwrap_err();
         assert!(err.contains("not signed"), "{err}");
     }
 }
