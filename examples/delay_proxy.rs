@@ -66,12 +66,7 @@ fn parse(argv: &[String]) -> Result<Args, String> {
             other => return Err(format!("unknown argument {other:?}")),
         }
     }
-    Ok(Args {
-        listen: listen.ok_or("--listen is required")?,
-        to: to.ok_or("--to is required")?,
-        delay: delay.ok_or("--delay-ms is required")?,
-        max,
-    })
+    Ok(Args { listen: listen.ok_or("--listen is required")?, to: to.ok_or("--to is required")?, delay: delay.ok_or("--delay-ms is required")?, max })
 }
 
 fn main() {

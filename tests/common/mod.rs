@@ -4,6 +4,8 @@
 //! test fails (the last lines of its log are printed then).
 #![allow(dead_code)]
 
+pub mod netns;
+
 use std::fs::File;
 use std::net::TcpListener;
 use std::path::PathBuf;

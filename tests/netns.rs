@@ -1,0 +1,351 @@
+//! The harness for tests across hosts (tests/common/netns.rs) and the `delay_proxy`
+//! example it uses for added latency. The proxy tests run on loopback anywhere; the
+//! namespace tests need root and `ip netns` and print `skipped: …` without them. Servers
+//! and clients inside namespaces are `python3 -c` one-liners started with
+//! `ip netns exec`.
+
+mod common;
+
+use common::netns::{delay_proxy_bin, list_namespaces, skip_reason, Net, PREFIX};
+use common::Proc;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{Shutdown, TcpListener, TcpStream};
+use std::process::{Command, Stdio};
+use std::sync::mpsc;
+use std::thread;
+use std::time::{Duration, Instant};
+
+/// Skips the test (prints why and returns) when namespaces cannot be made here.
+macro_rules! need_netns {
+    () => {
+        if let Some(why) = skip_reason() {
+            eprintln!("skipped: {why}");
+            return;
+        }
+    };
+}
+
+// ---------------------------------------------------------------------------------------
+// The proxy on loopback
+
+/// An echo server on 127.0.0.1 (a thread per connection, echoing until EOF, then closing);
+/// its port.
+fn echo_server() -> u16 {
+    let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = listener.local_addr().unwrap().port();
+    thread::spawn(move || {
+        for conn in listener.incoming().flatten() {
+            thread::spawn(move || {
+                let mut back = conn.try_clone().unwrap();
+                let _ = std::io::copy(&mut &conn, &mut back);
+                let _ = back.shutdown(Shutdown::Write);
+            });
+        }
+    });
+    port
+}
+
+/// `delay_proxy ARGS…` (with `--max-seconds 120`, so it cannot outlive a stuck test by
+/// long) started as `command`; waits for its `listening on ADDR` line and returns the
+/// guard and ADDR.
+fn start_proxy(mut command: Command, label: &str, args: &[&str]) -> (Proc, String) {
+    let log = std::env::temp_dir().join(format!("strata-netns-{}-{label}.log", std::process::id()));
+    let err = std::fs::File::create(&log).unwrap();
+    let mut child = command
+        .args(args)
+        .args(["--max-seconds", "120"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(err)
+        .spawn()
+        .expect("delay_proxy starts");
+    let stdout = child.stdout.take().unwrap();
+    let proc = Proc { child, name: label.to_owned(), log };
+    let (tx, rx) = mpsc::channel();
+    thread::spawn(move || {
+        let mut line = String::new();
+        let _ = BufReader::new(stdout).read_line(&mut line);
+        let _ = tx.send(line);
+    });
+    let line = rx
+        .recv_timeout(Duration::from_secs(10))
+        .unwrap_or_else(|_| panic!("{label}: no `listening on` line within 10 s"));
+    let addr = line
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap_or_else(|| panic!("{label} printed {line:?}"))
+        .to_owned();
+    (proc, addr)
+}
+
+/// The proxy on 127.0.0.1 in front of `to` with `delay_ms`.
+fn loopback_proxy(to: u16, delay_ms: &str) -> (Proc, String) {
+    let to = format!("127.0.0.1:{to}");
+    start_proxy(Command::new(delay_proxy_bin()), &format!("proxy-{delay_ms}ms"), &["--listen", "127.0.0.1:0", "--to", &to, "--delay-ms", delay_ms])
+}
+
+/// A deterministic pattern that is not periodic at any chunk size a socket would use.
+fn pattern(len: usize) -> Vec<u8> {
+    let mut x: u32 = 0x9e37_79b9;
+    (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            x as u8
+        })
+        .collect()
+}
+
+/// Sends `data` through `addr` and reads back what the echo returns until EOF.
+fn echo_through(addr: &str, data: &[u8]) -> Vec<u8> {
+    let conn = TcpStream::connect(addr).unwrap();
+    conn.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let mut reader = conn.try_clone().unwrap();
+    let back = thread::spawn(move || {
+        let mut got = Vec::new();
+        reader.read_to_end(&mut got).expect("read the echo");
+        got
+    });
+    (&conn).write_all(data).unwrap();
+    conn.shutdown(Shutdown::Write).unwrap();
+    back.join().unwrap()
+}
+
+/// The shortest of `n` round trips of a 4-byte message through `addr`.
+fn min_round_trip(addr: &str, n: usize) -> Duration {
+    let mut conn = TcpStream::connect(addr).unwrap();
+    conn.set_nodelay(true).unwrap();
+    conn.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let mut best = Duration::MAX;
+    for i in 0..n as u32 {
+        let msg = i.to_le_bytes();
+        let t = Instant::now();
+        conn.write_all(&msg).unwrap();
+        let mut got = [0u8; 4];
+        conn.read_exact(&mut got).unwrap();
+        best = best.min(t.elapsed());
+        assert_eq!(got, msg);
+    }
+    best
+}
+
+/// 1 MiB of a pattern through the proxy (20 ms) to an echo server and back arrives intact
+/// and in order, and the proxy passes the sender's close on (the echo's EOF ends the read).
+#[test]
+fn a_megabyte_crosses_the_delay_proxy_both_ways_intact_and_in_order() {
+    let (_proxy, addr) = loopback_proxy(echo_server(), "20");
+    let data = pattern(1 << 20);
+    let got = echo_through(&addr, &data);
+    assert_eq!(got.len(), data.len(), "bytes lost or added");
+    let first_diff = got.iter().zip(&data).position(|(a, b)| a != b);
+    assert_eq!(first_diff, None, "the echo differs from what was sent");
+}
+
+/// A round trip of a small message through the proxy takes at least twice its delay
+/// (20 ms each way), on every one of 10 trips. Only the lower bound is asserted.
+#[test]
+fn a_round_trip_through_the_delay_proxy_takes_at_least_twice_its_delay() {
+    let (_proxy, addr) = loopback_proxy(echo_server(), "20");
+    let best = min_round_trip(&addr, 10);
+    eprintln!("shortest of 10 round trips with 20 ms each way: {best:?}");
+    assert!(best >= Duration::from_millis(40), "round trip {best:?} < 2 × 20 ms");
+}
+
+/// With `--delay-ms 0` the proxy still forwards: a round trip and 1 MiB intact.
+#[test]
+fn the_delay_proxy_with_no_delay_still_forwards() {
+    let (_proxy, addr) = loopback_proxy(echo_server(), "0");
+    let best = min_round_trip(&addr, 3);
+    eprintln!("shortest of 3 round trips with no delay: {best:?}");
+    let data = pattern(1 << 20);
+    assert!(echo_through(&addr, &data) == data, "the echo differs from what was sent");
+}
+
+/// The proxy exits 0 on SIGTERM and on SIGINT, by itself after `--max-seconds`, answers
+/// `--help` with its usage and refuses a missing `--to` with exit 2.
+#[test]
+fn the_delay_proxy_exits_0_on_sigterm_sigint_and_after_max_seconds() {
+    let port = echo_server();
+    for sig in ["TERM", "INT"] {
+        let (mut proxy, _) = loopback_proxy(port, "5");
+        proxy.signal(sig);
+        assert_eq!(proxy.wait_exit(Duration::from_secs(5)), Some(0), "exit code after SIG{sig}");
+    }
+    let to = format!("127.0.0.1:{port}");
+    let t = Instant::now();
+    let status = Command::new(delay_proxy_bin())
+        .args(["--listen", "127.0.0.1:0", "--to", &to, "--delay-ms", "1", "--max-seconds", "0.3"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert_eq!(status.code(), Some(0), "exit code after --max-seconds 0.3");
+    assert!(t.elapsed() >= Duration::from_millis(300), "exited after {:?}, before --max-seconds", t.elapsed());
+    let help = Command::new(delay_proxy_bin()).arg("--help").output().unwrap();
+    assert!(help.status.success() && String::from_utf8_lossy(&help.stdout).starts_with("usage: delay_proxy --listen"));
+    let bad = Command::new(delay_proxy_bin())
+        .args(["--listen", "127.0.0.1:0", "--delay-ms", "1"])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--to is required"), "{}", String::from_utf8_lossy(&bad.stderr));
+}
+
+// ---------------------------------------------------------------------------------------
+// Namespaces
+
+/// An echo server on ADDR PORT (argv 1, 2), a thread per connection.
+const ECHO_PY: &str = "import socket, sys, threading
+s = socket.socket(); s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+s.bind((sys.argv[1], int(sys.argv[2]))); s.listen()
+def echo(c):
+    with c:
+        while d := c.recv(65536): c.sendall(d)
+while True:
+    c, _ = s.accept(); threading.Thread(target=echo, args=(c,), daemon=True).start()
+";
+
+/// Connects to ADDR PORT (argv 1, 2) with a timeout of argv 3 seconds for the connect and
+/// the reply, sends `ping`, expects it back: prints `ok RTT_SECONDS` and exits 0, or prints
+/// `fail ERROR after SECONDS s` and exits 1.
+const CLIENT_PY: &str = "import socket, sys, time
+t0 = time.monotonic()
+try:
+    c = socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=float(sys.argv[3]))
+    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    t1 = time.monotonic(); c.sendall(b'ping'); got = b''
+    while len(got) < 4 and (d := c.recv(4)): got += d
+    assert got == b'ping', got
+    print(f'ok {time.monotonic() - t1:.6f}')
+except Exception as e:
+    print(f'fail {e!r} after {time.monotonic() - t0:.3f} s'); sys.exit(1)
+";
+
+/// One attempt of [`CLIENT_PY`] from namespace `from`: `Ok(round trip)` or `Err(what it
+/// printed)`.
+fn ping(net: &Net, from: &str, addr: &str, port: u16, timeout_s: f64) -> Result<Duration, String> {
+    let out = net
+        .command(from, "python3")
+        .args(["-c", CLIENT_PY, addr, &port.to_string(), &timeout_s.to_string()])
+        .output()
+        .expect("python3");
+    let text = String::from_utf8_lossy(&out.stdout).trim().to_owned();
+    match text.strip_prefix("ok ") {
+        Some(rtt) if out.status.success() => Ok(Duration::from_secs_f64(rtt.parse().unwrap())),
+        _ => Err(format!("{text} {}", String::from_utf8_lossy(&out.stderr).trim())),
+    }
+}
+
+/// Pings until it works (the server takes a moment to start), or panics after 10 s.
+fn ping_until_up(net: &Net, from: &str, addr: &str, port: u16) -> Duration {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        match ping(net, from, addr, port, 1.0) {
+            Ok(rtt) => return rtt,
+            Err(e) => assert!(Instant::now() < deadline, "{from} → {addr}:{port} not up within 10 s: {e}"),
+        }
+        thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A star hub/arm/ops/intruder: every namespace has its address and `lo` up; a TCP
+/// connection from ops reaches an echo server in arm across the bridge; after
+/// `set_link("ops", false)` a connect from ops does not succeed within 1 s while intruder
+/// still reaches arm (the cut is of ops's link only); after `set_link("ops", true)` ops
+/// reaches arm again.
+#[test]
+fn ops_reaches_arm_across_the_bridge_until_its_link_is_cut_and_again_once_restored() {
+    need_netns!();
+    let net = Net::star(&["hub", "arm", "ops", "intruder"]).unwrap();
+    for (name, addr) in [("hub", "10.77.0.1"), ("arm", "10.77.0.2"), ("ops", "10.77.0.3"), ("intruder", "10.77.0.4")] {
+        assert_eq!(net.address(name), addr);
+        let ip = net.command(name, "ip").args(["-o", "addr", "show"]).output().unwrap();
+        let text = String::from_utf8_lossy(&ip.stdout);
+        assert!(text.contains(&format!("inet {addr}/24")) && text.contains("inet 127.0.0.1/8"), "{name}: {text}");
+    }
+    let arm = net.address("arm").to_owned();
+    let _echo = net.spawn("arm", "echo", "python3", &["-c", ECHO_PY, &arm, "7000"]);
+    let rtt = ping_until_up(&net, "ops", &arm, 7000);
+    eprintln!("ops → arm round trip {rtt:?}");
+
+    net.set_link("ops", false);
+    let t = Instant::now();
+    let cut = ping(&net, "ops", &arm, 7000, 1.0);
+    eprintln!("ops → arm with the link cut: {cut:?} after {:?}", t.elapsed());
+    assert!(cut.is_err(), "ops reached arm through a cut link: {cut:?}");
+    ping(&net, "intruder", &arm, 7000, 5.0).expect("intruder reaches arm while ops is cut");
+
+    let t = Instant::now();
+    net.set_link("ops", true);
+    let back = ping_until_up(&net, "ops", &arm, 7000);
+    eprintln!("ops → arm again {:?} after restoring the link (round trip {back:?})", t.elapsed());
+}
+
+/// The proxy in the hub (10.77.0.1:7001 → arm's echo) adds its delay across namespaces:
+/// a round trip from ops through it takes at least 2 × 30 ms.
+#[test]
+fn the_delay_proxy_in_the_hub_delays_traffic_between_namespaces() {
+    need_netns!();
+    let net = Net::star(&["hub", "arm", "ops"]).unwrap();
+    let arm = net.address("arm").to_owned();
+    let _echo = net.spawn("arm", "echo", "python3", &["-c", ECHO_PY, &arm, "7000"]);
+    ping_until_up(&net, "ops", &arm, 7000);
+    let listen = format!("{}:7001", net.address("hub"));
+    let to = format!("{arm}:7000");
+    let (_proxy, addr) =
+        start_proxy(net.command("hub", delay_proxy_bin().to_str().unwrap()), "hub-proxy", &["--listen", &listen, "--to", &to, "--delay-ms", "30"]);
+    assert_eq!(addr, listen);
+    let best = (0..3).map(|_| ping(&net, "ops", net.address("hub"), 7001, 10.0).unwrap()).min().unwrap();
+    eprintln!("ops → hub proxy (30 ms) → arm, shortest of 3 round trips: {best:?}");
+    assert!(best >= Duration::from_millis(60), "round trip {best:?} < 2 × 30 ms");
+}
+
+/// Dropping a Net deletes its namespaces (`ip netns list` no longer names them), also when
+/// it drops while the test panics.
+#[test]
+fn a_dropped_net_leaves_no_namespaces_behind_also_when_the_test_panics() {
+    need_netns!();
+    let net = Net::star(&["hub", "a", "b"]).unwrap();
+    let names: Vec<String> = ["hub", "a", "b"].iter().map(|n| net.namespace(n).to_owned()).collect();
+    let listed = list_namespaces();
+    assert!(names.iter().all(|n| listed.contains(n)), "{names:?} not all in {listed:?}");
+    let t = Instant::now();
+    drop(net);
+    eprintln!("deleting a star of 3: {:?}", t.elapsed());
+    let listed = list_namespaces();
+    assert!(names.iter().all(|n| !listed.contains(n)), "left behind: {listed:?}");
+
+    let (tx, rx) = mpsc::channel();
+    let panicked = thread::spawn(move || {
+        let net = Net::star(&["hub", "a"]).unwrap();
+        tx.send([net.namespace("hub").to_owned(), net.namespace("a").to_owned()]).unwrap();
+        panic!("a test failing with its Net alive (this panic is expected)");
+    })
+    .join();
+    assert!(panicked.is_err());
+    let names = rx.recv().unwrap();
+    let listed = list_namespaces();
+    assert!(names.iter().all(|n| !listed.contains(n)), "left behind by the panicking thread: {listed:?}");
+}
+
+/// A namespace left by a test process that is gone (killed before its Net dropped) is
+/// deleted when the next Net is made; one of a live process is kept.
+#[test]
+fn leftovers_of_a_killed_run_are_removed_when_the_next_net_starts() {
+    need_netns!();
+    let mut gone = Command::new("true").spawn().unwrap();
+    gone.wait().unwrap();
+    let stale = format!("{PREFIX}{}-0-hub", gone.id());
+    let live = format!("{PREFIX}{}-999999-kept", std::process::id());
+    for ns in [&stale, &live] {
+        assert!(Command::new("ip").args(["netns", "add", ns]).status().unwrap().success());
+    }
+    let net = Net::star(&["hub", "a"]).unwrap();
+    let listed = list_namespaces();
+    let _ = Command::new("ip").args(["netns", "delete", &live]).status();
+    let _ = Command::new("ip").args(["netns", "delete", &stale]).stderr(Stdio::null()).status();
+    assert!(!listed.contains(&stale), "{stale} survived Net::star");
+    assert!(listed.contains(&live), "{live} (this process) was removed");
+    drop(net);
+}
