@@ -282,6 +282,42 @@ fn ops_reaches_arm_across_the_bridge_until_its_link_is_cut_and_again_once_restor
     eprintln!("ops → arm again {:?} after restoring the link (round trip {back:?})", t.elapsed());
 }
 
+/// A TCP connection made from inside ops (a thread in its namespace) to arm's echo
+/// survives a 1.5 s cut like one over a pulled cable: while cut, a message gets no
+/// answer (nor an error); once restored, TCP's retransmission delivers it and the echo
+/// comes back on the same connection.
+#[test]
+fn an_established_connection_stalls_while_the_link_is_cut_and_resumes_after() {
+    need_netns!();
+    let net = Net::star(&["hub", "arm", "ops"]).unwrap();
+    let arm = net.address("arm").to_owned();
+    let _echo = net.spawn("arm", "echo", "python3", &["-c", ECHO_PY, &arm, "7000"]);
+    ping_until_up(&net, "ops", &arm, 7000);
+    let to = format!("{arm}:7000");
+    let mut conn = net.run_in("ops", move || TcpStream::connect(to)).expect("connect from ops");
+    conn.set_nodelay(true).unwrap();
+    let mut got = [0u8; 5];
+    conn.write_all(b"first").unwrap();
+    conn.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    conn.read_exact(&mut got).unwrap();
+    assert_eq!(&got, b"first");
+
+    net.set_link("ops", false);
+    conn.write_all(b"cut!!").unwrap();
+    conn.set_read_timeout(Some(Duration::from_millis(1500))).unwrap();
+    let during = conn.read(&mut got);
+    assert!(
+        matches!(&during, Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut)),
+        "a read across the cut link should time out, got {during:?}"
+    );
+    let t = Instant::now();
+    net.set_link("ops", true);
+    conn.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    conn.read_exact(&mut got).expect("the echo after the link is back");
+    assert_eq!(&got, b"cut!!");
+    eprintln!("the message sent during the cut came back {:?} after restoring the link", t.elapsed());
+}
+
 /// The proxy in the hub (10.77.0.1:7001 → arm's echo) adds its delay across namespaces:
 /// a round trip from ops through it takes at least 2 × 30 ms.
 #[test]

@@ -17,6 +17,7 @@
 
 use super::Proc;
 use std::fs::File;
+use std::os::fd::AsRawFd;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -213,6 +214,23 @@ impl Net {
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {label} in {name}: {e}"));
         Proc { child, name: label.to_owned(), log }
+    }
+
+    /// `f` run on a new thread switched into namespace `name` (setns), its result returned.
+    /// Sockets made there belong to the namespace and work from any thread afterwards: a
+    /// test can connect from inside a namespace without a process of its own there.
+    pub fn run_in<T: Send + 'static>(&self, name: &str, f: impl FnOnce() -> T + Send + 'static) -> T {
+        let path = format!("/run/netns/{}", self.namespace(name));
+        let ns = File::open(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+        std::thread::spawn(move || {
+            // SAFETY: a valid descriptor of a network namespace; setns changes only this
+            // thread's namespace, which ends with the thread.
+            let rc = unsafe { libc::setns(ns.as_raw_fd(), libc::CLONE_NEWNET) };
+            assert_eq!(rc, 0, "setns {path}: {}", std::io::Error::last_os_error());
+            f()
+        })
+        .join()
+        .unwrap_or_else(|e| std::panic::resume_unwind(e))
     }
 
     /// Cuts (`up == false`) or restores the link of `name` to the hub by setting the
