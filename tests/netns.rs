@@ -1,8 +1,9 @@
 //! The harness for tests across hosts (tests/common/netns.rs) and the `delay_proxy`
 //! example it uses for added latency. The proxy tests run on loopback anywhere; the
 //! namespace tests need root and `ip netns` and print `skipped: …` without them. Servers
-//! and clients inside namespaces are `python3 -c` one-liners started with
-//! `ip netns exec`.
+//! inside namespaces are processes (a `python3 -c` echo, the proxy) started with
+//! `ip netns exec`; clients are threads of the test switched into a namespace
+//! ([`Net::run_in`]).
 
 mod common;
 
@@ -206,42 +207,31 @@ while True:
     c, _ = s.accept(); threading.Thread(target=echo, args=(c,), daemon=True).start()
 ";
 
-/// Connects to ADDR PORT (argv 1, 2) with a timeout of argv 3 seconds for the connect and
-/// the reply, sends `ping`, expects it back: prints `ok RTT_SECONDS` and exits 0, or prints
-/// `fail ERROR after SECONDS s` and exits 1.
-const CLIENT_PY: &str = "import socket, sys, time
-t0 = time.monotonic()
-try:
-    c = socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=float(sys.argv[3]))
-    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-    t1 = time.monotonic(); c.sendall(b'ping'); got = b''
-    while len(got) < 4 and (d := c.recv(4)): got += d
-    assert got == b'ping', got
-    print(f'ok {time.monotonic() - t1:.6f}')
-except Exception as e:
-    print(f'fail {e!r} after {time.monotonic() - t0:.3f} s'); sys.exit(1)
-";
-
-/// One attempt of [`CLIENT_PY`] from namespace `from`: `Ok(round trip)` or `Err(what it
-/// printed)`.
-fn ping(net: &Net, from: &str, addr: &str, port: u16, timeout_s: f64) -> Result<Duration, String> {
-    let out = net
-        .command(from, "python3")
-        .args(["-c", CLIENT_PY, addr, &port.to_string(), &timeout_s.to_string()])
-        .output()
-        .expect("python3");
-    let text = String::from_utf8_lossy(&out.stdout).trim().to_owned();
-    match text.strip_prefix("ok ") {
-        Some(rtt) if out.status.success() => Ok(Duration::from_secs_f64(rtt.parse().unwrap())),
-        _ => Err(format!("{text} {}", String::from_utf8_lossy(&out.stderr).trim())),
-    }
+/// One connection from a thread inside namespace `from` to `addr:port`, with `timeout` for
+/// the connect and for the reply: sends `ping`, expects it back; `Ok(round trip)` or
+/// `Err(what failed, after how long)`.
+fn ping(net: &Net, from: &str, addr: &str, port: u16, timeout: Duration) -> Result<Duration, String> {
+    let to: std::net::SocketAddr = format!("{addr}:{port}").parse().unwrap();
+    net.run_in(from, move || {
+        let t0 = Instant::now();
+        let fail = |what: &str, e: std::io::Error| format!("{what} {to}: {e} after {:?}", t0.elapsed());
+        let mut c = TcpStream::connect_timeout(&to, timeout).map_err(|e| fail("connect", e))?;
+        c.set_nodelay(true).unwrap();
+        c.set_read_timeout(Some(timeout)).unwrap();
+        let t1 = Instant::now();
+        c.write_all(b"ping").map_err(|e| fail("send to", e))?;
+        let mut got = [0u8; 4];
+        c.read_exact(&mut got).map_err(|e| fail("reply from", e))?;
+        assert_eq!(&got, b"ping");
+        Ok(t1.elapsed())
+    })
 }
 
 /// Pings until it works (the server takes a moment to start), or panics after 10 s.
 fn ping_until_up(net: &Net, from: &str, addr: &str, port: u16) -> Duration {
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        match ping(net, from, addr, port, 1.0) {
+        match ping(net, from, addr, port, Duration::from_secs(1)) {
             Ok(rtt) => return rtt,
             Err(e) => assert!(Instant::now() < deadline, "{from} → {addr}:{port} not up within 10 s: {e}"),
         }
@@ -271,10 +261,10 @@ fn ops_reaches_arm_across_the_bridge_until_its_link_is_cut_and_again_once_restor
 
     net.set_link("ops", false);
     let t = Instant::now();
-    let cut = ping(&net, "ops", &arm, 7000, 1.0);
+    let cut = ping(&net, "ops", &arm, 7000, Duration::from_secs(1));
     eprintln!("ops → arm with the link cut: {cut:?} after {:?}", t.elapsed());
     assert!(cut.is_err(), "ops reached arm through a cut link: {cut:?}");
-    ping(&net, "intruder", &arm, 7000, 5.0).expect("intruder reaches arm while ops is cut");
+    ping(&net, "intruder", &arm, 7000, Duration::from_secs(5)).expect("intruder reaches arm while ops is cut");
 
     let t = Instant::now();
     net.set_link("ops", true);
@@ -332,7 +322,10 @@ fn the_delay_proxy_in_the_hub_delays_traffic_between_namespaces() {
     let (_proxy, addr) =
         start_proxy(net.command("hub", delay_proxy_bin().to_str().unwrap()), "hub-proxy", &["--listen", &listen, "--to", &to, "--delay-ms", "30"]);
     assert_eq!(addr, listen);
-    let best = (0..3).map(|_| ping(&net, "ops", net.address("hub"), 7001, 10.0).unwrap()).min().unwrap();
+    let best = (0..3)
+        .map(|_| ping(&net, "ops", net.address("hub"), 7001, Duration::from_secs(10)).unwrap())
+        .min()
+        .unwrap();
     eprintln!("ops → hub proxy (30 ms) → arm, shortest of 3 round trips: {best:?}");
     assert!(best >= Duration::from_millis(60), "round trip {best:?} < 2 × 30 ms");
 }

@@ -238,7 +238,10 @@ impl Net {
     /// route but loses its carrier, so packets vanish like on a pulled cable: a TCP connect
     /// hangs (SYN retransmits) rather than failing. (Setting `eth0` itself down instead
     /// would remove its route, and a connect would fail at once with "network unreachable".)
-    /// Restoring waits (up to 2 s) until `eth0` has its carrier back.
+    /// Restoring waits (up to 2 s) until `eth0` has its carrier back. Like after a real
+    /// cable is plugged back in, the first packet to a peer that was tried during the cut
+    /// may wait up to ~1 s for ARP (the neighbour entry left INCOMPLETE is retried each
+    /// second); established connections resume with TCP's next retransmission.
     pub fn set_link(&self, name: &str, up: bool) {
         let node = self.node(name);
         assert!(!node.hub_port.is_empty(), "{name} is the hub: it has no link of its own to cut");
