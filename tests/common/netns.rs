@@ -34,8 +34,14 @@ pub const SUBNET: &str = "10.77.0";
 static COUNTER: AtomicUsize = AtomicUsize::new(0);
 
 /// Why namespace tests cannot run here (not root, no `ip`, `ip netns add` refused), or
-/// `None`. A test prints `skipped: …` and returns when it is `Some`.
+/// `None`. A test prints `skipped: …` and returns when it is `Some`. Found out once per
+/// test process (tests running in parallel would trip over each other's probe).
 pub fn skip_reason() -> Option<String> {
+    static REASON: OnceLock<Option<String>> = OnceLock::new();
+    REASON.get_or_init(probe).clone()
+}
+
+fn probe() -> Option<String> {
     // SAFETY: geteuid has no preconditions and cannot fail.
     let euid = unsafe { libc::geteuid() };
     if euid != 0 {
