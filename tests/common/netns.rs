@@ -13,11 +13,14 @@
 //! kill: hold them in a [`Proc`] (killed and reaped on drop, also when the test panics)
 //! declared after the `Net`, so that they drop first. A namespace still holding a process
 //! loses its name when the `Net` drops but lives on, unreachable, until that process ends.
+//! Should the test process be killed outright (no drop runs), its children get SIGKILL
+//! as it dies (see [`Net::command`]) and the next `Net` deletes the namespaces it left.
 #![allow(dead_code)]
 
 use super::Proc;
 use std::fs::File;
 use std::os::fd::AsRawFd;
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -85,13 +88,20 @@ pub fn list_namespaces() -> Vec<String> {
 }
 
 /// Deletes the namespaces of test processes that are gone (killed before their `Net`
-/// dropped). Those of live processes, this one's included, are left alone.
+/// dropped), killing what still runs in them. Those of live processes, this one's
+/// included, are left alone.
 fn remove_stale() {
     for ns in list_namespaces() {
         let Some(rest) = ns.strip_prefix(PREFIX) else { continue };
         let pid: String = rest.chars().take_while(char::is_ascii_digit).collect();
         let Ok(pid) = pid.parse::<u32>() else { continue };
         if !std::path::Path::new(&format!("/proc/{pid}")).exists() {
+            // Processes still inside would keep it alive, unnamed, after the delete.
+            let pids = Command::new("ip").args(["netns", "pids", &ns]).output().map(|o| o.stdout).unwrap_or_default();
+            for p in String::from_utf8_lossy(&pids).split_whitespace() {
+                eprintln!("netns: killing pid {p}, left running in {ns}");
+                let _ = Command::new("kill").args(["-KILL", p]).status();
+            }
             match ip(&["netns", "delete", &ns]) {
                 Ok(()) => eprintln!("netns: removed {ns}, left over by a test process that is gone"),
                 Err(e) => eprintln!("netns: cannot remove stale {ns}: {e}"),
@@ -198,10 +208,22 @@ impl Net {
 
     /// `program` run inside namespace `name` (`ip netns exec NS program`; add arguments to
     /// it). `ip netns exec` execs the program, so the child's pid is the program's: killing
-    /// the child kills it.
+    /// the child kills it. The child also gets SIGKILL when the thread that started it
+    /// ends (PR_SET_PDEATHSIG, kept across exec), so that a test process killed outright
+    /// leaves no server running in a namespace; start long-lived processes from the test's
+    /// own thread, not from a helper thread that returns early.
     pub fn command(&self, name: &str, program: &str) -> Command {
         let mut c = Command::new("ip");
         c.args(["netns", "exec", self.namespace(name), program]);
+        // SAFETY: prctl is async-signal-safe and touches nothing of the parent's.
+        unsafe {
+            c.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
         c
     }
 
