@@ -239,7 +239,7 @@ fn ping_until_up(net: &Net, from: &str, addr: &str, port: u16) -> Duration {
     }
 }
 
-/// A star hub/arm/ops/intruder: every namespace has its address and `lo` up; a TCP
+/// A star hub/arm/ops/intruder: every namespace has its address and a working `lo`; a TCP
 /// connection from ops reaches an echo server in arm across the bridge; after
 /// `set_link("ops", false)` a connect from ops does not succeed within 1 s while intruder
 /// still reaches arm (the cut is of ops's link only); after `set_link("ops", true)` ops
@@ -252,7 +252,12 @@ fn ops_reaches_arm_across_the_bridge_until_its_link_is_cut_and_again_once_restor
         assert_eq!(net.address(name), addr);
         let ip = net.command(name, "ip").args(["-o", "addr", "show"]).output().unwrap();
         let text = String::from_utf8_lossy(&ip.stdout);
-        assert!(text.contains(&format!("inet {addr}/24")) && text.contains("inet 127.0.0.1/8"), "{name}: {text}");
+        assert!(text.contains(&format!("inet {addr}/24")), "{name}: {text}");
+        let lo = net.run_in(name, || {
+            let l = TcpListener::bind("127.0.0.1:0")?;
+            TcpStream::connect(l.local_addr()?).map(|_| ())
+        });
+        assert!(lo.is_ok(), "no loopback connection in {name}: {lo:?}");
     }
     let arm = net.address("arm").to_owned();
     let _echo = net.spawn("arm", "echo", "python3", &["-c", ECHO_PY, &arm, "7000"]);
