@@ -53,7 +53,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
     if let Some(cn) = &args.add {
         let identity = Identity::parse(cn).map_err(|e| Exit::Input(format!("--add: {e}")))?;
         if !dir.ca_key().is_file() {
-            return Err(Exit::Input(format!("--add {cn}: {} has no CA key (make the set's CA with `strata certs --set FILE --out DIR`)", dir.ca_key().display())));
+            return Err(Exit::Input(format!(
+                "--add {cn}: {} has no CA key (make the set's CA with `strata certs --set FILE --out DIR`)",
+                dir.ca_key().display()
+            )));
         }
         certs::issue(&dir, &identity, &args.hosts).map_err(Exit::Failure)?;
         eprintln!("strata certs: made {} and {}", dir.cert(&identity).display(), dir.key(&identity).display());

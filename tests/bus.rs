@@ -170,9 +170,16 @@ fn a_component_whose_listen_port_is_taken_goes_on_through_the_router() {
     let set = Set::start("bus-taken");
     let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let busy = format!("tcp/127.0.0.1:{}", taken.local_addr().unwrap().port());
-    let args =
-        strata_runtime::BusArgs { robot: "lwr".into(), zenoh: None, connect: vec![set.endpoint.clone()], listen: vec![busy], rt_priority: None, cpus: None };
-    let component = args.open().expect("opens without the direct link");
+    let args = strata_runtime::BusArgs {
+        robot: "lwr".into(),
+        zenoh: None,
+        connect: vec![set.endpoint.clone()],
+        listen: vec![busy],
+        rt_priority: None,
+        cpus: None,
+        security: Default::default(),
+    };
+    let component = args.open_as(&strata_runtime::Identity::Task("t".into())).expect("opens without the direct link");
     let other = set.client();
     let (tx, rx) = mpsc::channel();
     let _sub = other

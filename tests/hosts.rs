@@ -82,7 +82,8 @@ fn certs(set: &Path, out: &Path) {
 /// The part of `set` on `host`: `strata run SET --host HOST --certs CERTS --out D/HOST`.
 fn part(net: &Net, d: &Path, set: &Path, host: &str, certs: &Path, extra: &[&str]) -> Proc {
     let out = d.join(host);
-    let mut args = vec!["run", set.to_str().unwrap(), "--host", host, "--certs", certs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--record", "off", "--no-plots"];
+    let mut args =
+        vec!["run", set.to_str().unwrap(), "--host", host, "--certs", certs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--record", "off", "--no-plots"];
     args.extend_from_slice(extra);
     net.spawn(host, &format!("part-{host}"), &strata_bin(), &args)
 }
@@ -162,7 +163,17 @@ fn lockstep_across_three_hosts_gives_the_loopback_figures() {
     let loopback = d.join("loopback");
     let mut run = common::start_run(
         &d,
-        &[root().join("deploy/surface_tracking.toml").to_str().unwrap(), "--lockstep", "--duration", "4", "--out", loopback.to_str().unwrap(), "--record", "off", "--no-plots"],
+        &[
+            root().join("deploy/surface_tracking.toml").to_str().unwrap(),
+            "--lockstep",
+            "--duration",
+            "4",
+            "--out",
+            loopback.to_str().unwrap(),
+            "--record",
+            "off",
+            "--no-plots",
+        ],
     );
     let status = common::wait_or_kill(&mut run, Duration::from_secs(120)).expect("loopback run");
     assert!(status.success(), "{}", std::fs::read_to_string(d.join("run.err")).unwrap_or_default());
@@ -200,9 +211,18 @@ fn realtime_across_hosts_keeps_its_accuracy_and_shuts_out_intruders() {
     let certs_s = certs_dir.to_str().unwrap().to_owned();
     let mut observer = peer(&net, "arm", "observer", &["--connect", &router, "--certs", &certs_s, "--identity", "launcher", "--seconds", "9", "--observe"]);
     std::thread::sleep(Duration::from_secs(3));
-    let mut stranger =
-        peer(&net, "intruder", "stranger", &["--connect", &router, "--certs", foreign.to_str().unwrap(), "--identity", "task/circle", "--seconds", "2", "--attack"]);
-    let mut insider = peer(&net, "intruder", "insider", &["--connect", &router, "--certs", &certs_s, "--identity", "task/wrench_x", "--seconds", "3", "--attack", "--victim", "circle"]);
+    let mut stranger = peer(
+        &net,
+        "intruder",
+        "stranger",
+        &["--connect", &router, "--certs", foreign.to_str().unwrap(), "--identity", "task/circle", "--seconds", "2", "--attack"],
+    );
+    let mut insider = peer(
+        &net,
+        "intruder",
+        "insider",
+        &["--connect", &router, "--certs", &certs_s, "--identity", "task/wrench_x", "--seconds", "3", "--attack", "--victim", "circle"],
+    );
     let stranger = report(&mut stranger, Duration::from_secs(30));
     let insider = report(&mut insider, Duration::from_secs(30));
     let seen = report(&mut observer, Duration::from_secs(30));
@@ -234,7 +254,9 @@ fn realtime_across_hosts_keeps_its_accuracy_and_shuts_out_intruders() {
         ("Query", "strata/lwr/launch/add-task"),
     ] {
         assert!(
-            router_log.lines().any(|l| l.contains("access control refused") && l.contains(what) && l.contains(key)),
+            router_log
+                .lines()
+                .any(|l| l.contains("access control refused") && l.contains(what) && l.contains(key)),
             "no refusal of {what} on {key} in the router's log:\n{router_log}"
         );
     }
@@ -259,8 +281,12 @@ fn a_cut_link_holds_the_arm_and_the_tasks_rejoin() {
     certs(&hosts_set(), &certs_dir);
     let parts = start_parts(&net, &d, &hosts_set(), &certs_dir, &["--duration", "12"]);
     let router = format!("tls/{}:7447", net.address("hub"));
-    let mut observer =
-        peer(&net, "arm", "observer", &["--connect", &router, "--certs", certs_dir.to_str().unwrap(), "--identity", "launcher", "--seconds", "11", "--observe"]);
+    let mut observer = peer(
+        &net,
+        "arm",
+        "observer",
+        &["--connect", &router, "--certs", certs_dir.to_str().unwrap(), "--identity", "launcher", "--seconds", "11", "--observe"],
+    );
     std::thread::sleep(Duration::from_secs(5));
     net.set_link("ops", false);
     let cut_ms = strata_bus::unix_time_ns() as f64 / 1e6;
@@ -271,9 +297,18 @@ fn a_cut_link_holds_the_arm_and_the_tasks_rejoin() {
     let m = finish(parts, &d, Duration::from_secs(60));
     summary("three hosts, the tasks' link cut for 2 s", &m);
     println!("observer: {seen}");
-    let timeline: Vec<(f64, u64)> = seen["tasks_timeline"].as_array().unwrap().iter().map(|e| (e[0].as_f64().unwrap(), e[1].as_u64().unwrap())).collect();
+    let timeline: Vec<(f64, u64)> = seen["tasks_timeline"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| (e[0].as_f64().unwrap(), e[1].as_u64().unwrap()))
+        .collect();
     let dropped = timeline.iter().find(|(t, n)| *t > cut_ms && *n < 3).map(|(t, _)| t - cut_ms);
-    let back = timeline.iter().filter(|(t, _)| *t > cut_ms).find(|(t, n)| *t > restored_ms - 100.0 && *n == 3).map(|(t, _)| t - restored_ms);
+    let back = timeline
+        .iter()
+        .filter(|(t, _)| *t > cut_ms)
+        .find(|(t, n)| *t > restored_ms - 100.0 && *n == 3)
+        .map(|(t, _)| t - restored_ms);
     println!("tasks dropped {dropped:?} ms after the cut; all three combined again {back:?} ms after the link came back");
     assert!(dropped.is_some(), "the combiner never dropped the unreachable tasks: {timeline:?}");
     let back = back.unwrap_or_else(|| panic!("the tasks never came back: {timeline:?}"));
@@ -314,8 +349,12 @@ fn added_latency_degrades_the_cycle_safely() {
         );
         let parts = start_parts(&net, &d, &set, &certs_dir, &["--duration", "8"]);
         let router = format!("tls/{hub}:7447");
-        let mut observer =
-            peer(&net, "arm", "observer", &["--connect", &router, "--certs", certs_dir.to_str().unwrap(), "--identity", "launcher", "--seconds", "7", "--observe"]);
+        let mut observer = peer(
+            &net,
+            "arm",
+            "observer",
+            &["--connect", &router, "--certs", certs_dir.to_str().unwrap(), "--identity", "launcher", "--seconds", "7", "--observe"],
+        );
         let seen = report(&mut observer, Duration::from_secs(30));
         let m = finish(parts, &d, Duration::from_secs(60));
         summary(&format!("three hosts, +{delay_ms} ms each way between tasks and router"), &m);

@@ -52,7 +52,11 @@ fn certs_for_a_set() {
     assert!(out.status.success(), "{err}");
     assert!(err.contains("a new CA"), "{err}");
     let text = std::fs::read_to_string(&file).unwrap();
-    let estimator = text.lines().skip_while(|l| *l != "[estimator]").find_map(|l| l.strip_prefix("id = \"")).map(|l| l.trim_end_matches('"').to_owned());
+    let estimator = text
+        .lines()
+        .skip_while(|l| *l != "[estimator]")
+        .find_map(|l| l.strip_prefix("id = \""))
+        .map(|l| l.trim_end_matches('"').to_owned());
     let mut identities = vec!["router".to_owned(), "hardware".into(), "combiner".into(), "launcher".into(), "operator".into(), "task/extra".into()];
     if let Some(e) = estimator {
         identities.push(format!("estimator/{e}"));
@@ -102,7 +106,9 @@ fn plain_tcp_to_another_host_is_refused() {
     assert_eq!(o.status.code(), Some(2), "a router listening on every interface in the clear: {e}");
     // A secure session links over tls/ only.
     let certs = d.join("certs");
-    assert!(strata(&["certs", "--set", &set("surface_tracking.toml"), "--out", certs.to_str().unwrap()]).status.success());
+    assert!(strata(&["certs", "--set", &set("surface_tracking.toml"), "--out", certs.to_str().unwrap()])
+        .status
+        .success());
     let o = strata(&["task", "--connect", "tcp/127.0.0.1:1", "--config", &task, "--certs", certs.to_str().unwrap()]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{e}");
@@ -121,7 +127,17 @@ fn a_secure_lockstep_run_gives_the_plain_figures() {
     let d = dir("lockstep");
     let (plain, secure) = (d.join("plain"), d.join("secure"));
     for (out, extra) in [(&plain, None), (&secure, Some("--secure"))] {
-        let mut args = vec![set("surface_tracking.toml"), "--lockstep".into(), "--duration".into(), "3".into(), "--out".into(), out.display().to_string(), "--record".into(), "off".into(), "--no-plots".into()];
+        let mut args = vec![
+            set("surface_tracking.toml"),
+            "--lockstep".into(),
+            "--duration".into(),
+            "3".into(),
+            "--out".into(),
+            out.display().to_string(),
+            "--record".into(),
+            "off".into(),
+            "--no-plots".into(),
+        ];
         args.extend(extra.map(String::from));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let mut run = start_run(&d, &args);
@@ -146,7 +162,11 @@ fn a_secure_lockstep_run_gives_the_plain_figures() {
 fn a_task_certificate_dialling_the_hardware_directly_gets_nothing_through() {
     let d = dir("direct");
     let file = d.join("set.toml");
-    std::fs::write(&file, format!("{}\n[security]\nsecure = true\njoinable_tasks = [\"extra\"]\n", std::fs::read_to_string(set("surface_tracking.toml")).unwrap())).unwrap();
+    std::fs::write(
+        &file,
+        format!("{}\n[security]\nsecure = true\njoinable_tasks = [\"extra\"]\n", std::fs::read_to_string(set("surface_tracking.toml")).unwrap()),
+    )
+    .unwrap();
     let out = d.join("out");
     let mut run = start_run(&d, &[file.to_str().unwrap(), "--duration", "14", "--out", out.to_str().unwrap(), "--record", "off", "--no-plots"]);
     let deadline = Instant::now() + Duration::from_secs(60);
@@ -167,7 +187,8 @@ fn a_task_certificate_dialling_the_hardware_directly_gets_nothing_through() {
     let hostile = common::example_bin("hostile_peer");
     let certs_s = certs.to_str().unwrap();
     let observer = peer_out(&hostile, &["--connect", &endpoint, "--certs", certs_s, "--identity", "launcher", "--seconds", "6", "--observe"]);
-    let insider = peer_out(&hostile, &["--connect", &listen, "--certs", certs_s, "--identity", "task/joints_zero", "--seconds", "3", "--attack", "--victim", "circle"]);
+    let insider =
+        peer_out(&hostile, &["--connect", &listen, "--certs", certs_s, "--identity", "task/joints_zero", "--seconds", "3", "--attack", "--victim", "circle"]);
     let insider = wait_json(insider);
     let seen = wait_json(observer);
     println!("insider: {insider}\nobserver: {seen}");

@@ -144,6 +144,10 @@ impl BusOptions {
             config
                 .insert_json5("listen/endpoints", &endpoints)
                 .map_err(|e| setting(&format!("listen {endpoints}"), e))?;
+        } else if self.config.is_none() {
+            // zenoh's default for a peer is to listen on every interface (tcp/[::]:0): a
+            // component listens only where it is told to.
+            config.insert_json5("listen/endpoints", "[]").map_err(|e| setting("listen []", e))?;
         }
         if let Some(tls) = &self.tls {
             apply_tls(&mut config, tls)?;
@@ -181,7 +185,9 @@ fn apply_tls(config: &mut zenoh::Config, tls: &Tls) -> Result<(), BusError> {
     }
     if let Some(acl) = &tls.access_control {
         let text = std::fs::read_to_string(acl).map_err(|e| BusError::Config(format!("{}: {e}", acl.display())))?;
-        config.insert_json5("access_control", &text).map_err(|e| BusError::Config(format!("{}: {e}", acl.display())))?;
+        config
+            .insert_json5("access_control", &text)
+            .map_err(|e| BusError::Config(format!("{}: {e}", acl.display())))?;
     }
     Ok(())
 }
@@ -205,20 +211,22 @@ pub fn is_loopback(host: &str) -> bool {
 /// A secure session links over `tls/` only; a plain one only on loopback, unless
 /// `insecure` (docs/SECURITY.md).
 fn check_endpoints(config: &zenoh::Config, secure: bool, insecure: bool) -> Result<(), BusError> {
+    let mode = config.get_json("mode").ok().and_then(|m| serde_json::from_str::<String>(&m).ok()).unwrap_or_else(|| "peer".into());
     let mut endpoints = Vec::new();
     for key in ["connect/endpoints", "listen/endpoints"] {
         if let Ok(text) = config.get_json(key) {
-            if let Ok(value) = serde_json::from_str::<serde_json::Value>(&text) {
-                collect_strings(&value, &mut endpoints);
+            match serde_json::from_str::<serde_json::Value>(&text) {
+                // Per mode: only this session's.
+                Ok(serde_json::Value::Object(per_mode)) => per_mode.get(&mode).into_iter().for_each(|v| collect_strings(v, &mut endpoints)),
+                Ok(value) => collect_strings(&value, &mut endpoints),
+                Err(_) => {}
             }
         }
     }
     for e in &endpoints {
         let Some((proto, host)) = endpoint_host(e) else { continue };
         if secure && proto != "tls" {
-            return Err(BusError::Config(format!(
-                "endpoint {e}: a secure session links over tls/ only (e.g. tls/{host}:7447)"
-            )));
+            return Err(BusError::Config(format!("endpoint {e}: a secure session links over tls/ only (e.g. tls/{host}:7447)")));
         }
         if !secure && !insecure && !is_loopback(host) {
             return Err(BusError::Config(format!(
@@ -231,13 +239,11 @@ fn check_endpoints(config: &zenoh::Config, secure: bool, insecure: bool) -> Resu
     Ok(())
 }
 
-/// Every string in a JSON value (endpoint lists come as a list, or per mode as an object
-/// of lists).
+/// Every string in a JSON list of endpoints.
 fn collect_strings(value: &serde_json::Value, out: &mut Vec<String>) {
     match value {
         serde_json::Value::String(s) => out.push(s.clone()),
         serde_json::Value::Array(items) => items.iter().for_each(|v| collect_strings(v, out)),
-        serde_json::Value::Object(map) => map.values().for_each(|v| collect_strings(v, out)),
         _ => {}
     }
 }

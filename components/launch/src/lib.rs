@@ -306,7 +306,8 @@ fn write_configs(set: &Deploy, deploy_text: &str, config_dir: &Path) -> Result<(
 /// it accepts connections.
 fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec<Child>) -> Result<(), String> {
     let scheduling = children::scheduling_args(run.args.rt_priority, run.args.cpus.as_ref());
-    let launch = Launch { robot: run.set.robot_name.clone(), endpoint: listen.to_owned(), mesh: None, lockstep: false, scheduling, security: security.to_vec() };
+    let launch =
+        Launch { robot: run.set.robot_name.clone(), endpoint: listen.to_owned(), mesh: None, lockstep: false, scheduling, security: security.to_vec() };
     children.push(Child::spawn(&run.exe, &children::router_spec(&launch), &run.logs)?);
     children::write_children(&run.out, children);
     let address = listen.split_once('/').map_or(listen, |(_, a)| a);

@@ -148,7 +148,9 @@ pub fn parse(file: &str, text: &str, task_ids: &[String]) -> Result<(Security, O
     }
     let (hosts, placement) = match (root.hosts, root.placement) {
         (None, None) => return Ok((security, None)),
-        (Some(_), None) => return Err(format!("{file}: placement: missing: a set with [hosts] says where each component runs ([placement] router, hardware, tasks …)")),
+        (Some(_), None) => {
+            return Err(format!("{file}: placement: missing: a set with [hosts] says where each component runs ([placement] router, hardware, tasks …)"))
+        }
         (None, Some(p)) => return Err(at(p.span().start, "placement", "no [hosts] to place components on".into())),
         (Some(h), Some(p)) => (h, p),
     };
@@ -254,10 +256,19 @@ task = { circle = "arm" }
             ("[hosts]\nhub = { address = \"10.0.0.1\" }\n", "d.toml: placement: missing"),
             ("[placement]\nrouter = \"hub\"\n", "d.toml:1: placement: no [hosts]"),
             ("[hosts]\nhub = { address = \"10.0.0.1\" }\n[placement]\nrouter = \"hub\"\n", "d.toml:3: placement: hardware: missing"),
-            ("[hosts]\nhub = { address = \"10.0.0.1\" }\n[placement]\nrouter = \"hub\"\nhardware = \"arm\"\n", "d.toml:5: placement.hardware: 'arm' is not a host (hosts: hub)"),
-            ("[hosts]\nhub = { address = \"tcp/10.0.0.1\" }\n[placement]\nrouter = \"hub\"\nhardware = \"hub\"\n", "d.toml:2: hosts.hub.address: 'tcp/10.0.0.1': expected"),
+            (
+                "[hosts]\nhub = { address = \"10.0.0.1\" }\n[placement]\nrouter = \"hub\"\nhardware = \"arm\"\n",
+                "d.toml:5: placement.hardware: 'arm' is not a host (hosts: hub)",
+            ),
+            (
+                "[hosts]\nhub = { address = \"tcp/10.0.0.1\" }\n[placement]\nrouter = \"hub\"\nhardware = \"hub\"\n",
+                "d.toml:2: hosts.hub.address: 'tcp/10.0.0.1': expected",
+            ),
             ("[hosts]\nhub = { address = \"h\", router = \"h:1\" }\n[placement]\nrouter = \"hub\"\nhardware = \"hub\"\n", "d.toml:2: hosts.hub.router: 'h:1'"),
-            ("[hosts]\nhub = { address = \"h\" }\n[placement]\nrouter = \"hub\"\nhardware = \"hub\"\ntask = { nope = \"hub\" }\n", "d.toml:6: placement.task.nope: 'nope' is no task"),
+            (
+                "[hosts]\nhub = { address = \"h\" }\n[placement]\nrouter = \"hub\"\nhardware = \"hub\"\ntask = { nope = \"hub\" }\n",
+                "d.toml:6: placement.task.nope: 'nope' is no task",
+            ),
             ("[hosts]\nhub = { address = \"h\", port = 1 }\n", "d.toml:2: unknown field `port`"),
         ];
         for (text, expected) in cases {

@@ -25,7 +25,10 @@ static REFUSED: AtomicU64 = AtomicU64::new(0);
 /// Starts logging the access control's refusals as "strata `who`: access control refused
 /// …". Once per process; later calls do nothing.
 pub fn install(who: &str) {
-    if LOG.set(Mutex::new(RateLimitedLog::new(&format!("strata {who}"), "refused by access control"))).is_ok() {
+    if LOG
+        .set(Mutex::new(RateLimitedLog::new(&format!("strata {who}"), "refused by access control")))
+        .is_ok()
+    {
         // Another global subscriber (none in Strata's binaries) would keep this one out;
         // refusals are then only counted by zenoh.
         let _ = tracing::subscriber::set_global_default(tracing_subscriber::registry().with(Refusals));

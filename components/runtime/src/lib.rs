@@ -29,10 +29,10 @@ pub mod realtime;
 pub mod toml_keys;
 
 pub use answered::{Answer, Answered, Older};
-pub use strata_security::Identity;
 pub use backlog::{Backlog, BacklogFilter};
 pub use log::{clip, RateLimitedLog};
 pub use node::NodeShell;
+pub use strata_security::Identity;
 pub use toml_keys::{key_at, key_line};
 
 use std::fmt;

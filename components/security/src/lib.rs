@@ -68,14 +68,14 @@ impl Identity {
             return Ok(i);
         }
         let with_id = |id: &str, make: fn(String) -> Identity| {
-            strata_bus::keys::check_id(id).map(|()| make(id.to_owned())).map_err(|e| format!("identity '{cn}': {e}"))
+            strata_bus::keys::check_id(id)
+                .map(|()| make(id.to_owned()))
+                .map_err(|e| format!("identity '{cn}': {e}"))
         };
         match cn.split_once('/') {
             Some(("task", id)) => with_id(id, Identity::Task),
             Some(("estimator", id)) => with_id(id, Identity::Estimator),
-            _ => Err(format!(
-                "identity '{cn}': expected router, hardware, combiner, launcher, operator, task/<id> or estimator/<id>"
-            )),
+            _ => Err(format!("identity '{cn}': expected router, hardware, combiner, launcher, operator, task/<id> or estimator/<id>")),
         }
     }
 }

@@ -353,7 +353,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
         strata_bus::keys::check_id(id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     }
     let stop = stop_flag()?;
-    let bus = args.bus.open_as(&strata_security::Identity::Task(args.id.clone().unwrap_or_else(|| raw.id.clone())))?;
+    let bus = args
+        .bus
+        .open_as(&strata_security::Identity::Task(args.id.clone().unwrap_or_else(|| raw.id.clone())))?;
     let who = format!("strata task {}", args.id.clone().unwrap_or_else(|| args.config.display().to_string()));
     let model_msg = strata_runtime::wait_for_model_as(&bus, &who, args.model_timeout, &stop)?;
     let model = robot_model(&model_msg)?;
