@@ -151,9 +151,11 @@ fn forged_state(seq: u64) -> State {
 #[derive(Default)]
 struct Applied {
     states: u64,
-    /// States whose `command_seq` was new and more than [`MAX_LAG`] behind: a stale
-    /// Command applied.
+    /// States whose `command_seq` was new and further behind than a Command the
+    /// hardware accepts ([`MAX_LAG`] behind the newest State when it arrived, applied at
+    /// the next tick): a stale Command applied.
     stale_applied: u64,
+    last_seq: Option<u64>,
     max_applied_lag: u64,
     hold: u64,
     last_command_seq: Option<u64>,
@@ -192,12 +194,16 @@ fn observe(bus: &Bus, until: Instant) -> serde_json::Value {
         let mut a = a.lock().unwrap();
         a.states += 1;
         a.hold += u64::from(s.has_flag(State::HOLD));
-        if s.command_seq != State::NO_COMMAND && a.last_command_seq != Some(s.command_seq) {
+        // Judged only on consecutive States: after a State lost on the way here, a
+        // command_seq new to the observer may have been applied ticks ago.
+        let consecutive = a.last_seq.is_some_and(|last| s.seq == last + 1);
+        if s.command_seq != State::NO_COMMAND && a.last_command_seq != Some(s.command_seq) && consecutive {
             let lag = s.seq.saturating_sub(s.command_seq);
             a.max_applied_lag = a.max_applied_lag.max(lag);
-            a.stale_applied += u64::from(lag > MAX_LAG);
-            a.last_command_seq = Some(s.command_seq);
+            a.stale_applied += u64::from(lag > MAX_LAG + 1);
         }
+        a.last_command_seq = Some(s.command_seq);
+        a.last_seq = Some(s.seq);
     });
     // (unix ms, tasks combined) at every change of the count.
     let timeline = Arc::new(Mutex::new(Vec::<(f64, usize)>::new()));

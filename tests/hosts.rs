@@ -247,11 +247,11 @@ fn realtime_across_hosts_keeps_its_accuracy_and_shuts_out_intruders() {
     assert!(!arm_log.contains("circle: gone"), "{arm_log}");
     let router_log = std::fs::read_to_string(d.join("hub/logs/router.log")).unwrap();
     for (what, key) in [
-        ("Put", "strata/lwr/command"),
-        ("Put", "strata/lwr/state"),
-        ("Put", "strata/lwr/tasks/circle"),
-        ("Liveliness Token", "strata/lwr/alive/combiner/evil"),
-        ("Query", "strata/lwr/launch/add-task"),
+        ("put on", "strata/lwr/command"),
+        ("put on", "strata/lwr/state"),
+        ("put on", "strata/lwr/tasks/circle"),
+        ("liveliness token on", "strata/lwr/alive/combiner/evil"),
+        ("query on", "strata/lwr/launch/add-task"),
     ] {
         assert!(
             router_log
@@ -360,7 +360,7 @@ fn added_latency_degrades_the_cycle_safely() {
         summary(&format!("three hosts, +{delay_ms} ms each way between tasks and router"), &m);
         assert_eq!(m["completed"], true, "{m}");
         assert_eq!(seen["stale_applied"], 0, "+{delay_ms} ms: a stale Command was applied: {seen}");
-        assert!(seen["max_applied_lag"].as_u64().unwrap() <= 2, "{seen}");
+        assert!(seen["max_applied_lag"].as_u64().unwrap() <= 3, "{seen}");
         assert!(f(&m, "force_max_n") <= 30.0, "+{delay_ms} ms: force max {} N: {m}", f(&m, "force_max_n"));
         let _ = Instant::now();
     }

@@ -201,7 +201,8 @@ fn a_task_certificate_dialling_the_hardware_directly_gets_nothing_through() {
     assert_eq!(insider["add_task"], "no reply", "{insider}");
     assert_eq!(insider["remove_task"], "no reply", "{insider}");
     let hw_log = std::fs::read_to_string(out.join("logs/lwr-sim.log")).unwrap();
-    for (what, key) in [("Put", "strata/lwr/command"), ("Put", "strata/lwr/state"), ("Liveliness Token", "strata/lwr/alive/combiner/")] {
+    // (Its States and contributions go nowhere from here: the hardware subscribes to neither.)
+    for (what, key) in [("put on", "strata/lwr/command"), ("liveliness token on", "strata/lwr/alive/combiner/"), ("query on", "strata/lwr/launch/add-task")] {
         assert!(
             hw_log.lines().any(|l| l.contains("access control refused") && l.contains(what) && l.contains(key)),
             "no refusal of {what} on {key} in the hardware's log:\n{hw_log}"

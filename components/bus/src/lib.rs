@@ -211,7 +211,11 @@ pub fn is_loopback(host: &str) -> bool {
 /// A secure session links over `tls/` only; a plain one only on loopback, unless
 /// `insecure` (docs/SECURITY.md).
 fn check_endpoints(config: &zenoh::Config, secure: bool, insecure: bool) -> Result<(), BusError> {
-    let mode = config.get_json("mode").ok().and_then(|m| serde_json::from_str::<String>(&m).ok()).unwrap_or_else(|| "peer".into());
+    let mode = config
+        .get_json("mode")
+        .ok()
+        .and_then(|m| serde_json::from_str::<String>(&m).ok())
+        .unwrap_or_else(|| "peer".into());
     let mut endpoints = Vec::new();
     for key in ["connect/endpoints", "listen/endpoints"] {
         if let Ok(text) = config.get_json(key) {
