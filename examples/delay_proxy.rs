@@ -1,7 +1,11 @@
-//! A userspace TCP proxy adding a fixed one-way delay, for tests across network
+//! A userspace TCP or UDP proxy adding a fixed one-way delay, for tests across network
 //! namespaces where no netem is available (tests/common/netns.rs, tests/netns.rs).
 //!
-//! `delay_proxy --listen ADDR:PORT --to ADDR:PORT --delay-ms D [--max-seconds S]`
+//! `delay_proxy [--udp] --listen ADDR:PORT --to ADDR:PORT --delay-ms D [--max-seconds S]`
+//!
+//! With `--udp` (QUIC, the secure profile's transport, runs over UDP): every datagram
+//! from a new client address gets an upstream socket of its own; datagrams go both ways,
+//! each sent D ms after it was received, in order.
 //!
 //! Accepts connections on `--listen`; for each it opens one to `--to` and forwards the
 //! bytes both ways, each chunk written D ms after it was read: a reader thread per
@@ -14,21 +18,23 @@
 //! seconds if `--max-seconds` is given (so a forgotten proxy stops by itself).
 
 use std::io::{Read, Write};
-use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
+use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream, ToSocketAddrs, UdpSocket};
 use std::process::exit;
 use std::sync::mpsc;
 use std::thread;
 use std::time::{Duration, Instant};
 
-const USAGE: &str = "usage: delay_proxy --listen ADDR:PORT --to ADDR:PORT --delay-ms D [--max-seconds S]
+const USAGE: &str = "usage: delay_proxy [--udp] --listen ADDR:PORT --to ADDR:PORT --delay-ms D [--max-seconds S]
 Forwards every TCP connection accepted on --listen to --to, both ways, each chunk D ms
-after it was read (fixed one-way delay, order kept, no rate limit). Prints
-`listening on ADDR:PORT` once bound. Exits 0 on SIGTERM/SIGINT or after S seconds.";
+after it was read (fixed one-way delay, order kept, no rate limit); with --udp, every
+datagram, per client address. Prints `listening on ADDR:PORT` once bound. Exits 0 on
+SIGTERM/SIGINT or after S seconds.";
 
 /// Chunks waiting in one direction before its reader blocks.
 const IN_FLIGHT: usize = 1024;
 
 struct Args {
+    udp: bool,
     listen: String,
     to: SocketAddr,
     delay: Duration,
@@ -36,12 +42,13 @@ struct Args {
 }
 
 fn parse(argv: &[String]) -> Result<Args, String> {
-    let (mut listen, mut to, mut delay, mut max) = (None, None, None, None);
+    let (mut listen, mut to, mut delay, mut max, mut udp) = (None, None, None, None, false);
     let mut it = argv.iter();
     while let Some(flag) = it.next() {
         let mut value = || it.next().ok_or_else(|| format!("{flag} needs a value"));
         match flag.as_str() {
             "--listen" => listen = Some(value()?.clone()),
+            "--udp" => udp = true,
             "--to" => {
                 let v = value()?;
                 let addr = v.to_socket_addrs().map_err(|e| format!("--to {v}: {e}"))?.next();
@@ -66,7 +73,7 @@ fn parse(argv: &[String]) -> Result<Args, String> {
             other => return Err(format!("unknown argument {other:?}")),
         }
     }
-    Ok(Args { listen: listen.ok_or("--listen is required")?, to: to.ok_or("--to is required")?, delay: delay.ok_or("--delay-ms is required")?, max })
+    Ok(Args { udp, listen: listen.ok_or("--listen is required")?, to: to.ok_or("--to is required")?, delay: delay.ok_or("--delay-ms is required")?, max })
 }
 
 fn main() {
@@ -89,6 +96,9 @@ fn main() {
             eprintln!("delay_proxy: --max-seconds {} reached, exiting", max.as_secs_f64());
             exit(0)
         });
+    }
+    if args.udp {
+        udp_proxy(&args);
     }
     let listener = TcpListener::bind(&args.listen).unwrap_or_else(|e| {
         eprintln!("delay_proxy: cannot listen on {}: {e}", args.listen);
@@ -186,4 +196,76 @@ fn direction(mut from: TcpStream, mut to: TcpStream, delay: Duration) {
     }
     drop(tx);
     let _ = writer.join();
+}
+
+/// The UDP proxy: runs until the process exits.
+fn udp_proxy(args: &Args) -> ! {
+    let listen = UdpSocket::bind(&args.listen).unwrap_or_else(|e| {
+        eprintln!("delay_proxy: cannot bind {}: {e}", args.listen);
+        exit(1)
+    });
+    println!("listening on {}", listen.local_addr().expect("local address"));
+    let _ = std::io::stdout().flush();
+    // Client → upstream: one writer thread delays every datagram to its client's socket.
+    let (to_upstream, due) = mpsc::channel::<(Instant, Vec<u8>, std::sync::Arc<UdpSocket>)>();
+    let delay = args.delay;
+    thread::spawn(move || {
+        for (at, bytes, socket) in due {
+            sleep_until(at);
+            let _ = socket.send(&bytes);
+        }
+    });
+    let listen = std::sync::Arc::new(listen);
+    let mut upstreams: std::collections::HashMap<SocketAddr, std::sync::Arc<UdpSocket>> = std::collections::HashMap::new();
+    let mut buf = vec![0u8; 65536];
+    loop {
+        let (n, client) = match listen.recv_from(&mut buf) {
+            Ok(r) => r,
+            Err(e) => {
+                eprintln!("delay_proxy: recv: {e}");
+                continue;
+            }
+        };
+        let socket = match upstreams.get(&client) {
+            Some(s) => s.clone(),
+            None => {
+                let Some(socket) = UdpSocket::bind("0.0.0.0:0")
+                    .and_then(|s| s.connect(args.to).map(|()| s))
+                    .map_err(|e| eprintln!("delay_proxy: {client}: {e}"))
+                    .ok()
+                else {
+                    continue;
+                };
+                let socket = std::sync::Arc::new(socket);
+                eprintln!("delay_proxy: {client} → {} (udp)", args.to);
+                // Upstream → client, delayed the same way.
+                let (back, listen, up) = (client, listen.clone(), socket.clone());
+                let (tx, rx) = mpsc::channel::<(Instant, Vec<u8>)>();
+                thread::spawn(move || {
+                    for (at, bytes) in rx {
+                        sleep_until(at);
+                        let _ = listen.send_to(&bytes, back);
+                    }
+                });
+                thread::spawn(move || {
+                    let mut buf = vec![0u8; 65536];
+                    while let Ok(n) = up.recv(&mut buf) {
+                        if tx.send((Instant::now() + delay, buf[..n].to_vec())).is_err() {
+                            break;
+                        }
+                    }
+                });
+                upstreams.insert(client, socket.clone());
+                socket
+            }
+        };
+        let _ = to_upstream.send((Instant::now() + delay, buf[..n].to_vec(), socket));
+    }
+}
+
+fn sleep_until(at: Instant) {
+    let now = Instant::now();
+    if at > now {
+        thread::sleep(at - now);
+    }
 }

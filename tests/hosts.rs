@@ -207,7 +207,7 @@ fn realtime_across_hosts_keeps_its_accuracy_and_shuts_out_intruders() {
     let foreign = d.join("foreign");
     certs(&hosts_set(), &foreign);
     let parts = start_parts(&net, &d, &hosts_set(), &certs_dir, &["--duration", "10"]);
-    let router = format!("tls/{}:7447", net.address("hub"));
+    let router = format!("quic/{}:7447", net.address("hub"));
     let certs_s = certs_dir.to_str().unwrap().to_owned();
     let mut observer = peer(&net, "arm", "observer", &["--connect", &router, "--certs", &certs_s, "--identity", "launcher", "--seconds", "9", "--observe"]);
     std::thread::sleep(Duration::from_secs(3));
@@ -280,7 +280,7 @@ fn a_cut_link_holds_the_arm_and_the_tasks_rejoin() {
     let certs_dir = d.join("certs");
     certs(&hosts_set(), &certs_dir);
     let parts = start_parts(&net, &d, &hosts_set(), &certs_dir, &["--duration", "12"]);
-    let router = format!("tls/{}:7447", net.address("hub"));
+    let router = format!("quic/{}:7447", net.address("hub"));
     let mut observer = peer(
         &net,
         "arm",
@@ -333,7 +333,7 @@ fn added_latency_degrades_the_cycle_safely() {
         // The tasks reach the router through the proxy.
         let text = std::fs::read_to_string(hosts_set()).unwrap().replace(
             &format!("ops = {{ address = \"{}\" }}", net.address("ops")),
-            &format!("ops = {{ address = \"{}\", router = \"tls/{}:{proxy_port}\" }}", net.address("ops"), net.address("hub")),
+            &format!("ops = {{ address = \"{}\", router = \"quic/{}:{proxy_port}\" }}", net.address("ops"), net.address("hub")),
         );
         assert!(text.contains("17447"), "the ops line of the deploy file changed");
         let set = d.join("delayed.toml");
@@ -345,10 +345,10 @@ fn added_latency_degrades_the_cycle_safely() {
             "hub",
             "proxy",
             netns::delay_proxy_bin().to_str().unwrap(),
-            &["--listen", &format!("{hub}:{proxy_port}"), "--to", &format!("{hub}:7447"), "--delay-ms", &delay_ms.to_string(), "--max-seconds", "60"],
+            &["--udp", "--listen", &format!("{hub}:{proxy_port}"), "--to", &format!("{hub}:7447"), "--delay-ms", &delay_ms.to_string(), "--max-seconds", "60"],
         );
         let parts = start_parts(&net, &d, &set, &certs_dir, &["--duration", "8"]);
-        let router = format!("tls/{hub}:7447");
+        let router = format!("quic/{hub}:7447");
         let mut observer = peer(
             &net,
             "arm",

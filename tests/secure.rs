@@ -104,7 +104,7 @@ fn plain_tcp_to_another_host_is_refused() {
     let o = strata(&["router", "--listen", "tcp/0.0.0.0:0"]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "a router listening on every interface in the clear: {e}");
-    // A secure session links over tls/ only.
+    // A secure session links over quic/ or tls/ only.
     let certs = d.join("certs");
     assert!(strata(&["certs", "--set", &set("surface_tracking.toml"), "--out", certs.to_str().unwrap()])
         .status
@@ -112,7 +112,7 @@ fn plain_tcp_to_another_host_is_refused() {
     let o = strata(&["task", "--connect", "tcp/127.0.0.1:1", "--config", &task, "--certs", certs.to_str().unwrap()]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{e}");
-    assert!(e.contains("links over tls/ only"), "{e}");
+    assert!(e.contains("links over quic/ or tls/ only"), "{e}");
     // The set across hosts refuses to start in the clear without --insecure.
     let o = strata(&["run", &set("surface_tracking_hosts.toml"), "--host", "arm"]);
     let e = String::from_utf8_lossy(&o.stderr);
@@ -180,7 +180,7 @@ fn a_task_certificate_dialling_the_hardware_directly_gets_nothing_through() {
         assert!(Instant::now() < deadline, "no hardware with --listen: {}", std::fs::read_to_string(d.join("run.err")).unwrap_or_default());
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert!(listen.starts_with("tls/"), "{listen}");
+    assert!(listen.starts_with("quic/"), "{listen}");
     let endpoint = std::fs::read_to_string(out.join("endpoint")).unwrap().trim().to_owned();
     let certs = out.join("certs");
     std::thread::sleep(Duration::from_secs(2));

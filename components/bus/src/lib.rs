@@ -192,6 +192,27 @@ fn apply_tls(config: &mut zenoh::Config, tls: &Tls) -> Result<(), BusError> {
     Ok(())
 }
 
+/// The transports of the secure profile: both mutual TLS (TLS 1.3 inside QUIC for
+/// `quic/`), both read `transport/link/tls`. `quic/` is the one Strata uses: zenoh
+/// 1.10.2's `tls/` link reads and writes one TLS stream from two tasks at once
+/// (eclipse-zenoh/zenoh#2557), which dropped the links of a set across hosts within a
+/// second at 500 Hz (docs/SECURITY.md).
+pub const SECURE_SCHEMES: [&str; 2] = ["quic", "tls"];
+
+/// The scheme of the secure profile's endpoints.
+pub const SECURE_SCHEME: &str = "quic";
+
+/// A free port on loopback for `scheme` (UDP for `quic`, TCP otherwise), as the
+/// endpoint `scheme/127.0.0.1:PORT`: free a moment ago.
+pub fn free_loopback_endpoint(scheme: &str) -> std::io::Result<String> {
+    let port = if scheme == "quic" {
+        std::net::UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port()
+    } else {
+        std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port()
+    };
+    Ok(format!("{scheme}/127.0.0.1:{port}"))
+}
+
 /// The host of an endpoint `proto/host:port[#…]` (`tcp/127.0.0.1:7447` → `127.0.0.1`).
 fn endpoint_host(endpoint: &str) -> Option<(&str, &str)> {
     let (proto, rest) = endpoint.split_once('/')?;
@@ -229,8 +250,8 @@ fn check_endpoints(config: &zenoh::Config, secure: bool, insecure: bool) -> Resu
     }
     for e in &endpoints {
         let Some((proto, host)) = endpoint_host(e) else { continue };
-        if secure && proto != "tls" {
-            return Err(BusError::Config(format!("endpoint {e}: a secure session links over tls/ only (e.g. tls/{host}:7447)")));
+        if secure && !SECURE_SCHEMES.contains(&proto) {
+            return Err(BusError::Config(format!("endpoint {e}: a secure session links over quic/ or tls/ only (e.g. quic/{host}:7447)")));
         }
         if !secure && !insecure && !is_loopback(host) {
             return Err(BusError::Config(format!(

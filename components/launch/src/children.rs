@@ -5,7 +5,6 @@
 //! docs/ARCHITECTURE.md §6 and §9.
 
 use std::fs::File;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -42,7 +41,7 @@ pub struct Mesh {
 }
 
 impl Mesh {
-    /// Two loopback endpoints (`scheme` `tcp` or `tls`) on ports that were free a moment
+    /// Two loopback endpoints (`scheme` `tcp` or `quic`) on ports that were free a moment
     /// ago.
     pub fn on_free_ports(scheme: &str) -> Mesh {
         Mesh { hardware: free_endpoint(scheme), combiner: free_endpoint(scheme) }
@@ -184,13 +183,9 @@ pub fn scheduling_args(rt_priority: Option<u8>, cpus: Option<&strata_runtime::re
     a
 }
 
-/// A loopback endpoint (`scheme` `tcp` or `tls`) on a port that was free a moment ago.
+/// A loopback endpoint (`scheme` `tcp` or `quic`) on a port that was free a moment ago.
 pub fn free_endpoint(scheme: &str) -> String {
-    let port = TcpListener::bind("127.0.0.1:0").map(|l| l.local_addr().map(|a| a.port()));
-    match port {
-        Ok(Ok(port)) => format!("{scheme}/127.0.0.1:{port}"),
-        _ => format!("{scheme}/127.0.0.1:0"),
-    }
+    strata_bus::free_loopback_endpoint(scheme).unwrap_or_else(|_| format!("{scheme}/127.0.0.1:0"))
 }
 
 /// A child process in its own process group.

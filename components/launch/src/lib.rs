@@ -44,7 +44,6 @@ use metrics::TaskChanges;
 use monitor::Monitor;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::IsTerminal;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -170,7 +169,7 @@ struct Run<'a> {
 struct Site {
     /// The secure profile: mutual TLS and access control.
     secure: bool,
-    /// `tls` or `tcp`.
+    /// `quic` (the secure profile) or `tcp`.
     scheme: &'static str,
     /// The host this run is the part of (`--host`), for a set across hosts.
     host: Option<String>,
@@ -184,7 +183,7 @@ impl Site {
         if secure && args.insecure {
             return Err(Exit::Input(format!("--insecure: {} asks for the secure profile ([security] secure = true)", args.file.display())));
         }
-        let site = Site { secure, scheme: if secure { "tls" } else { "tcp" }, host: args.host.clone() };
+        let site = Site { secure, scheme: if secure { strata_bus::SECURE_SCHEME } else { "tcp" }, host: args.host.clone() };
         match (&set.placement, &args.host) {
             (None, None) => Ok(site),
             (None, Some(h)) => Err(Exit::Input(format!("--host {h}: {} places nothing on hosts (it has no [hosts])", args.file.display()))),
@@ -302,18 +301,20 @@ fn write_configs(set: &Deploy, deploy_text: &str, config_dir: &Path) -> Result<(
     Ok(())
 }
 
-/// Starts the router listening on `listen` (`tcp/` or `tls/` HOST:PORT) and waits until
-/// it accepts connections.
+/// Starts the router listening on `listen` (`tcp/`, `quic/` HOST:PORT) and waits until it
+/// says it listens (its log's "listening on" line: a UDP port cannot be probed).
 fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec<Child>) -> Result<(), String> {
     let scheduling = children::scheduling_args(run.args.rt_priority, run.args.cpus.as_ref());
     let launch =
         Launch { robot: run.set.robot_name.clone(), endpoint: listen.to_owned(), mesh: None, lockstep: false, scheduling, security: security.to_vec() };
     children.push(Child::spawn(&run.exe, &children::router_spec(&launch), &run.logs)?);
     children::write_children(&run.out, children);
-    let address = listen.split_once('/').map_or(listen, |(_, a)| a);
     let deadline = Instant::now() + Duration::from_secs(10);
     let router = children.len() - 1;
-    while std::net::TcpStream::connect(address).is_err() {
+    while !std::fs::read_to_string(&children[router].log)
+        .unwrap_or_default()
+        .contains("strata router: listening on")
+    {
         if children[router].poll().is_some() || Instant::now() > deadline {
             return Err(format!("the router did not come up on {listen}; {}", children[router].tail_text()));
         }
@@ -324,11 +325,7 @@ fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec
 
 /// A loopback endpoint on a port free a moment ago, for the router.
 fn loopback_endpoint(scheme: &str) -> Result<String, String> {
-    let port = TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map_err(|e| format!("no free loopback port: {e}"))?
-        .port();
-    Ok(format!("{scheme}/127.0.0.1:{port}"))
+    strata_bus::free_loopback_endpoint(scheme).map_err(|e| format!("no free loopback port: {e}"))
 }
 
 /// The secure profile's part of every child's command line (`--certs DIR`, or
@@ -380,12 +377,30 @@ fn placed_here(run: &Run, spec: &children::ChildSpec) -> bool {
     run.site.here(host)
 }
 
-/// A session of the launcher's own (`--certs`: as `launcher`).
-fn launcher_bus(run: &Run, endpoint: &str, certs: Option<&PathBuf>) -> Result<Bus, String> {
+/// How long the part of a set on one host waits for the router on another.
+const ROUTER_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// A session of the launcher's own (`--certs`: as `launcher`). Across hosts the router
+/// may start after this part: it is tried until [`ROUTER_TIMEOUT`].
+fn launcher_bus(run: &Run, stop: &AtomicBool, endpoint: &str, certs: Option<&PathBuf>) -> Result<Bus, String> {
     let mut options = BusOptions::client(&run.set.robot_name, endpoint);
     let security = strata_runtime::SecurityArgs { certs: certs.cloned(), identity: None, insecure: run.args.insecure };
     security.apply(&mut options, &Identity::Launcher).map_err(|e| e.to_string())?;
-    Bus::open(&options).map_err(|e| format!("cannot open a bus session: {e}"))
+    let deadline = Instant::now() + ROUTER_TIMEOUT;
+    let mut said = false;
+    loop {
+        match Bus::open(&options) {
+            Ok(bus) => return Ok(bus),
+            Err(strata_bus::BusError::Open(e)) if run.set.placement.is_some() && Instant::now() < deadline && !stop.load(Ordering::SeqCst) => {
+                if !said {
+                    eprintln!("strata run: waiting for the router at {endpoint} (up to {} s): {e}", ROUTER_TIMEOUT.as_secs());
+                    said = true;
+                }
+                std::thread::sleep(Duration::from_millis(300));
+            }
+            Err(e) => return Err(format!("cannot open a bus session: {e}")),
+        }
+    }
 }
 
 /// The part of a set across hosts that does not hold the hardware: its components run
@@ -517,7 +532,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         }
     };
     // Our own subscriptions, before anything publishes.
-    let bus = match launcher_bus(run, &endpoint, certs.as_ref()) {
+    let bus = match launcher_bus(run, stop, &endpoint, certs.as_ref()) {
         Ok(b) => b,
         Err(e) => return failed(e),
     };

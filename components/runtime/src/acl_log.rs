@@ -22,6 +22,7 @@ use tracing_subscriber::layer::{Context, Layer, SubscriberExt};
 const TARGET: &str = "zenoh::net::routing::interceptor::access_control";
 
 static LOG: OnceLock<Mutex<RateLimitedLog>> = OnceLock::new();
+static WARNINGS: OnceLock<Mutex<RateLimitedLog>> = OnceLock::new();
 static REFUSED: AtomicU64 = AtomicU64::new(0);
 /// The certificate names seen per zenoh id (zenoh names the certificate only in its first
 /// decision about a link, the cached ones name the zenoh id alone); bounded.
@@ -37,6 +38,7 @@ thread_local! {
 /// Starts logging the access control's refusals as "strata `who`: access control refused
 /// …". Once per process; later calls do nothing.
 pub fn install(who: &str) {
+    let _ = WARNINGS.set(Mutex::new(RateLimitedLog::new(&format!("strata {who}"), "zenoh warnings")));
     if LOG
         .set(Mutex::new(RateLimitedLog::new(&format!("strata {who}"), "refused by access control")))
         .is_ok()
@@ -156,6 +158,15 @@ fn refusal_of(line: Line) -> Option<(String, &'static str, String)> {
     Some((format!("{who}{on}"), kind, format!("{who}: {kind}{on}")))
 }
 
+/// Access control at every level; the rest of zenoh at WARN and above, or at the level
+/// `STRATA_ZENOH_LOG` names (`error`, `warn`, `info`, `debug`, `trace`), for debugging.
+fn wanted(metadata: &Metadata<'_>) -> bool {
+    static LEVEL: OnceLock<tracing::Level> = OnceLock::new();
+    let level = LEVEL.get_or_init(|| std::env::var("STRATA_ZENOH_LOG").ok().and_then(|l| l.parse().ok()).unwrap_or(tracing::Level::WARN));
+    let target = metadata.target();
+    target.starts_with(TARGET) || (target.starts_with("zenoh") && metadata.level() <= level)
+}
+
 struct Refusals;
 
 /// The `message` field of an event, formatted.
@@ -171,7 +182,7 @@ impl Visit for MessageText {
 
 impl<S: Subscriber> Layer<S> for Refusals {
     fn register_callsite(&self, metadata: &'static Metadata<'static>) -> Interest {
-        if metadata.target().starts_with(TARGET) {
+        if wanted(metadata) {
             Interest::always()
         } else {
             Interest::never()
@@ -179,12 +190,25 @@ impl<S: Subscriber> Layer<S> for Refusals {
     }
 
     fn enabled(&self, metadata: &Metadata<'_>, _: Context<'_, S>) -> bool {
-        metadata.target().starts_with(TARGET)
+        wanted(metadata)
     }
 
     fn on_event(&self, event: &Event<'_>, _: Context<'_, S>) {
         let mut text = MessageText(String::new());
         event.record(&mut text);
+        if !event.metadata().target().starts_with(TARGET) {
+            // zenoh's own warnings and errors: links lost, refused handshakes. Every line
+            // when asked for with STRATA_ZENOH_LOG.
+            if std::env::var_os("STRATA_ZENOH_LOG").is_some() {
+                eprintln!("zenoh {} {}: {}", event.metadata().level(), event.metadata().target(), text.0);
+            } else if let Some(log) = WARNINGS.get() {
+                let now = Instant::now();
+                let mut log = log.lock().unwrap_or_else(|e| e.into_inner());
+                log.log(now, event.metadata().target(), "warning", || format!("zenoh: {}", text.0));
+                log.flush(now);
+            }
+            return;
+        }
         // Lines that are neither (permissions granted, links made) leave the cache
         // computation in course: zenoh logs a grant per subject inside it too.
         let Some(line) = read_line(&text.0) else { return };
