@@ -144,10 +144,16 @@ impl BusOptions {
             config
                 .insert_json5("listen/endpoints", &endpoints)
                 .map_err(|e| setting(&format!("listen {endpoints}"), e))?;
-        } else if self.config.is_none() {
-            // zenoh's default for a peer is to listen on every interface (tcp/[::]:0): a
-            // component listens only where it is told to.
-            config.insert_json5("listen/endpoints", "[]").map_err(|e| setting("listen []", e))?;
+        } else if self.config.is_none() && self.mode == SessionMode::Peer {
+            // zenoh's default for a peer is to listen on every interface (tcp/[::]:0). A
+            // peer listens on a free loopback port instead: the other peers of the machine
+            // still link to it directly (the estimator's Constraints reach the tasks that
+            // way), nothing beyond the machine can.
+            let scheme = if self.tls.is_some() { SECURE_SCHEME } else { "tcp" };
+            let endpoint = json_list(&[format!("{scheme}/127.0.0.1:0")]);
+            config
+                .insert_json5("listen/endpoints", &endpoint)
+                .map_err(|e| setting(&format!("listen {endpoint}"), e))?;
         }
         if let Some(tls) = &self.tls {
             apply_tls(&mut config, tls)?;
