@@ -5,7 +5,8 @@
 //!
 //! With `--udp` (QUIC, the secure profile's transport, runs over UDP): every datagram
 //! from a new client address gets an upstream socket of its own; datagrams go both ways,
-//! each sent D ms after it was received, in order.
+//! each sent D ms after it was received, in order. A server that is not up yet (its
+//! "port unreachable" comes back) does not end a client's way back: clients retry.
 //!
 //! Accepts connections on `--listen`; for each it opens one to `--to` and forwards the
 //! bytes both ways, each chunk written D ms after it was read: a reader thread per
@@ -249,9 +250,21 @@ fn udp_proxy(args: &Args) -> ! {
                 });
                 thread::spawn(move || {
                     let mut buf = vec![0u8; 65536];
-                    while let Ok(n) = up.recv(&mut buf) {
-                        if tx.send((Instant::now() + delay, buf[..n].to_vec())).is_err() {
-                            break;
+                    loop {
+                        match up.recv(&mut buf) {
+                            Ok(n) => {
+                                if tx.send((Instant::now() + delay, buf[..n].to_vec())).is_err() {
+                                    break;
+                                }
+                            }
+                            // An ICMP "port unreachable" for an earlier datagram (the server
+                            // was not up yet) surfaces here on a connected socket; the
+                            // client will retry, so keep its way back open.
+                            Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionRefused | std::io::ErrorKind::Interrupted) => {}
+                            Err(e) => {
+                                eprintln!("delay_proxy: {back} (udp): {e}");
+                                break;
+                            }
                         }
                     }
                 });

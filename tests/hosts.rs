@@ -25,7 +25,7 @@ use common::{strata_bin, Proc};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 static ONE_SET_AT_A_TIME: Mutex<()> = Mutex::new(());
 
@@ -360,6 +360,5 @@ fn added_latency_degrades_the_cycle_safely() {
         assert_eq!(seen["stale_applied"], 0, "+{delay_ms} ms: a stale Command was applied: {seen}");
         assert!(seen["max_applied_lag"].as_u64().unwrap() <= 3, "{seen}");
         assert!(f(&m, "force_max_n") <= 30.0, "+{delay_ms} ms: force max {} N: {m}", f(&m, "force_max_n"));
-        let _ = Instant::now();
     }
 }

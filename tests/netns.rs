@@ -10,7 +10,7 @@ mod common;
 use common::netns::{delay_proxy_bin, list_namespaces, skip_reason, Net, PREFIX};
 use common::Proc;
 use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{Shutdown, TcpListener, TcpStream};
+use std::net::{Shutdown, TcpListener, TcpStream, UdpSocket};
 use std::process::{Command, Stdio};
 use std::sync::mpsc;
 use std::thread;
@@ -163,6 +163,86 @@ fn the_delay_proxy_with_no_delay_still_forwards() {
     assert!(echo_through(&addr, &data) == data, "the echo differs from what was sent");
 }
 
+/// A UDP echo server on 127.0.0.1:`port` (0: any free port); its port.
+fn udp_echo_server(port: u16) -> u16 {
+    let socket = UdpSocket::bind(("127.0.0.1", port)).unwrap();
+    let port = socket.local_addr().unwrap().port();
+    thread::spawn(move || {
+        let mut buf = [0u8; 65536];
+        while let Ok((n, from)) = socket.recv_from(&mut buf) {
+            let _ = socket.send_to(&buf[..n], from);
+        }
+    });
+    port
+}
+
+/// `delay_proxy --udp` on 127.0.0.1 in front of UDP port `to`.
+fn udp_loopback_proxy(to: u16, delay_ms: &str) -> (Proc, String) {
+    let to = format!("127.0.0.1:{to}");
+    start_proxy(Command::new(delay_proxy_bin()), &format!("udp-proxy-{delay_ms}ms"), &["--udp", "--listen", "127.0.0.1:0", "--to", &to, "--delay-ms", delay_ms])
+}
+
+/// A client socket on loopback sending to the proxy at `addr`, reading with `timeout`.
+fn udp_client(addr: &str, timeout: Duration) -> UdpSocket {
+    let client = UdpSocket::bind("127.0.0.1:0").unwrap();
+    client.connect(addr).unwrap();
+    client.set_read_timeout(Some(timeout)).unwrap();
+    client
+}
+
+/// With `--udp` (the secure profile's QUIC): 200 datagrams of different sizes, one every
+/// 0.5 ms (paced, as QUIC paces: a burst may overflow a socket buffer), all come back through the proxy (20 ms each way) intact and in order, none
+/// sooner than twice the delay after it was sent.
+#[test]
+fn datagrams_cross_the_udp_delay_proxy_both_ways_intact_in_order_and_delayed() {
+    let (_proxy, addr) = udp_loopback_proxy(udp_echo_server(0), "20");
+    let client = udp_client(&addr, Duration::from_secs(5));
+    let reader = client.try_clone().unwrap();
+    // Read as they come (a socket buffer holds only so many), timestamped.
+    let back = thread::spawn(move || {
+        let mut buf = [0u8; 2048];
+        (0..200)
+            .map_while(|_| reader.recv(&mut buf).ok().map(|n| (Instant::now(), buf[..n].to_vec())))
+            .collect::<Vec<_>>()
+    });
+    let data = pattern(200 * 1200);
+    let mut sent = Vec::new();
+    for i in 0..200 {
+        let d = &data[i * 1200..i * 1200 + 1 + (i * 37) % 1200];
+        sent.push((Instant::now(), d));
+        client.send(d).unwrap();
+        thread::sleep(Duration::from_micros(500));
+    }
+    let got = back.join().unwrap();
+    assert_eq!(got.len(), sent.len(), "datagrams lost");
+    for (i, ((t_sent, d), (t_back, echo))) in sent.iter().zip(&got).enumerate() {
+        assert_eq!(echo.as_slice(), *d, "datagram {i} came back changed or out of order");
+        let rtt = t_back.duration_since(*t_sent);
+        assert!(rtt >= Duration::from_millis(40), "datagram {i} came back after {rtt:?} < 2 × 20 ms");
+    }
+}
+
+/// A QUIC client that starts before its server: its first datagrams meet a closed port
+/// (the proxy's upstream socket gets "connection refused"), and once the server is up the
+/// same client, retrying, is answered: the way back stays open.
+#[test]
+fn a_udp_client_is_answered_once_a_late_server_comes_up() {
+    let port = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port(); // free, for now
+    let (_proxy, addr) = udp_loopback_proxy(port, "1");
+    let client = udp_client(&addr, Duration::from_millis(200));
+    let mut buf = [0u8; 64];
+    for _ in 0..3 {
+        client.send(b"anyone?").unwrap();
+        assert!(client.recv(&mut buf).is_err(), "an answer with no server");
+    }
+    udp_echo_server(port);
+    let answered = (0..25).any(|_| {
+        client.send(b"hello").unwrap();
+        matches!(client.recv(&mut buf), Ok(5) if &buf[..5] == b"hello")
+    });
+    assert!(answered, "no answer within 5 s of the server coming up");
+}
+
 /// The proxy exits 0 on SIGTERM and on SIGINT, by itself after `--max-seconds`, answers
 /// `--help` with its usage and refuses a missing `--to` with exit 2.
 #[test]
@@ -184,7 +264,7 @@ fn the_delay_proxy_exits_0_on_sigterm_sigint_and_after_max_seconds() {
     assert_eq!(status.code(), Some(0), "exit code after --max-seconds 0.3");
     assert!(t.elapsed() >= Duration::from_millis(300), "exited after {:?}, before --max-seconds", t.elapsed());
     let help = Command::new(delay_proxy_bin()).arg("--help").output().unwrap();
-    assert!(help.status.success() && String::from_utf8_lossy(&help.stdout).starts_with("usage: delay_proxy --listen"));
+    assert!(help.status.success() && String::from_utf8_lossy(&help.stdout).starts_with("usage: delay_proxy [--udp] --listen"));
     let bad = Command::new(delay_proxy_bin())
         .args(["--listen", "127.0.0.1:0", "--delay-ms", "1"])
         .output()
