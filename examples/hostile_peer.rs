@@ -51,6 +51,10 @@ struct Args {
     /// The task id to forge contributions under (another task's).
     #[arg(long, default_value = "circle")]
     victim: String,
+    /// The hardware's `max_lag` (its deploy file's `[hardware] max_lag`; 2 by default):
+    /// an applied Command further behind is counted as stale.
+    #[arg(long, default_value_t = 2)]
+    max_lag: u64,
 }
 
 fn main() {
@@ -70,7 +74,7 @@ fn main() {
         }
     };
     let until = Instant::now() + Duration::from_secs_f64(args.seconds);
-    let report = if args.attack { attack(&bus, &args, until) } else { observe(&bus, until) };
+    let report = if args.attack { attack(&bus, &args, until) } else { observe(&bus, until, args.max_lag) };
     println!("{report}");
 }
 
@@ -152,7 +156,7 @@ fn forged_state(seq: u64) -> State {
 struct Applied {
     states: u64,
     /// States whose `command_seq` was new and further behind than a Command the
-    /// hardware accepts ([`MAX_LAG`] behind the newest State when it arrived, applied at
+    /// hardware accepts (`--max-lag` behind the newest State when it arrived, applied at
     /// the next tick): a stale Command applied.
     stale_applied: u64,
     last_seq: Option<u64>,
@@ -161,14 +165,11 @@ struct Applied {
     last_command_seq: Option<u64>,
 }
 
-/// The hardware's default `max_lag` (components/hardware, rules).
-const MAX_LAG: u64 = 2;
-
 fn unix_ms() -> f64 {
     strata_bus::unix_time_ns() as f64 / 1e6
 }
 
-fn observe(bus: &Bus, until: Instant) -> serde_json::Value {
+fn observe(bus: &Bus, until: Instant, max_lag: u64) -> serde_json::Value {
     let keys: Keys = bus.keys().clone();
     let counts = Arc::new(Mutex::new([0u64; 5]));
     let (c1, c2, c3) = (counts.clone(), counts.clone(), counts.clone());
@@ -200,7 +201,7 @@ fn observe(bus: &Bus, until: Instant) -> serde_json::Value {
         if s.command_seq != State::NO_COMMAND && a.last_command_seq != Some(s.command_seq) && consecutive {
             let lag = s.seq.saturating_sub(s.command_seq);
             a.max_applied_lag = a.max_applied_lag.max(lag);
-            a.stale_applied += u64::from(lag > MAX_LAG + 1);
+            a.stale_applied += u64::from(lag > max_lag + 1);
         }
         a.last_command_seq = Some(s.command_seq);
         a.last_seq = Some(s.seq);

@@ -393,6 +393,50 @@ fn an_established_connection_stalls_while_the_link_is_cut_and_resumes_after() {
     eprintln!("the message sent during the cut came back {:?} after restoring the link", t.elapsed());
 }
 
+/// A UDP echo server on ADDR PORT (argv 1, 2).
+const UDP_ECHO_PY: &str = "import socket, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind((sys.argv[1], int(sys.argv[2])))
+while True:
+    d, a = s.recvfrom(65536); s.sendto(d, a)
+";
+
+/// After its link was cut for 2 s, a host sending a datagram every 5 ms is answered
+/// again within 300 ms of the link: the hosts re-resolve their neighbours every 100 ms
+/// (`NEIGHBOUR_RETRANS_MS`), not every second as Linux does by default, so a rejoin
+/// measured across them is the software's, not the ARP timer's.
+#[test]
+fn a_host_is_answered_again_within_300_ms_of_its_link_coming_back() {
+    need_netns!();
+    let net = Net::star(&["hub", "ops"]).unwrap();
+    let hub = net.address("hub").to_owned();
+    let _echo = net.spawn("hub", "udp-echo", "python3", &["-c", UDP_ECHO_PY, &hub, "7002"]);
+    let client = net.run_in("ops", || UdpSocket::bind("0.0.0.0:0").unwrap());
+    client.connect((hub.as_str(), 7002)).unwrap();
+    client.set_read_timeout(Some(Duration::from_millis(5))).unwrap();
+    let answered_within = |client: &UdpSocket, limit: Duration| {
+        let start = Instant::now();
+        let mut buf = [0u8; 16];
+        while start.elapsed() < limit {
+            let _ = client.send(b"ping");
+            if client.recv(&mut buf).is_ok() {
+                return Some(start.elapsed());
+            }
+        }
+        None
+    };
+    answered_within(&client, Duration::from_secs(10)).expect("the echo answers before the cut");
+    net.set_link("ops", false);
+    let cut = Instant::now();
+    while cut.elapsed() < Duration::from_secs(2) {
+        let _ = client.send(b"ping"); // as a component does: it sends into the cut
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    net.set_link("ops", true);
+    let back = answered_within(&client, Duration::from_secs(5)).expect("no answer within 5 s of the link");
+    eprintln!("answered again {back:?} after the link came back");
+    assert!(back <= Duration::from_millis(300), "answered again only {back:?} after the link came back");
+}
+
 /// The proxy in the hub (10.77.0.1:7001 → arm's echo) adds its delay across namespaces:
 /// a round trip from ops through it takes at least 2 × 30 ms.
 #[test]

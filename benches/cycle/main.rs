@@ -5,7 +5,7 @@
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
-//! [--no-probe] [--trace-misses N] [--platform-only S] [--goals]`
+//! [--no-probe] [--trace-misses N] [--platform-only S] [--goals] [--transport T]`
 //!
 //! `--goals`: the realtime goals of a 4-task set — p99 State → Command ≤ 600 µs and no
 //! deadline miss in 60 s at 500 Hz, realtime, mesh, with `--rt-compare`/`--cpus` as given —
@@ -22,6 +22,11 @@
 //! the others `--connect` to them and to the router), as `strata run` does by default, so
 //! the cycle's samples skip the router; `router` makes every process a client of the
 //! router; `both` runs every set both ways in the same invocation.
+//! `--transport tcp|quic|both` (default tcp): `quic` runs the set in the secure profile
+//! (docs/SECURITY.md) — a CA and a certificate per process made for the run, mutual TLS
+//! over `quic/` on every link, the set's access control at every node — and `both` runs
+//! every set over tcp and then over quic in the same invocation, to compare the two. The
+//! baseline round trip is measured over each transport given.
 //!
 //! Cycle latency is measured **at an observer**: this process subscribes to State and
 //! Command through the same router and takes, per seq, arrival(Command k) − arrival(State k).
@@ -72,6 +77,8 @@ struct Opts {
     platform_only: Option<f64>,
     /// Check the 4-task realtime goals (p99 ≤ 600 µs, no miss) and say whether each is met.
     goals: bool,
+    /// Transports to run: `false` plain tcp/, `true` the secure profile (mutual TLS, quic/).
+    transports: Vec<bool>,
 }
 
 fn parse_opts() -> Opts {
@@ -88,6 +95,7 @@ fn parse_opts() -> Opts {
         trace_misses: 0,
         platform_only: None,
         goals: false,
+        transports: vec![false],
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -129,6 +137,15 @@ fn parse_opts() -> Opts {
                     "mesh" => vec![true],
                     "both" => vec![false, true],
                     other => panic!("--topology router|mesh|both, not {other}"),
+                };
+                i += 1;
+            }
+            "--transport" => {
+                o.transports = match next(i).as_str() {
+                    "tcp" => vec![false],
+                    "quic" => vec![true],
+                    "both" => vec![false, true],
+                    other => panic!("--transport tcp|quic|both, not {other}"),
                 };
                 i += 1;
             }
@@ -183,10 +200,35 @@ fn task_toml(i: usize) -> (String, String) {
     (id, text)
 }
 
-/// A loopback endpoint on a port that was free a moment ago.
-fn free_endpoint() -> String {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    format!("tcp/127.0.0.1:{port}")
+/// A loopback endpoint on a port that was free a moment ago: `quic/` when `secure`.
+fn free_endpoint(secure: bool) -> String {
+    strata_bus::free_loopback_endpoint(if secure { "quic" } else { "tcp" }).expect("a free loopback port")
+}
+
+/// The secure profile's files for a set of `n` bench tasks, as `strata certs` makes them
+/// for a deploy file: a CA, a key and certificate per identity, and the set's access
+/// control (acl.json5), in a fresh directory named by `tag`.
+fn bench_certs(tag: &str, n: usize) -> std::path::PathBuf {
+    use strata_security::{acl, acl::Members, certs, CertDir};
+    let dir = std::env::temp_dir().join(format!("strata-bench-certs-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let files = CertDir::new(&dir);
+    let members = Members { robot: "lwr".into(), tasks: (0..n).map(|i| task_toml(i).0).collect(), estimators: Vec::new() };
+    certs::issue_all(&files, &members.identities(), &[]).unwrap_or_else(|e| panic!("bench certificates: {e}"));
+    std::fs::write(files.acl(), acl::policy_text(&members, "of the cycle bench")).expect("acl.json5");
+    dir
+}
+
+/// A session of the bench itself as `identity` (the observer presents the launcher's
+/// certificate, which may watch State, Command and Status), mutual TLS with `certs`.
+fn bench_bus(mut options: BusOptions, certs: Option<&std::path::Path>, identity: strata_security::Identity) -> Bus {
+    if let Some(dir) = certs {
+        let security = strata_runtime::SecurityArgs { certs: Some(dir.to_owned()), identity: None, insecure: false };
+        options.tls = security
+            .tls(&identity)
+            .unwrap_or_else(|e| panic!("bench identity {}: {e:?}", identity.common_name()));
+    }
+    Bus::open(&options).unwrap_or_else(|e| panic!("bench session on {:?}: {e}", options.connect))
 }
 
 fn pct(sorted: &[f64], p: f64) -> f64 {
@@ -313,6 +355,8 @@ struct RunResult {
     cpu: [(f64, f64); 4],
     /// All the set's CPU per cycle over what the machine has per cycle (cores × tick).
     cpu_demand: f64,
+    /// All the set's processes' CPU µs per cycle.
+    cpu_total: f64,
 }
 
 /// One mode of one set: starts lwr-sim and the combiner, waits for commands, settles,
@@ -508,6 +552,7 @@ fn run_mode(
     // Per cycle of the window (lockstep: cycles are shorter than a tick).
     let cycle_us = elapsed * 1e6 / cycles.max(1) as f64;
     res.cpu_demand = total_us / (cores * cycle_us);
+    res.cpu_total = total_us;
     res.obs = pcts(lat);
     res.obs_miss_n = missed;
     res.obs_miss = missed as f64 / keys.len().saturating_sub(1).max(1) as f64;
@@ -534,14 +579,23 @@ thread_local! {
     static ALIVE_ALL: std::cell::RefCell<bool> = const { std::cell::RefCell::new(false) };
 }
 
-/// Raw zenoh round trip through a router: session A publishes a State-sized payload on a
-/// ping key, session B answers it on a pong key, one at a time at 500 Hz.
-fn baseline(seconds: f64, payload: State, router_args: &[&str]) -> (Pcts, usize) {
-    let set = Set::start_with("bench-baseline", router_args);
-    let a = set.client();
-    let b = set.client();
-    let ping_key = "strata/lwr/bench/ping";
-    let pong_key = "strata/lwr/bench/pong";
+/// Raw zenoh round trip through a router: session A (the hardware's identity) publishes a
+/// State-sized payload on the State key, session B (the combiner's) answers it on the
+/// Command key, one at a time at 500 Hz — the keys and identities of the cycle, so that in
+/// the secure profile (`secure`) the set's access control lets them through as it does
+/// the cycle's own samples.
+fn baseline(seconds: f64, payload: State, router_args: &[&str], secure: bool) -> (Pcts, usize) {
+    use strata_security::Identity;
+    let certs = secure.then(|| bench_certs("baseline", 0));
+    let set = match &certs {
+        Some(c) => Set::start_secure("bench-baseline-quic", router_args, c),
+        None => Set::start_with("bench-baseline", router_args),
+    };
+    let a = bench_bus(BusOptions::client("lwr", &set.endpoint), certs.as_deref(), Identity::Hardware);
+    let b = bench_bus(BusOptions::client("lwr", &set.endpoint), certs.as_deref(), Identity::Combiner);
+    let ping_key = a.keys().state();
+    let pong_key = a.keys().command();
+    let (ping_key, pong_key) = (ping_key.as_str(), pong_key.as_str());
     // B answers from inside its subscriber callback (no thread hop), so the figure is
     // zenoh and the router, plus one decode and one encode per side.
     let pong_pub = b.publisher::<State>(pong_key).unwrap();
@@ -678,14 +732,19 @@ fn main() {
     let state = sample_state();
     let bytes = strata_schemas::encode(&state).len();
     let mut baselines = Vec::new();
-    for arm in &opts.arms {
+    for (arm, &secure) in opts.arms.iter().flat_map(|a| opts.transports.iter().map(move |t| (a, t))) {
         let p = arm.map(|p| p.to_string());
         let mut router_args: Vec<&str> = p.as_deref().map_or(Vec::new(), |p| vec!["--rt-priority", p]);
         if let (Some(_), Some(cpus)) = (arm, &opts.cpus) {
             router_args.extend(["--cpus", cpus.as_str()]);
         }
-        let (base, lost) = baseline(opts.seconds.min(10.0), state.clone(), &router_args);
-        let arm_label = if arm.is_some() { " (router FIFO)" } else { "" };
+        let (base, lost) = baseline(opts.seconds.min(10.0), state.clone(), &router_args, secure);
+        let arm_label = match (arm.is_some(), secure) {
+            (false, false) => "",
+            (true, false) => " (router FIFO)",
+            (false, true) => " (quic, mutual TLS)",
+            (true, true) => " (quic, mutual TLS, router FIFO)",
+        };
         println!(
             "baseline{arm_label}: zenoh round trip A→router→B→router→A, {bytes}-byte State payload, {} samples, {lost} lost: p50 {} µs, p99 {} µs, p99.9 {} µs, max {} µs",
             base.n,
@@ -698,15 +757,17 @@ fn main() {
     }
 
     let mut rows: Vec<(usize, String, RunResult)> = Vec::new();
-    let mut combos: Vec<(usize, Option<u8>, bool)> = Vec::new();
+    let mut combos: Vec<(usize, Option<u8>, bool, bool)> = Vec::new();
     for &n in &opts.tasks {
         for &a in &opts.arms {
             for &m in &opts.topologies {
-                combos.push((n, a, m));
+                for &secure in &opts.transports {
+                    combos.push((n, a, m, secure));
+                }
             }
         }
     }
-    for (n, arm, meshed) in combos {
+    for (n, arm, meshed, secure) in combos {
         let rt_value = arm.map(|p| p.to_string());
         let mut rt: Vec<&str> = match &rt_value {
             Some(p) => vec!["--rt-priority", p.as_str()],
@@ -715,20 +776,29 @@ fn main() {
         if let (Some(_), Some(cpus)) = (arm, &opts.cpus) {
             rt.extend(["--cpus", cpus.as_str()]);
         }
-        let tag = format!("{}{}", if arm.is_some() { "-rt" } else { "" }, if meshed { "-mesh" } else { "" });
-        let set = Set::start_with(&format!("bench-{n}{tag}"), &rt);
-        let mesh = meshed.then(|| (free_endpoint(), free_endpoint()));
+        let tag = format!("{}{}{}", if arm.is_some() { "-rt" } else { "" }, if meshed { "-mesh" } else { "" }, if secure { "-quic" } else { "" });
+        let certs = secure.then(|| bench_certs(&format!("{n}{tag}"), n));
+        let set = match &certs {
+            Some(c) => Set::start_secure(&format!("bench-{n}{tag}"), &rt, c),
+            None => Set::start_with(&format!("bench-{n}{tag}"), &rt),
+        };
+        // Every process of the set presents its own identity from the certificates.
+        let certs_arg = certs.as_ref().map(|c| c.to_str().expect("UTF-8 path").to_owned());
+        if let Some(c) = &certs_arg {
+            rt.extend(["--certs", c.as_str()]);
+        }
+        let mesh = meshed.then(|| (free_endpoint(secure), free_endpoint(secure)));
         // With --mesh the observer links to the hardware and the combiner as well, so that
         // State and Command reach it by the same kind of path (direct).
-        let bus = match &mesh {
-            None => Bus::open(&BusOptions::client("lwr", &set.endpoint)).unwrap(),
-            Some((hw, comb)) => Bus::open(&BusOptions {
+        let observer_options = match &mesh {
+            None => BusOptions::client("lwr", &set.endpoint),
+            Some((hw, comb)) => BusOptions {
                 mode: strata_bus::SessionMode::Peer,
                 connect: vec![set.endpoint.clone(), hw.clone(), comb.clone()],
                 ..BusOptions::client("lwr", &set.endpoint)
-            })
-            .unwrap(),
+            },
         };
+        let bus = bench_bus(observer_options, certs.as_deref(), strata_security::Identity::Launcher);
         let obs = Observer::new(&bus, opts.trace_misses > 0);
         let (atx, arx) = mpsc::channel();
         let _alive = bus
@@ -758,9 +828,10 @@ fn main() {
         for (rate, lockstep) in modes {
             let r = run_mode(&set, &obs, &probe, n, rate, lockstep, &opts, &ids, &arx, &rt, mesh.as_ref());
             let label = format!(
-                "{}{}{}",
+                "{}{}{}{}",
                 if lockstep { "lockstep".to_string() } else { format!("{} Hz", rate as u64) },
                 if meshed { " mesh" } else { " router" },
+                if secure { " quic" } else { "" },
                 if arm.is_some() { " FIFO" } else { "" }
             );
             eprintln!(
@@ -889,6 +960,36 @@ fn main() {
             c(3),
             100.0 * r.cpu_demand
         );
+    }
+    // The secure profile's cost: every quic row against its tcp twin of the same run.
+    let twins: Vec<_> = rows
+        .iter()
+        .filter(|(_, l, r)| r.ok && l.contains(" quic"))
+        .filter_map(|(n, l, q)| {
+            let plain = l.replace(" quic", "");
+            rows.iter().find(|(m, k, r)| m == n && *k == plain && r.ok).map(|(_, _, t)| (n, plain, t, q))
+        })
+        .collect();
+    if !twins.is_empty() {
+        println!();
+        println!("The secure profile's cost (quic, mutual TLS, access control at every node) against plain tcp, same run: tcp → quic, and quic ÷ tcp.");
+        println!();
+        println!("| tasks | mode | obs p50 µs | obs p99 µs | miss (obs) | CPU per cycle, whole set (µs) | router µs | combiner µs |");
+        println!("|---:|---|---|---|---|---|---|---|");
+        for (n, label, t, q) in twins {
+            let set_cpu = |r: &RunResult| r.cpu_total;
+            let cell = |a: f64, b: f64| format!("{} → {} (×{:.2})", f(a), f(b), b / a);
+            println!(
+                "| {n} | {label} | {} | {} | {} → {} | {} | {} | {} |",
+                cell(t.obs.p50, q.obs.p50),
+                cell(t.obs.p99, q.obs.p99),
+                t.obs_miss_n,
+                q.obs_miss_n,
+                cell(set_cpu(t), set_cpu(q)),
+                cell(t.cpu[0].0, q.cpu[0].0),
+                cell(t.cpu[2].0, q.cpu[2].0)
+            );
+        }
     }
     for (arm_label, base) in &baselines {
         println!(

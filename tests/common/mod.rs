@@ -152,6 +152,25 @@ impl Set {
         Set { procs: Vec::new(), router, endpoint, dir }
     }
 
+    /// A router on a free loopback `quic/` port in the secure profile: `--certs certs`
+    /// (made by the caller, with its acl.json5), plus `router_args`; ready once its log
+    /// says it listens (a QUIC port cannot be probed with a TCP connect).
+    pub fn start_secure(test: &str, router_args: &[&str], certs: &std::path::Path) -> Set {
+        let dir = std::env::temp_dir().join(format!("strata-e2e-{}-{test}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let endpoint = strata_bus::free_loopback_endpoint("quic").expect("a free UDP port");
+        let mut args = vec!["router", "--listen", &endpoint, "--certs", certs.to_str().expect("UTF-8 path")];
+        args.extend_from_slice(router_args);
+        let mut router = Proc::spawn(&dir, "router", &args);
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while !std::fs::read_to_string(&router.log).unwrap_or_default().contains("strata router: listening on") {
+            assert!(router.running(), "the router exited: {}", router.log_text());
+            assert!(Instant::now() < deadline, "router did not come up on {endpoint}: {}", router.log_text());
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        Set { procs: Vec::new(), router, endpoint, dir }
+    }
+
     pub fn client(&self) -> Bus {
         Bus::open(&BusOptions::client("lwr", &self.endpoint)).expect("client session")
     }

@@ -130,6 +130,9 @@ pub struct Net {
     pub dir: PathBuf,
 }
 
+/// The hosts' neighbour (ARP) retransmission time, ms.
+pub const NEIGHBOUR_RETRANS_MS: &str = "100";
+
 impl Net {
     /// The star of `names`: `names[0]` is the hub (10.77.0.1), the others get .2, .3, … in
     /// order. Names are short words (letters, digits, `-`, `_`), distinct. Stale namespaces
@@ -185,6 +188,17 @@ impl Net {
             ip(&["-n", h, "link", "set", port, "up"])?;
             ip(&["-n", &n.namespace, "addr", "add", &format!("{}/24", n.address), "dev", "eth0"])?;
             ip(&["-n", &n.namespace, "link", "set", "eth0", "up"])?;
+        }
+        // A host whose link comes back re-resolves its neighbours only every
+        // `retrans_time` (Linux: 1 s), which alone would add up to a second to every rejoin
+        // after a cut; these hosts are set as docs/SECURITY.md advises for a robot's
+        // network: 100 ms.
+        for (namespace, dev) in self
+            .nodes
+            .iter()
+            .map(|n| (n.namespace.as_str(), if n.hub_port.is_empty() { "br0" } else { "eth0" }))
+        {
+            ip(&["-n", namespace, "ntable", "change", "name", "arp_cache", "dev", dev, "retrans", NEIGHBOUR_RETRANS_MS])?;
         }
         Ok(())
     }

@@ -130,6 +130,27 @@ impl BusOptions {
                 config
                     .insert_json5("transport/link/rx/max_message_size", &MAX_MESSAGE_BYTES.to_string())
                     .map_err(|e| setting("max_message_size", e))?;
+                // A cut link: zenoh's 10 s lease kept the dead link, and QUIC's loss
+                // recovery, backing off through the cut, came back 1.3–1.9 s after the
+                // link did. With a 1 s lease (keep-alives every 250 ms; every cycle sends
+                // far more) both ends close it during the cut, and a client tries its
+                // router again every ≤ 300 ms, each attempt given 500 ms (zenoh's 10 s
+                // would outlast the cut with one lost handshake): back ≤ 0.8 s after the
+                // link (docs/ARCHITECTURE.md §9, tests/hosts.rs).
+                for (key, value) in [
+                    ("transport/link/tx/lease", LEASE_MS.to_string()),
+                    ("transport/unicast/open_timeout", OPEN_TIMEOUT_MS.to_string()),
+                    ("connect/retry", "{ period_init_ms: 100, period_max_ms: 300, period_increase_factor: 1.5 }".to_owned()),
+                ] {
+                    config.insert_json5(key, &value).map_err(|e| setting(key, e))?;
+                }
+                if self.mode == SessionMode::Client {
+                    // The first connection, too, is tried again (zenoh tries a client's
+                    // once): a client started just before its router, or whose first
+                    // QUIC handshake packet was lost, would give up within 500 ms.
+                    let timeout = CONNECT_TIMEOUT_MS.to_string();
+                    config.insert_json5("connect/timeout_ms", &timeout).map_err(|e| setting("connect/timeout_ms", e))?;
+                }
                 config
             }
         };
@@ -310,6 +331,14 @@ fn zenoh_error(e: zenoh::Error) -> BusError {
     BusError::Zenoh(e.to_string())
 }
 
+/// How long a link may stay silent before both ends close it, ms (zenoh: 10 000).
+pub const LEASE_MS: u64 = 1000;
+/// How long one attempt to open a link may take, ms (zenoh: 10 000).
+pub const OPEN_TIMEOUT_MS: u64 = 500;
+
+/// How long a client keeps trying to reach its router when the session opens, ms.
+pub const CONNECT_TIMEOUT_MS: u64 = 2000;
+
 /// An open zenoh session bound to one robot's keys.
 pub struct Bus {
     session: zenoh::Session,
@@ -317,8 +346,8 @@ pub struct Bus {
 }
 
 impl Bus {
-    /// Opens the session. A client waits for the router up to zenoh's connect timeout and
-    /// fails with [`BusError::Open`] if none answers.
+    /// Opens the session. A client tries its router for up to [`CONNECT_TIMEOUT_MS`]
+    /// and fails with [`BusError::Open`] if none answers.
     pub fn open(options: &BusOptions) -> Result<Bus, BusError> {
         let config = options.zenoh_config()?;
         let session = zenoh::open(config).wait().map_err(|e| BusError::Open(e.to_string()))?;

@@ -166,7 +166,8 @@ struct Entry {
     /// Withdrawn token: ignore contributions for States up to `left_at`.
     gone: bool,
     left_at: u64,
-    /// Missed a cycle: not waited for until it contributes again.
+    /// Missed a cycle: not waited for until it answers the newest State again (a task
+    /// on a slower path answers older ones, and is never waited for).
     late: bool,
 }
 
@@ -387,7 +388,12 @@ impl Combiner {
                 return Err(self.refuse(key_id, "duplicate id", detail));
             }
         }
-        entry.late = false;
+        // Waited for again once it keeps pace: its answer is to the newest State. One that
+        // answers older States (its round trip is longer than the deadline: another host,
+        // a slower link) would otherwise make every cycle wait out the deadline in vain.
+        if self.newest_state.is_none_or(|newest| c.state_seq >= newest) {
+            entry.late = false;
+        }
         entry.latest = Some(c);
         Ok(())
     }
@@ -411,7 +417,8 @@ impl Combiner {
 
     /// The tasks whose contribution for State `seq` is still awaited: known, not removed,
     /// not late, and without a contribution for `seq`. Lockstep waits until this is empty;
-    /// realtime until it is empty or the deadline passes.
+    /// realtime until it is empty or the deadline passes. A task that missed a deadline is
+    /// late until it answers the newest State seen.
     pub fn waiting_for(&self, seq: u64) -> Vec<String> {
         self.tasks.iter().filter(|(_, e)| e.awaited_for(seq)).map(|(id, _)| id.clone()).collect()
     }
@@ -425,6 +432,17 @@ impl Combiner {
     /// Whether task `id` has contributed for State `seq` (or a newer one).
     pub fn has_answered(&self, id: &str, seq: u64) -> bool {
         self.tasks.get(id).and_then(|e| e.latest.as_ref()).is_some_and(|c| c.state_seq >= seq)
+    }
+
+    /// Whether task `id` has a contribution recent enough for a cycle at State `seq`: for
+    /// a State at most `max_age` before it. (A task whose round trip is longer than a
+    /// tick never answers the newest State before the next one arrives.)
+    pub fn has_contributed(&self, id: &str, seq: u64) -> bool {
+        self.tasks
+            .get(id)
+            .filter(|e| !e.gone)
+            .and_then(|e| e.latest.as_ref())
+            .is_some_and(|c| c.state_seq.saturating_add(self.config.max_age) >= seq)
     }
 
     fn live_set(&self, seq: u64) -> SetKey {

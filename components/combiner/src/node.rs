@@ -296,10 +296,12 @@ impl Responder {
     }
 
     /// Combines the pending State when nobody is awaited any more or its wait is over; the
-    /// first State waits for every `--expect`ed task without a time limit.
+    /// first State waits, without a time limit, until every `--expect`ed task has
+    /// contributed (for this State or one at most `max_age` before it: over a slow link
+    /// the answer to a State comes after the next State).
     fn combine_if_due(&mut self) -> Result<(), Exit> {
         let due = self.pending.as_ref().is_some_and(|(s, arrived)| {
-            let expected = self.answered.last().is_some() || self.expect.iter().all(|id| self.machine.has_answered(id, s.seq));
+            let expected = self.answered.last().is_some() || self.expect.iter().all(|id| self.machine.has_contributed(id, s.seq));
             expected && (!self.machine.is_waiting(s.seq) || arrived.elapsed() >= self.wait)
         });
         if !due {

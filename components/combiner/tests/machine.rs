@@ -234,6 +234,57 @@ fn a_hung_task_is_dropped_after_max_age_while_the_others_answer_and_taken_back()
     assert!(c.is_waiting(14));
 }
 
+/// A task on a slow path (another host, a delayed link) answers every State only after
+/// the next two have arrived. After its first miss it is never waited for again — the
+/// cycle does not wait out the deadline for it in vain — yet its contributions stay live;
+/// once it answers the newest State again, it is waited for again.
+#[test]
+fn a_task_that_answers_older_states_is_not_waited_for_but_stays_live() {
+    let mut c = Combiner::new(limits(), DT, Config::default());
+    c.alive("fast", true);
+    c.alive("slow", true);
+    let q = start_q();
+    let mut misses = 0;
+    for k in 0..40u64 {
+        assert!(c.state_arrived(k).is_empty());
+        if k >= 2 {
+            c.contribution("slow", Ok(joint_task("slow", 2, k - 2, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
+        }
+        c.contribution("fast", Ok(joint_task("fast", 1, k, &q, &[0, 1, 2], &[0.0; 3], 1.0))).unwrap();
+        let out = c.cycle(&state(k, &q)).unwrap();
+        misses += out.missed as u32;
+        if k >= 2 {
+            assert_eq!(out.live, ["fast", "slow"], "State {k}: the slow task's answers are combined");
+            assert!(!out.missed, "State {k}: the slow task was waited for again");
+            assert_eq!(c.waiting_for(k + 1), ["fast"], "State {k}");
+        }
+    }
+    assert!(misses <= 2, "{misses} misses: only the first States wait for the slow task");
+    // It catches up: its answer to the newest State makes it awaited again.
+    assert!(c.state_arrived(40).is_empty());
+    c.contribution("slow", Ok(joint_task("slow", 2, 40, &q, &ALL, &[0.1; 7], 1.0))).unwrap();
+    c.contribution("fast", Ok(joint_task("fast", 1, 40, &q, &[0, 1, 2], &[0.0; 3], 1.0))).unwrap();
+    assert!(!c.cycle(&state(40, &q)).unwrap().missed);
+    assert_eq!(c.waiting_for(41), ["fast", "slow"]);
+}
+
+/// `has_contributed` (what the first cycle waits for with `--expect`): a contribution for
+/// the State or one at most `max_age` before it, from a task that holds its token.
+#[test]
+fn has_contributed_accepts_an_answer_up_to_max_age_old_from_a_live_task() {
+    let mut c = Combiner::new(limits(), DT, Config { max_age: 5, ..Config::default() });
+    c.alive("t", true);
+    let q = start_q();
+    assert!(!c.has_contributed("t", 0), "nothing yet");
+    assert!(!c.has_contributed("nobody", 0));
+    assert!(c.state_arrived(10).is_empty());
+    c.contribution("t", Ok(joint_task("t", 1, 7, &q, &ALL, &[0.0; 7], 1.0))).unwrap();
+    assert!(!c.has_answered("t", 10) && c.has_contributed("t", 10), "3 States old");
+    assert!(c.has_contributed("t", 12) && !c.has_contributed("t", 13), "max_age = 5 States");
+    c.alive("t", false);
+    assert!(!c.has_contributed("t", 10), "its token is gone");
+}
+
 #[test]
 fn a_stall_of_every_task_is_bridged_up_to_max_stall_without_a_blend() {
     let config = Config { max_age: 2, max_stall: 8, blend_s: 0.1, ..Config::default() };

@@ -403,18 +403,24 @@ fn launcher_bus(run: &Run, stop: &AtomicBool, endpoint: &str, certs: Option<&Pat
     }
 }
 
+/// How long the hardware's token must stay gone before a part of a set across hosts
+/// ends: a cut link (this host's, or the hardware's) withdraws every token beyond it
+/// within the 1 s lease, and the part rides that out, its components rejoining when the
+/// link returns.
+pub const PART_GRACE: Duration = Duration::from_secs(5);
+
 /// The part of a set across hosts that does not hold the hardware: its components run
-/// until the hardware's liveliness token, once seen, goes (the launcher on the hardware's
-/// host has ended the run), a child exits on its own, or SIGINT/SIGTERM.
+/// until the hardware's liveliness token, once seen, has been gone for [`PART_GRACE`]
+/// (the launcher on the hardware's host has ended the run), a child exits on its own, or
+/// SIGINT/SIGTERM.
 fn run_part(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>, bus: Bus, specs: Vec<children::ChildSpec>) -> Ended {
-    let (seen, gone) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicBool::new(false)));
-    let (s, g) = (seen.clone(), gone.clone());
+    let (seen, alive) = (Arc::new(AtomicBool::new(false)), Arc::new(AtomicBool::new(false)));
+    let (s, a) = (seen.clone(), alive.clone());
     let _watch = match bus.watch_alive(Some(strata_bus::Role::Hardware), move |l| {
         if l.alive {
             s.store(true, Ordering::SeqCst);
-        } else if s.load(Ordering::SeqCst) {
-            g.store(true, Ordering::SeqCst);
         }
+        a.store(l.alive, Ordering::SeqCst);
     }) {
         Ok(w) => w,
         Err(e) => return (format!("failed: cannot watch the hardware: {e}"), Ending::Failed, None),
@@ -430,6 +436,7 @@ fn run_part(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>, bus: Bus, s
     let names: Vec<&str> = children.iter().map(|c| c.name.as_str()).collect();
     eprintln!("strata run: part {host} of {}: {}; logs in {}; ends when the hardware goes", run.set.name, names.join(", "), run.logs.display());
     let mut said = false;
+    let mut gone_since: Option<Instant> = None;
     let ended = loop {
         std::thread::sleep(Duration::from_millis(50));
         if stop.load(Ordering::SeqCst) {
@@ -439,8 +446,17 @@ fn run_part(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>, bus: Bus, s
             said = true;
             eprintln!("strata run: part {host}: the hardware is up");
         }
-        if gone.load(Ordering::SeqCst) {
-            break ("completed: the hardware went".to_owned(), Ending::Completed);
+        match (said && !alive.load(Ordering::SeqCst), gone_since) {
+            (true, None) => {
+                gone_since = Some(Instant::now());
+                eprintln!("strata run: part {host}: the hardware's token is gone; ending in {} s unless it comes back", PART_GRACE.as_secs());
+            }
+            (true, Some(t)) if t.elapsed() >= PART_GRACE => break ("completed: the hardware went".to_owned(), Ending::Completed),
+            (false, Some(t)) => {
+                gone_since = None;
+                eprintln!("strata run: part {host}: the hardware is back after {:.1} s", t.elapsed().as_secs_f64());
+            }
+            _ => {}
         }
         if let Some(i) = (0..children.len()).find(|&i| children[i].poll().is_some()) {
             let c = &children[i];

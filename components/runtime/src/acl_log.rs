@@ -198,9 +198,11 @@ impl<S: Subscriber> Layer<S> for Refusals {
         event.record(&mut text);
         if !event.metadata().target().starts_with(TARGET) {
             // zenoh's own warnings and errors: links lost, refused handshakes. Every line
-            // when asked for with STRATA_ZENOH_LOG.
+            // when asked for with STRATA_ZENOH_LOG, stamped with the wall clock (Unix
+            // seconds) so that the logs of several hosts line up.
             if std::env::var_os("STRATA_ZENOH_LOG").is_some() {
-                eprintln!("zenoh {} {}: {}", event.metadata().level(), event.metadata().target(), text.0);
+                let at = strata_bus::unix_time_ns() as f64 / 1e9;
+                eprintln!("zenoh {} [{at:.3}] {}: {}", event.metadata().level(), event.metadata().target(), text.0);
             } else if let Some(log) = WARNINGS.get() {
                 let now = Instant::now();
                 let mut log = log.lock().unwrap_or_else(|e| e.into_inner());

@@ -196,7 +196,8 @@ pub struct BusArgs {
 pub struct SecurityArgs {
     /// Link over mutual TLS with this component's identity from DIR (made by `strata
     /// certs`: DIR/ca.crt, DIR/<role>[/<id>].crt and .key) and apply the set's access
-    /// control DIR/acl.json5 to every link. Endpoints are then `tls/HOST:PORT`.
+    /// control DIR/acl.json5 to every link. Endpoints are then `quic/HOST:PORT` (`tls/`
+    /// works too; docs/SECURITY.md says why quic).
     #[arg(long, value_name = "DIR")]
     pub certs: Option<PathBuf>,
     /// With --certs: the identity to present, a certificate's common name (e.g.
