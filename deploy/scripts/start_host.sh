@@ -7,7 +7,8 @@
 #   deploy/scripts/start_host.sh FILE HOST --certs DIR [strata run options…]
 #
 # The hardware's host runs the launcher (progress, recording, metrics, add-task); the
-# other hosts' parts end when the hardware goes. STRATA=path/to/strata overrides the
+# other hosts' parts end when the hardware has been gone for 5 s (a shorter cut link is
+# ridden out: the components rejoin). STRATA=path/to/strata overrides the
 # binary (default: `strata` on PATH, else target/release/strata of this checkout).
 set -euo pipefail
 here="$(cd "$(dirname "$0")/../.." && pwd)"

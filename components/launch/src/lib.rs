@@ -103,7 +103,8 @@ pub struct Args {
     pub certs: Option<PathBuf>,
     /// Start only the part of the set placed on this host (`[hosts]`, `[placement]`):
     /// the hardware's host runs the launcher (progress, recording, metrics); another
-    /// host's part ends when the hardware goes.
+    /// host's part ends when the hardware has been gone for 5 s (a shorter cut link is
+    /// ridden out).
     #[arg(long, value_name = "NAME")]
     pub host: Option<String>,
     /// Link in the clear (tcp/) to hosts not on loopback: anyone who reaches the set's
