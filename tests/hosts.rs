@@ -190,12 +190,9 @@ fn report(p: &mut Proc, timeout: Duration) -> Value {
     serde_json::from_str(out.trim()).unwrap_or_else(|e| panic!("{e}: {out}"))
 }
 
-/// The accuracy bounds of the loopback set on a loaded machine (tests/load.rs): force
-/// max and position RMS error.
+/// The accuracy bounds of the loopback set on a loaded machine (tests/load.rs).
+const FORCE_RMS_N: f64 = 1.5;
 const FORCE_MAX_N: f64 = 12.0;
-/// The force RMS error bound across hosts: tests/load.rs's 1.5 N was exceeded in one of
-/// five runs here (1.62 N); issue 13 keeps this open.
-const ACROSS_HOSTS_FORCE_RMS_N: f64 = 2.0;
 const POSITION_RMS_M: f64 = 0.010;
 
 /// Lockstep is deterministic: the same set across three namespaces, every link mutual TLS
@@ -238,9 +235,7 @@ fn lockstep_across_three_hosts_gives_the_loopback_figures() {
 }
 
 /// Realtime across the namespaces, in the secure profile: the accuracy of the loopback
-/// set, within what this 2-core machine's noise allows (five runs: force RMS error
-/// 0.97–1.62 N across hosts, 0.82–1.06 N on loopback; force max and position error
-/// within tests/load.rs's bounds).
+/// set on a loaded machine (tests/load.rs's bounds).
 #[test]
 fn realtime_across_hosts_keeps_the_loopback_accuracy() {
     let Some(Case { d, net, certs: certs_dir, .. }) = case("accuracy") else { return };
@@ -248,7 +243,7 @@ fn realtime_across_hosts_keeps_the_loopback_accuracy() {
     let m = finish(parts, &d, Duration::from_secs(60));
     summary("three hosts, secure, realtime", &m);
     assert_eq!(m["completed"], true, "{m}");
-    assert!(f(&m, "force_rms_error_n") <= ACROSS_HOSTS_FORCE_RMS_N, "force RMS error: {m}");
+    assert!(f(&m, "force_rms_error_n") <= FORCE_RMS_N, "force RMS error: {m}");
     assert!(f(&m, "force_max_n") <= FORCE_MAX_N, "force max: {m}");
     assert!(f(&m, "position_rms_error_m") <= POSITION_RMS_M, "position RMS error: {m}");
 }
@@ -313,9 +308,9 @@ fn realtime_across_hosts_shuts_out_intruders() {
         );
     }
     assert_eq!(m["completed"], true, "{m}");
-    // Safe; the accuracy is asserted without intruders (above): two more processes
-    // flooding the router take CPU the set needs on this 2-core machine.
-    assert!(f(&m, "force_max_n") <= 2.0 * FORCE_MAX_N, "force max: {m}");
+    // Safe, and no less accurate for the intruders' traffic (the RMS error is asserted
+    // without them, above).
+    assert!(f(&m, "force_max_n") <= FORCE_MAX_N, "force max: {m}");
     assert!(f(&m, "position_rms_error_m") <= POSITION_RMS_M, "position RMS error: {m}");
 }
 

@@ -38,13 +38,22 @@ pub struct ChildSpec {
 pub struct Mesh {
     pub hardware: String,
     pub combiner: String,
+    /// Whether the tasks and the estimator link to them too (on loopback). Across hosts
+    /// only the hardware and the combiner, on one host, link directly; the others reach
+    /// them through the router.
+    pub tasks: bool,
 }
 
 impl Mesh {
     /// Two loopback endpoints (`scheme` `tcp` or `quic`) on ports that were free a moment
-    /// ago.
+    /// ago, for the whole set.
     pub fn on_free_ports(scheme: &str) -> Mesh {
-        Mesh { hardware: free_endpoint(scheme), combiner: free_endpoint(scheme) }
+        Mesh { hardware: free_endpoint(scheme), combiner: free_endpoint(scheme), tasks: true }
+    }
+
+    /// The hardware and the combiner of a set across hosts, on the host they share.
+    pub fn hardware_and_combiner(scheme: &str) -> Mesh {
+        Mesh { tasks: false, ..Mesh::on_free_ports(scheme) }
     }
 }
 
@@ -96,7 +105,7 @@ fn component(launch: &Launch, role: &str) -> Vec<String> {
 /// One task, with its config file `config` (`--id` given when it is [`Joining::Added`]).
 pub fn task_spec(launch: &Launch, id: &str, config: &Path, joining: Joining) -> ChildSpec {
     let mut args = component(launch, "task");
-    if let (Some(m), Joining::AtStart) = (&launch.mesh, joining) {
+    if let (Some(m), Joining::AtStart) = (launch.mesh.as_ref().filter(|m| m.tasks), joining) {
         args.extend(owned(&["--connect", &m.hardware, "--connect", &m.combiner]));
     }
     args.extend(["--config".to_owned(), config.display().to_string()]);
@@ -132,7 +141,7 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     }
     if set.estimator.is_some() {
         let mut a = component(launch, "estimator");
-        if let Some(m) = &launch.mesh {
+        if let Some(m) = launch.mesh.as_ref().filter(|m| m.tasks) {
             a.extend(owned(&["--connect", &m.hardware]));
         }
         a.extend(["--config".to_owned(), config("estimator.toml")]);
@@ -299,7 +308,7 @@ mod tests {
         Launch {
             robot: "arm2".into(),
             endpoint: "tcp/127.0.0.1:1".into(),
-            mesh: mesh.then(|| Mesh { hardware: "tcp/127.0.0.1:2".into(), combiner: "tcp/127.0.0.1:3".into() }),
+            mesh: mesh.then(|| Mesh { hardware: "tcp/127.0.0.1:2".into(), combiner: "tcp/127.0.0.1:3".into(), tasks: true }),
             lockstep,
             scheduling: vec!["--cpus".into(), "1".into()],
             security: Vec::new(),
@@ -331,6 +340,23 @@ mod tests {
         assert_eq!(
             line(&s[4]),
             format!("combiner {ep} --listen tcp/127.0.0.1:3 --connect tcp/127.0.0.1:2 --method eq27 --max-age 3 --blend-s 0.5 --lockstep --expect a --expect b --cpus 1")
+        );
+    }
+
+    /// Across hosts (`Mesh::tasks` false) the hardware and the combiner link directly on
+    /// their host; the tasks and the estimator reach them through the router.
+    #[test]
+    fn across_hosts_only_the_hardware_and_the_combiner_link_directly() {
+        let mut l = launch(true, false);
+        l.mesh.as_mut().unwrap().tasks = false;
+        let s = specs(&set(), Path::new("c"), &l);
+        let ep = "--robot arm2 --connect tcp/127.0.0.1:1";
+        assert_eq!(line(&s[0]), format!("lwr-sim {ep} --listen tcp/127.0.0.1:2 --config c/hardware.toml --cpus 1"));
+        assert_eq!(line(&s[1]), format!("task {ep} --config c/a.toml --cpus 1"));
+        assert_eq!(line(&s[3]), format!("estimator {ep} --config c/estimator.toml --cpus 1"));
+        assert_eq!(
+            line(&s[4]),
+            format!("combiner {ep} --listen tcp/127.0.0.1:3 --connect tcp/127.0.0.1:2 --method eq27 --max-age 3 --blend-s 0.5 --expect a --expect b --cpus 1")
         );
     }
 

@@ -553,12 +553,18 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         Ok(b) => b,
         Err(e) => return failed(e),
     };
-    // In a set across hosts every component is a client of the router (one listening
-    // node per set); on loopback the cycle's ends link directly (a mesh) by default.
+    // On loopback the cycle's ends link directly (a mesh) by default. Across hosts every
+    // component is a client of the router, except that the hardware and the combiner,
+    // on one host, link directly there too: a State and its Command then skip the router.
+    let mesh = match &set.placement {
+        _ if args.topology != "mesh" => None,
+        None => Some(Mesh::on_free_ports(scheme)),
+        Some(p) => (p.combiner == p.hardware && run.site.here(&p.hardware)).then(|| Mesh::hardware_and_combiner(scheme)),
+    };
     let launch = Launch {
         robot: set.robot_name.clone(),
         endpoint: endpoint.clone(),
-        mesh: (args.topology == "mesh" && set.placement.is_none()).then(|| Mesh::on_free_ports(scheme)),
+        mesh,
         lockstep: args.lockstep,
         scheduling: children::scheduling_args(args.rt_priority, args.cpus.as_ref()),
         security,
