@@ -211,3 +211,34 @@ fn closing_a_session_withdraws_its_tokens() {
     let gone = wait_for(&rx, "withdrawal at close");
     assert_eq!((gone.id.as_str(), gone.alive), ("door", false), "the token is withdrawn by the close, though not dropped");
 }
+
+/// A client whose router went away and came back on the same endpoint is back within a
+/// second of the router (strata-bus: client retries every 100–300 ms; zenoh's own, 1 s
+/// doubling up to 4 s, would take 1–3 s): a watcher sees the component's token again.
+#[test]
+fn clients_are_back_within_a_second_of_their_router_restarting() {
+    let mut set = Set::start("bus-restart");
+    let watcher = set.client();
+    let (tx, rx) = mpsc::channel();
+    let _watch = watcher.watch_alive(Some(Role::Task), move |l| tx.send(l).unwrap()).unwrap();
+    let component = set.client();
+    let _token = component.alive_token(Role::Task, "t").unwrap();
+    assert!(wait_for(&rx, "token").alive);
+    let _ = set.router.child.kill();
+    let _ = set.router.child.wait();
+    assert!(!wait_for(&rx, "the token gone with the router").alive);
+    std::thread::sleep(Duration::from_secs(1)); // both clients retry into nothing
+    let port: u16 = set.endpoint.rsplit(':').next().unwrap().parse().unwrap();
+    set.router = common::Proc::spawn(&set.dir, "router-again", &["router", "--listen", &set.endpoint]);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "the router did not come back on {}", set.endpoint);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let listening = Instant::now();
+    let back = rx.recv_timeout(Duration::from_secs(10)).expect("the token never came back");
+    assert!(back.alive && back.id == "t", "{back:?}");
+    let after = listening.elapsed();
+    eprintln!("the token was seen again {after:?} after the router listened");
+    assert!(after <= Duration::from_secs(1), "clients back only {after:?} after their router");
+}

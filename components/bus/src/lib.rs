@@ -136,7 +136,7 @@ impl BusOptions {
                 // far more) both ends close it during the cut, and a client tries its
                 // router again every ≤ 300 ms, each attempt given 500 ms (zenoh's 10 s
                 // would outlast the cut with one lost handshake): back ≤ 0.8 s after the
-                // link (docs/ARCHITECTURE.md §9, tests/hosts.rs).
+                // link (docs/ARCHITECTURE.md §5, tests/hosts.rs).
                 for (key, value) in [
                     ("transport/link/tx/lease", LEASE_MS.to_string()),
                     ("transport/unicast/open_timeout", OPEN_TIMEOUT_MS.to_string()),
