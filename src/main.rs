@@ -3,6 +3,7 @@
 
 mod certs;
 mod kin;
+mod recover;
 mod router;
 mod solve;
 
@@ -27,6 +28,10 @@ enum Command {
     Router(router::Args),
     /// The simulated KUKA LWR-IV hardware node (rapier physics, built-in joint impedance controller).
     LwrSim(strata_lwr_sim::node::Args),
+    /// A Franka FR3 (or franka-sim) as the hardware node, through Franka's network protocol.
+    Franka(strata_franka::node::Args),
+    /// Ask a real arm's adapter (strata franka) to recover from a reflex.
+    Recover(recover::Args),
     /// The combiner: gathers the subtasks' contributions every cycle and commands the hardware.
     Combiner(strata_combiner::node::Args),
     /// One subtask (a task of Table I) as its own process.
@@ -73,6 +78,8 @@ fn main() -> ExitCode {
         Command::Kin(args) => ("strata", printed(kin::run(args))),
         Command::Router(args) => ("strata router", quiet(router::run(args))),
         Command::LwrSim(args) => ("strata lwr-sim", quiet(strata_lwr_sim::node::run(args))),
+        Command::Franka(args) => ("strata franka", quiet(strata_franka::node::run(args))),
+        Command::Recover(args) => ("strata recover", quiet(recover::run(args))),
         Command::Combiner(args) => ("strata combiner", quiet(strata_combiner::node::run(args))),
         Command::Task(args) => ("strata task", quiet(strata_task::node::run(args))),
         Command::Estimator(args) => ("strata estimator", quiet(strata_estimator::node::run(args))),

@@ -415,6 +415,8 @@ class State:
     TORQUE_SATURATED: ClassVar[int] = 4
     AT_JOINT_LIMIT: ClassVar[int] = 8
     SETPOINT_LIMITED: ClassVar[int] = 16
+    REFLEX: ClassVar[int] = 32
+    LINK_DEGRADED: ClassVar[int] = 64
 
     seq: int = _w(_U64)
     time: float = _w(_F)

@@ -157,8 +157,8 @@ pub struct State {
     /// Tool Jacobian at `q_v`, same convention as `jacobian`.
     pub jacobian_virtual: Matrix,
     /// Bit set of [`State::HOLD`], [`State::COMMAND_REJECTED`],
-    /// [`State::TORQUE_SATURATED`], [`State::AT_JOINT_LIMIT`] and
-    /// [`State::SETPOINT_LIMITED`]. Unassigned bits are sent as 0 and ignored by
+    /// [`State::TORQUE_SATURATED`], [`State::AT_JOINT_LIMIT`],
+    /// [`State::SETPOINT_LIMITED`], [`State::REFLEX`] and [`State::LINK_DEGRADED`]. Unassigned bits are sent as 0 and ignored by
     /// receivers, so new flags need no version bump.
     pub flags: u32,
     /// The hardware's clock when it published this State: nanoseconds since the Unix
@@ -182,6 +182,12 @@ impl State {
     /// Flag: the applied set point was limited to the hardware's q̇_v / q̈_v bounds (it
     /// is not the q_v the last Command asked for).
     pub const SETPOINT_LIMITED: u32 = 16;
+    /// Flag: the robot stopped itself (a real arm's reflex: a limit, a collision, lost
+    /// packets); the State also says HOLD, and q_v is the measured q until it is recovered.
+    pub const REFLEX: u32 = 32;
+    /// Flag: the link to the robot is losing packets (a real arm: fewer than 90 of the
+    /// last 100 set points arrived in time).
+    pub const LINK_DEGRADED: u32 = 64;
 
     /// Whether every bit of `flag` is set in `flags`.
     pub fn has_flag(&self, flag: u32) -> bool {

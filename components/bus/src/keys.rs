@@ -120,6 +120,12 @@ impl Keys {
         format!("{}/launch/{request}", self.root)
     }
 
+    /// `strata/{robot}/hardware/{request}`: the hardware's control queryables (`recover`:
+    /// a real arm's recovery from a reflex), asked by an operator.
+    pub fn hardware(&self, request: &str) -> String {
+        format!("{}/hardware/{request}", self.root)
+    }
+
     /// `strata/{robot}/alive`.
     pub fn alive_prefix(&self) -> String {
         format!("{}/alive", self.root)

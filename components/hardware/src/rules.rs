@@ -459,6 +459,17 @@ impl HardwareRules {
         limited
     }
 
+    /// The robot is at rest at `q` whatever was applied (a real arm after a reflex and its
+    /// recovery, or one that cannot move): the set point starts over there, at rest, and
+    /// the next State is flagged SETPOINT_LIMITED, so the combiner continues from the
+    /// State's q_v. The seq, the followed combiner, the counters and the watchdog go on.
+    pub fn restart_at(&mut self, q: &[f64]) {
+        self.applied.copy_from_slice(q);
+        self.velocity.iter_mut().for_each(|v| *v = 0.0);
+        self.next = None;
+        self.limited_since_state = true;
+    }
+
     /// Ticks whose set point was limited by the velocity or acceleration bounds so far.
     pub fn limited_total(&self) -> u64 {
         self.limited_total

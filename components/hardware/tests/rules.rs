@@ -374,3 +374,28 @@ fn saturation_and_joint_limits_flag_the_state_they_describe() {
     assert_eq!(r.state_header(&[false; 3], &[0.0, 0.4999, 1.9999]).flags, 0);
     assert_eq!(r.state_header(&[true; 3], &[0.0, 0.0, 2.5]).flags, State::TORQUE_SATURATED | State::AT_JOINT_LIMIT);
 }
+
+#[test]
+fn a_restart_at_the_measured_q_drops_the_pending_command_keeps_the_seq_and_flags_the_next_state() {
+    let mut r = rules(false);
+    header(&mut r);
+    assert_eq!(r.command(Ok(cmd(0, near(0.01)))), Verdict::Accepted { seq: 0 });
+    assert_eq!(end(&mut r).0, near(0.01).to_vec());
+    header(&mut r);
+    assert_eq!(r.command(Ok(cmd(1, near(0.02)))), Verdict::Accepted { seq: 1 });
+    // The arm stopped at [0, 0, 0] (a reflex): the pending Command is dropped.
+    r.restart_at(&[0.0; 3]);
+    assert_eq!(r.applied(), &[0.0; 3]);
+    assert!(!r.has_command());
+    let h = header(&mut r);
+    assert_eq!((h.seq, h.command_seq), (1, 1), "the seq and the last accepted Command go on");
+    assert_ne!(h.flags & State::SETPOINT_LIMITED, 0, "the combiner must continue from State.q_v");
+    // At rest: a tick without a Command carries nothing on.
+    assert_eq!(end(&mut r).0, vec![0.0; 3]);
+    // The next Command is checked against the new set point: one near the old set point
+    // is a step too large…
+    header(&mut r);
+    assert!(matches!(r.command(Ok(cmd(2, near(0.02)))), Verdict::Refused { refusal: Refusal::StepTooLarge { .. }, .. }));
+    // …and 0.015 rad from [0, 0, 0] is fine.
+    assert_eq!(r.command(Ok(cmd(2, [0.015, 0.0, 0.0]))), Verdict::Accepted { seq: 2 });
+}

@@ -7,7 +7,9 @@ use crate::SimConfig;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 use strata_core::RobotModel;
-use strata_runtime::{key_at, line_of, ConfigError, Exit, Problem};
+pub use strata_runtime::config_values::PerJoint;
+use strata_runtime::config_values::{count, toml_error};
+use strata_runtime::{ConfigError, Exit, Problem};
 
 /// The node's config file.
 #[derive(Debug, Clone, Deserialize)]
@@ -66,42 +68,6 @@ fn default_max_lag() -> u64 {
 }
 fn default_max_qddot_v() -> PerJoint {
     PerJoint::All(100.0)
-}
-
-/// A whole number ≥ 0 (a count of ticks); the error says so whatever the integer type.
-fn count<'de, D: serde::Deserializer<'de>, T: TryFrom<i64>>(d: D) -> Result<T, D::Error> {
-    struct Count;
-    impl serde::de::Visitor<'_> for Count {
-        type Value = i64;
-        fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
-            f.write_str("a whole number ≥ 0")
-        }
-        fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<i64, E> {
-            Ok(v)
-        }
-    }
-    let v = d.deserialize_i64(Count)?;
-    T::try_from(v).map_err(|_| serde::de::Error::custom(format!("expected a whole number ≥ 0, found {v}")))
-}
-
-/// A bound given for every joint at once or joint by joint.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(untagged)]
-pub enum PerJoint {
-    /// The same value for every joint.
-    All(f64),
-    /// One value per joint, in chain order.
-    Each(Vec<f64>),
-}
-
-impl PerJoint {
-    /// The value of each of `n` joints; `None` when a list has the wrong length.
-    pub fn per_joint(&self, n: usize) -> Option<Vec<f64>> {
-        match self {
-            PerJoint::All(v) => Some(vec![*v; n]),
-            PerJoint::Each(v) => (v.len() == n).then(|| v.clone()),
-        }
-    }
 }
 
 impl Default for NodeConfig {
@@ -248,17 +214,6 @@ impl RobotDescription {
     }
 }
 
-/// A toml error as a [`ConfigError`] of no file: its line and the key it points at.
-fn toml_error(text: &str, e: &toml::de::Error) -> ConfigError {
-    let at = e.span().map(|s| s.start);
-    ConfigError {
-        file: String::new(),
-        line: at.map(|a| line_of(text, a)),
-        key: at.and_then(|a| key_at(text, a)).unwrap_or_default(),
-        message: e.message().trim().to_owned(),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -295,6 +250,10 @@ mod tests {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/hardware");
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
+            // The Franka adapter's configs are strata-franka's to check.
+            if path.file_name().is_some_and(|n| n.to_string_lossy().starts_with("franka")) {
+                continue;
+            }
             let config = NodeConfig::load(&path).unwrap();
             let model = config.robot(&dir).unwrap().model().unwrap();
             config.check_file(&model, Some(&path)).unwrap();

@@ -23,6 +23,7 @@
 pub mod acl_log;
 pub mod answered;
 pub mod backlog;
+pub mod config_values;
 pub mod log;
 pub mod node;
 pub mod realtime;

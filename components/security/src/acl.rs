@@ -61,7 +61,7 @@ fn grants(identity: &Identity, keys: &Keys) -> Vec<(Vec<&'static str>, Vec<Strin
             g.push((vec![PUT], vec![keys.state(), keys.truth()]));
             g.push((vec![SUBSCRIBE], vec![keys.command()]));
             g.push((vec![TOKEN], vec![keys.alive(Role::Hardware, "*")]));
-            g.push((vec![QUERYABLE, REPLY], vec![keys.model()]));
+            g.push((vec![QUERYABLE, REPLY], vec![keys.model(), keys.hardware("*")]));
         }
         Identity::Combiner => {
             g.push((vec![PUT], vec![keys.command(), keys.status()]));
@@ -86,7 +86,7 @@ fn grants(identity: &Identity, keys: &Keys) -> Vec<(Vec<&'static str>, Vec<Strin
         Identity::Operator => {
             // `strata add-task` reads the Model and Status to say how a task joined.
             g.push((vec![SUBSCRIBE], vec![keys.status()]));
-            g.push((vec![QUERY], vec![keys.launch("*")]));
+            g.push((vec![QUERY], vec![keys.launch("*"), keys.hardware("*")]));
         }
     }
     g
@@ -204,6 +204,10 @@ mod tests {
             (&task, QUERYABLE, "strata/lwr/launch/add-task", false),
             (&task, QUERYABLE, "strata/lwr/model", false),
             (&Identity::Hardware, QUERYABLE, "strata/lwr/model", true),
+            (&Identity::Hardware, QUERYABLE, "strata/lwr/hardware/recover", true),
+            (&Identity::Operator, QUERY, "strata/lwr/hardware/recover", true),
+            (&task, QUERY, "strata/lwr/hardware/recover", false),
+            (&Identity::Combiner, QUERY, "strata/lwr/hardware/recover", false),
             (&task, REPLY, "strata/lwr/model", false),
             (&task, QUERY, "strata/lwr/model", true),
             (&task, SUBSCRIBE, "strata/lwr/state", true),
