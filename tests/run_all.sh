@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Every test of Strata: formatting, the Rust workspace (unit, property, closed-loop and
 # end-to-end tests), lints, and the pure-Python codec. Installs what it needs on a fresh machine: a Python
-# venv in .venv with schemas/python/requirements.txt.
+# venv in .venv with schemas/python/requirements.txt, and franka-sim with its FR3 model
+# (deploy/scripts/install_franka_sim.sh).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -30,6 +31,9 @@ if grep -qv '^\s*\(#\|$\)' schemas/python/requirements.txt; then
 fi
 # The test tools (tests/tools.rs reads the MCAP recording with Python's mcap).
 .venv/bin/pip install --quiet --disable-pip-version-check -r tests/tools/requirements.txt
+# franka-sim, pylibfranka and the hand-less FR3 model, for the Franka adapter's tests
+# (tests/franka.rs); nothing is fetched at run time.
+bash deploy/scripts/install_franka_sim.sh .venv
 export PATH="$PWD/.venv/bin:$PATH"
 python3 --version
 

@@ -75,6 +75,9 @@ pub struct Accuracy {
     limit_violation: f64,
     limit_margin: f64,
     last_state_seq: Option<u64>,
+    /// The pose errors come from State's tool pose (the measured q through the URDF), not
+    /// from Truth: a real arm's set, which has no simulator's ground truth.
+    pose_from_state: bool,
     // Truth.
     last_truth_seq: Option<u64>,
     tool_start: Option<Vector3<f64>>,
@@ -109,6 +112,7 @@ impl Accuracy {
             limits: model.limits(),
             model,
             base_inv,
+            pose_from_state: matches!(set.hardware, crate::deploy::Hardware::Franka(_)),
             settle_s: set.settle_s,
             duration_s,
             reference: reference.map(|(_, r)| r),
@@ -171,6 +175,10 @@ impl Accuracy {
             self.limit_margin = self.limit_margin.min(margin);
             self.limit_violation = self.limit_violation.max(-margin);
         }
+        if self.pose_from_state && st.time >= self.settle_s - 1e-9 {
+            // A real arm has no ground truth: its measured q through the URDF's kinematics.
+            self.track_pose(st.time, &st.tool_pose.isometry());
+        }
     }
 
     /// A Contribution of the reference pose task: its first fixes σ_init and t0.
@@ -230,13 +238,17 @@ impl Accuracy {
             let e = self.object_force_max.entry(c.object.clone()).or_insert(0.0);
             *e = e.max(n);
         }
+        if settled {
+            self.track_pose(t.time, &pose);
+        }
+    }
+
+    /// The tool's pose at `time` against the reference pose task's σ_d, within its subspace.
+    fn track_pose(&mut self, time: f64, pose: &Isometry3<f64>) {
         let Some(r) = &self.reference else { return };
         let Some((initial, t0)) = &r.start else { return };
-        if !settled {
-            return;
-        }
-        let (pose_d, _) = r.spec.desired_pose(t.time - t0, initial);
-        let e = pose_error(&pose_d, &pose);
+        let (pose_d, _) = r.spec.desired_pose(time - t0, initial);
+        let e = pose_error(&pose_d, pose);
         // The subspace rows: translational ones give the position error, rotational ones
         // (with T_IE at the true tool orientation) the orientation error.
         let st = r.spec.subspace.transpose_at(&pose.rotation.to_rotation_matrix());
@@ -257,7 +269,7 @@ impl Accuracy {
             self.pos_sq += pos;
             self.pos_n += 1;
             self.pos_max = self.pos_max.max(pos.sqrt());
-            if t.time >= 0.75 * self.duration_s {
+            if time >= 0.75 * self.duration_s {
                 self.tail_sq += pos;
                 self.tail_n += 1;
             }

@@ -71,6 +71,9 @@ pub struct Launch {
     /// `--certs DIR` (the secure profile) or `--insecure`, for every child, the router
     /// included; empty on loopback in the clear.
     pub security: Vec<String>,
+    /// A Franka set: the robot's address and whether it is franka-sim (the adapter then
+    /// skips franka-rs's realtime checks).
+    pub franka: Option<(String, bool)>,
 }
 
 /// How a task joins: with the set at the start, or added to a running set by
@@ -121,21 +124,36 @@ pub fn task_spec(launch: &Launch, id: &str, config: &Path, joining: Joining) -> 
     ChildSpec { name: format!("task-{id}"), role: ChildRole::Task, args }
 }
 
+/// The hardware's role and child name: `lwr-sim` or `franka`.
+pub fn hardware_name(set: &Deploy) -> &'static str {
+    match set.hardware {
+        crate::deploy::Hardware::LwrSim => "lwr-sim",
+        crate::deploy::Hardware::Franka(_) => "franka",
+    }
+}
+
 /// The set's components in start order — hardware, tasks, estimator (if the set has
 /// one), combiner — with their configs in `config_dir` (`hardware.toml`, `<id>.toml`,
 /// `estimator.toml`).
 pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec> {
     let config = |file: &str| config_dir.join(file).display().to_string();
-    let mut sim = component(launch, "lwr-sim");
+    let name = hardware_name(set);
+    let mut sim = component(launch, name);
     if let Some(m) = &launch.mesh {
         sim.extend(owned(&["--listen", &m.hardware]));
     }
     sim.extend(["--config".to_owned(), config("hardware.toml")]);
+    if let Some((address, simulated)) = &launch.franka {
+        sim.extend(["--robot-ip".to_owned(), address.clone()]);
+        if *simulated {
+            sim.extend(owned(&["--realtime", "ignore"]));
+        }
+    }
     if launch.lockstep {
         sim.push("--lockstep".into());
     }
     sim.extend(launch.scheduling.iter().cloned());
-    let mut specs = vec![ChildSpec { name: "lwr-sim".into(), role: ChildRole::Hardware, args: sim }];
+    let mut specs = vec![ChildSpec { name: name.into(), role: ChildRole::Hardware, args: sim }];
     for t in &set.tasks {
         specs.push(task_spec(launch, &t.id, &config_dir.join(format!("{}.toml", t.id)), Joining::AtStart));
     }
@@ -208,11 +226,22 @@ pub struct Child {
 impl Child {
     /// Starts `exe` with `spec`'s arguments, stderr to `logs/<name>.log`.
     pub fn spawn(exe: &Path, spec: &ChildSpec, logs: &Path) -> Result<Child, String> {
+        Self::start(exe, spec, logs, &[], false)
+    }
+
+    /// A program other than strata (franka-sim): `env` added to its environment, and its
+    /// standard output into the log too.
+    pub fn spawn_program(exe: &Path, spec: &ChildSpec, logs: &Path, env: &[(&str, &std::ffi::OsStr)]) -> Result<Child, String> {
+        Self::start(exe, spec, logs, env, true)
+    }
+
+    fn start(exe: &Path, spec: &ChildSpec, logs: &Path, env: &[(&str, &std::ffi::OsStr)], stdout_to_log: bool) -> Result<Child, String> {
         let name = &spec.name;
         let log = logs.join(format!("{name}.log"));
         let err = File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?;
+        let out = if stdout_to_log { Stdio::from(err.try_clone().map_err(|e| format!("{}: {e}", log.display()))?) } else { Stdio::null() };
         let mut cmd = Command::new(exe);
-        cmd.args(&spec.args).stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
+        cmd.args(&spec.args).envs(env.iter().copied()).stdin(Stdio::null()).stdout(out).stderr(err);
         {
             use std::os::unix::process::CommandExt;
             // Own process group: a terminal's Ctrl-C reaches only the launcher, which
@@ -306,6 +335,7 @@ mod tests {
 
     fn launch(mesh: bool, lockstep: bool) -> Launch {
         Launch {
+            franka: None,
             robot: "arm2".into(),
             endpoint: "tcp/127.0.0.1:1".into(),
             mesh: mesh.then(|| Mesh { hardware: "tcp/127.0.0.1:2".into(), combiner: "tcp/127.0.0.1:3".into(), tasks: true }),

@@ -80,6 +80,8 @@ pub struct Deploy {
     pub force_target_n: Option<f64>,
     /// The scene is not free space.
     pub contact_scene: bool,
+    /// Which hardware `[hardware]` configures.
+    pub hardware: Hardware,
     /// The `[estimator]` section: (its id, the section as a `strata estimator --config`
     /// file).
     pub estimator: Option<(String, String)>,
@@ -87,6 +89,38 @@ pub struct Deploy {
     pub security: crate::placement::Security,
     /// `[hosts]` and `[placement]`: where each component runs, for a set across hosts.
     pub placement: Option<crate::placement::Placement>,
+}
+
+/// The hardware of a set.
+#[derive(Debug, Clone)]
+pub enum Hardware {
+    /// The simulated LWR-IV (`strata lwr-sim`; `[hardware]` is its config file).
+    LwrSim,
+    /// A Franka arm or franka-sim (`strata franka`; `[hardware] kind = "franka"`).
+    Franka(Box<strata_franka::config::FrankaConfig>),
+}
+
+/// `[hardware]` of a Franka set (`padded`: the section cut out with its lines kept),
+/// parsed and checked by the adapter's own code; errors name the deploy file's line and
+/// the dotted key.
+fn franka_config(file: &str, text: &str, padded: &str) -> Result<strata_franka::config::FrankaConfig, String> {
+    let config = strata_franka::config::FrankaConfig::parse(padded).map_err(|e| in_section(e, file, "hardware", key_line(text, "hardware")))?;
+    config.check().map_err(|p| p.under("hardware").in_file(file, text).to_string())?;
+    Ok(config)
+}
+
+/// [`franka_config`] of a deploy text, `None` when its hardware is not a Franka arm:
+/// what `strata run` checks before it starts franka-sim or asks a robot for its URDF.
+pub fn franka_hardware(file: &str, text: &str) -> Result<Option<strata_franka::config::FrankaConfig>, String> {
+    let (hw, _, _) = sections(text);
+    let Some((padded, _)) = hw else { return Ok(None) };
+    let kind = toml::from_str::<toml::Table>(text)
+        .ok()
+        .and_then(|t| t.get("hardware")?.get("kind")?.as_str().map(str::to_owned));
+    match kind.as_deref() {
+        Some("franka") => franka_config(file, text, &padded).map(Some),
+        _ => Ok(None),
+    }
 }
 
 /// One `[[task]]`.
@@ -228,6 +262,12 @@ impl Deploy {
     }
 
     pub fn parse(file: &str, text: &str) -> Result<Deploy, String> {
+        Self::parse_with(file, text, None)
+    }
+
+    /// As [`Deploy::parse`], for a Franka set with the URDF its robot serves (`strata run`
+    /// asks the robot first; without it a Franka set is refused).
+    pub fn parse_with(file: &str, text: &str, served_urdf: Option<&str>) -> Result<Deploy, String> {
         let at = |span: std::ops::Range<usize>, key: &str, msg: &str| format!("{file}:{}: {key}: {msg}", line_of(text, span.start));
         let raw: RawDeploy = toml::from_str(text).map_err(|e| match e.span() {
             Some(s) => format!("{file}:{}: {}", line_of(text, s.start), e.message().trim()),
@@ -265,18 +305,34 @@ impl Deploy {
             .map_err(|p| in_file(p.under("combiner")))?;
         let (hw, est, task_sections) = sections(text);
         let (hw_padded, mut hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
-        let node = NodeConfig::parse(&hw_padded).map_err(|e| in_section(e, file, "hardware", key_line(text, "hardware")))?;
-        let dir = Path::new(file).parent().unwrap_or(Path::new(""));
-        let urdf_at = || root_key_line(&hw_padded, "urdf").map(|l| format!("{file}:{l}")).unwrap_or_else(|| file.to_owned());
-        let robot = node.robot(dir).map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
-        let model = robot.model().map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
-        node.check(&model).map_err(|p| in_file(p.under("hardware")))?;
-        if let Some(urdf) = node.urdf.as_ref().filter(|u| u.is_relative()) {
-            let absolute = std::fs::canonicalize(dir.join(urdf)).map_err(|e| format!("{}: hardware.urdf: {}: {e}", urdf_at(), urdf.display()))?;
-            hardware_text = with_absolute_urdf(&hardware_text, &absolute)
-                .ok_or_else(|| format!("{}: hardware.urdf: write it as a key of [hardware] (urdf = \"...\")", urdf_at()))?;
-        }
-        let contact_scene = node.scene != strata_lwr_sim::SceneConfig::FreeSpace;
+        let (robot, model, contact_scene, hardware) = if raw.hardware.get("kind").and_then(|k| k.as_str()) == Some("franka") {
+            let config = franka_config(file, text, &hw_padded)?;
+            let urdf = served_urdf.ok_or_else(|| {
+                format!(
+                    "{file}: hardware: a Franka arm's URDF is the one the robot serves; `strata run` asks the robot (or franka-sim) for it before this check"
+                )
+            })?;
+            let robot = RobotDescription { urdf: urdf.to_owned(), source: "the URDF the robot serves".into(), tool_link: Some(config.tool_link.clone()) };
+            let model = robot.model().map_err(|e| in_file(Problem::new("hardware.tool_link", e)))?;
+            if model.dof() != strata_franka::config::DOF {
+                return Err(in_file(Problem::new("hardware.tool_link", format!("the robot's URDF has {} joints up to it; a Franka arm has 7", model.dof()))));
+            }
+            (robot, model, false, Hardware::Franka(Box::new(config)))
+        } else {
+            let node = NodeConfig::parse(&hw_padded).map_err(|e| in_section(e, file, "hardware", key_line(text, "hardware")))?;
+            let dir = Path::new(file).parent().unwrap_or(Path::new(""));
+            let urdf_at = || root_key_line(&hw_padded, "urdf").map(|l| format!("{file}:{l}")).unwrap_or_else(|| file.to_owned());
+            let robot = node.robot(dir).map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
+            let model = robot.model().map_err(|e| format!("{}: hardware.urdf: {e}", urdf_at()))?;
+            node.check(&model).map_err(|p| in_file(p.under("hardware")))?;
+            if let Some(urdf) = node.urdf.as_ref().filter(|u| u.is_relative()) {
+                let absolute = std::fs::canonicalize(dir.join(urdf)).map_err(|e| format!("{}: hardware.urdf: {}: {e}", urdf_at(), urdf.display()))?;
+                hardware_text = with_absolute_urdf(&hardware_text, &absolute)
+                    .ok_or_else(|| format!("{}: hardware.urdf: write it as a key of [hardware] (urdf = \"...\")", urdf_at()))?;
+            }
+            let contact_scene = node.scene != strata_lwr_sim::SceneConfig::FreeSpace;
+            (robot, model, contact_scene, Hardware::LwrSim)
+        };
         if task_sections.len() != raw.task.len() {
             return Err(format!("{file}: task: write every task as a [[task]] table (with [task.subspace], [task.desired] …), not inline"));
         }
@@ -336,6 +392,7 @@ impl Deploy {
             tasks,
             force_target_n,
             contact_scene,
+            hardware,
             estimator,
             security,
             placement,

@@ -28,6 +28,7 @@ pub mod children;
 pub mod control;
 pub mod deploy;
 pub mod experiment;
+pub mod franka;
 pub mod mechanism;
 pub mod metrics;
 pub mod monitor;
@@ -130,7 +131,7 @@ fn last_refusal(log: &Path) -> Option<String> {
     for line in text
         .lines()
         .filter(|l| l.contains("refused a command"))
-        .map(|l| l.trim_start_matches("strata lwr-sim: "))
+        .map(|l| l.trim_start_matches("strata lwr-sim: ").trim_start_matches("strata franka: "))
     {
         lines.retain(|l| *l != line);
         lines.push(line);
@@ -164,6 +165,8 @@ struct Run<'a> {
     config_dir: PathBuf,
     logs: PathBuf,
     wall0: Instant,
+    /// A Franka set: the robot's address, its URDF, franka-sim if this run started it.
+    franka: Option<&'a franka::Prepared>,
 }
 
 /// What of the set this `strata run` starts, and how it links.
@@ -246,13 +249,31 @@ type Ended = (String, Ending, Option<Collected>);
 /// `strata run`: a completed run prints its last line itself and returns `Ok`; any other
 /// ending returns that line as the [`Exit`] the binary prints.
 pub fn run(args: Args) -> Result<(), Exit> {
-    let (set, deploy_text) = overrides::load(&args.file, &args.set).map_err(Exit::Input)?;
+    let (file, edited) = overrides::edited(&args.file, &args.set).map_err(Exit::Input)?;
+    let deploy_text = edited.text.clone();
+    let franka_hw = deploy::franka_hardware(&file, &deploy_text).map_err(|e| Exit::Input(edited.map_error(&file, &e)))?;
+    let default_out = |name: &str| args.out.clone().unwrap_or_else(|| Path::new("out").join(name));
+    // A Franka set's robot is the one the robot serves: franka-sim (if the set asks for
+    // it) starts, and the robot is asked for its URDF, before the whole set is checked.
+    let mut prepared = None;
+    if let Some(hardware) = &franka_hw {
+        let name = toml::from_str::<toml::Table>(&deploy_text)
+            .ok()
+            .and_then(|t| t.get("name")?.as_str().map(str::to_owned))
+            .unwrap_or_default();
+        let logs = default_out(&name).join("logs");
+        std::fs::create_dir_all(&logs).map_err(|e| Exit::Failure(format!("{}: {e}", logs.display())))?;
+        prepared = Some(franka::prepare(&file, hardware, &logs, args.lockstep).map_err(Exit::Input)?);
+    }
+    // franka-sim, if started, is stopped however this function ends.
+    let prepared = franka::StopOnDrop(prepared);
+    let set = overrides::check(&file, &edited, prepared.0.as_ref().map(|p| p.urdf.as_str())).map_err(Exit::Input)?;
     let duration = args.duration.unwrap_or(set.duration_s);
     if !(duration.is_finite() && duration > 0.0) {
         return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {duration}")));
     }
     let site = Site::of(&args, &set)?;
-    let out = args.out.clone().unwrap_or_else(|| Path::new("out").join(&set.name));
+    let out = default_out(&set.name);
     let (config_dir, logs) = (out.join("config"), out.join("logs"));
     for d in [&config_dir, &logs] {
         std::fs::create_dir_all(d).map_err(|e| Exit::Failure(format!("{}: {e}", d.display())))?;
@@ -260,7 +281,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     write_configs(&set, &deploy_text, &config_dir).map_err(Exit::Failure)?;
     let exe = std::env::current_exe().map_err(|e| Exit::Failure(format!("cannot find the strata binary: {e}")))?;
     let stop = strata_runtime::stop_flag()?;
-    let run = Run { args: &args, set: &set, site, duration, exe, out, config_dir, logs, wall0: Instant::now() };
+    let run = Run { args: &args, set: &set, site, duration, exe, out, config_dir, logs, wall0: Instant::now(), franka: prepared.0.as_ref() };
     let mut children: Vec<Child> = Vec::new();
     let (outcome, ending, collected) = drive(&run, &stop, &mut children);
     // Components first (so none sees the router vanish), then the router.
@@ -306,8 +327,15 @@ fn write_configs(set: &Deploy, deploy_text: &str, config_dir: &Path) -> Result<(
 /// says it listens (its log's "listening on" line: a UDP port cannot be probed).
 fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec<Child>) -> Result<(), String> {
     let scheduling = children::scheduling_args(run.args.rt_priority, run.args.cpus.as_ref());
-    let launch =
-        Launch { robot: run.set.robot_name.clone(), endpoint: listen.to_owned(), mesh: None, lockstep: false, scheduling, security: security.to_vec() };
+    let launch = Launch {
+        robot: run.set.robot_name.clone(),
+        endpoint: listen.to_owned(),
+        mesh: None,
+        lockstep: false,
+        scheduling,
+        security: security.to_vec(),
+        franka: None,
+    };
     children.push(Child::spawn(&run.exe, &children::router_spec(&launch), &run.logs)?);
     children::write_children(&run.out, children);
     let deadline = Instant::now() + Duration::from_secs(10);
@@ -508,7 +536,10 @@ impl Collectors {
         subs.extend(accuracy::subscribe(bus, &accuracy).map_err(sub_error)?);
         let series = Arc::new(Mutex::new(series::RunSeries::new(duration)));
         subs.extend(series::subscribe(bus, &series).map_err(sub_error)?);
-        let mechanism = match mechanism::Tracker::for_set(&set.hardware_text, &set.model, set.estimator.as_ref().map(|e| e.0.clone()), duration) {
+        let doors = matches!(set.hardware, deploy::Hardware::LwrSim);
+        let tracker =
+            if doors { mechanism::Tracker::for_set(&set.hardware_text, &set.model, set.estimator.as_ref().map(|e| e.0.clone()), duration) } else { Ok(None) };
+        let mechanism = match tracker {
             Ok(Some(t)) => {
                 let t = Arc::new(Mutex::new(t));
                 subs.extend(mechanism::subscribe(bus, &t).map_err(sub_error)?);
@@ -568,6 +599,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         lockstep: args.lockstep,
         scheduling: children::scheduling_args(args.rt_priority, args.cpus.as_ref()),
         security,
+        franka: run.franka.map(|f| (f.address.clone(), f.simulated)),
     };
     let specs: Vec<children::ChildSpec> = children::specs(set, &run.config_dir, &launch).into_iter().filter(|s| placed_here(run, s)).collect();
     if set.placement.as_ref().is_some_and(|p| !run.site.here(&p.hardware)) {
@@ -670,12 +702,16 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             }
             if m.states == 0 && run.wall0.elapsed() > START_TIMEOUT {
                 drop(m);
-                break (format!("failed: no State from lwr-sim within {START_TIMEOUT:?}"), Ending::Failed);
+                break (format!("failed: no State from {} within {START_TIMEOUT:?}", children::hardware_name(set)), Ending::Failed);
             }
             if let Some(refused) = m.applying.refused_for(Instant::now()).filter(|d| *d >= REFUSED_FOR) {
                 progress(&m, true);
                 drop(m);
-                let log = children.iter().find(|c| c.name == "lwr-sim").map(|c| c.log.clone()).unwrap_or_default();
+                let log = children
+                    .iter()
+                    .find(|c| c.name == children::hardware_name(set))
+                    .map(|c| c.log.clone())
+                    .unwrap_or_default();
                 let reason = match last_refusal(&log) {
                     Some(r) => format!(": {r}"),
                     None => format!(" ({} names no refusal)", log.display()),

@@ -160,11 +160,22 @@ fn toml_value(value: &str) -> String {
 
 /// Reads `path`, applies `sets` and checks the result as a deploy file.
 pub fn load(path: &std::path::Path, sets: &[String]) -> Result<(crate::deploy::Deploy, String), String> {
+    let (file, edited) = edited(path, sets)?;
+    let set = check(&file, &edited, None)?;
+    Ok((set, edited.text))
+}
+
+/// Reads `path` and applies `sets`: the file's name for messages, and the text as run.
+pub fn edited(path: &std::path::Path, sets: &[String]) -> Result<(String, Edited), String> {
     let file = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|e| format!("{file}: {e}"))?;
-    let edited = apply(&text, sets)?;
-    let set = crate::deploy::Deploy::parse(&file, &edited.text).map_err(|e| edited.map_error(&file, &e))?;
-    Ok((set, edited.text))
+    Ok((file.clone(), apply(&text, sets)?))
+}
+
+/// Checks the edited text of `file` as a deploy file, a Franka set against the URDF its
+/// robot serves; an error in an overridden line names the `--set`.
+pub fn check(file: &str, edited: &Edited, served_urdf: Option<&str>) -> Result<crate::deploy::Deploy, String> {
+    crate::deploy::Deploy::parse_with(file, &edited.text, served_urdf).map_err(|e| edited.map_error(file, &e))
 }
 
 #[cfg(test)]

@@ -1,0 +1,435 @@
+//! `strata franka` end to end against franka-sim (a MuJoCo FR3 speaking Franka's own
+//! network protocol, v10), started with both enforce switches: a set point that breaks
+//! one of Franka's limits, or 20 lost cycles in a row, abort the motion as on the real
+//! robot. franka-sim checks protocol, timing, limits and error handling — not force
+//! control (its servo is stiff, it estimates no external wrench).
+//!
+//! franka-sim comes from the project's venv (deploy/scripts/install_franka_sim.sh, which
+//! tests/run_all.sh runs). Without it these tests say so and pass; under CI they fail.
+//! They run one at a time: franka-sim and the set share two cores.
+
+mod common;
+
+use common::{strata_bin, wait_or_kill, Proc, Recorder, Set};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use strata_bus::Role;
+use strata_schemas::{Command as CommandMsg, State};
+
+/// One franka-sim at a time.
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn venv() -> PathBuf {
+    root().join(".venv")
+}
+
+/// franka-sim's server and model, or why they are not there (a skip, or under CI a failure).
+fn franka_sim_files() -> Option<(PathBuf, PathBuf)> {
+    let (server, model) = (venv().join("bin/run-franka-sim-server"), venv().join("share/strata/fr3_arm.xml"));
+    if server.exists() && model.exists() {
+        return Some((server, model));
+    }
+    let why = format!("{} or {} is missing: run `bash deploy/scripts/install_franka_sim.sh`", server.display(), model.display());
+    assert!(std::env::var_os("CI").is_none(), "{why}");
+    eprintln!("skipped: {why}");
+    None
+}
+
+/// A franka-sim server on a free port, with both enforce switches; killed on drop.
+struct FrankaSim {
+    child: Child,
+    port: u16,
+    log: PathBuf,
+}
+
+impl FrankaSim {
+    fn start(dir: &Path, name: &str) -> Option<FrankaSim> {
+        let (server, model) = franka_sim_files()?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let log = dir.join(format!("{name}.log"));
+        let out = File::create(&log).unwrap();
+        let child = Command::new(&server)
+            .args(["--no-gripper", "--port", &port.to_string(), "--enforce-motion-limits", "--enforce-comm-constraints"])
+            .env("FR3_MJCF", &model)
+            .stdin(Stdio::null())
+            .stdout(out.try_clone().unwrap())
+            .stderr(out)
+            .spawn()
+            .expect("franka-sim");
+        let sim = FrankaSim { child, port, log };
+        // Ready when its own probe completes a real handshake and reads a state.
+        let check = venv().join("bin/franka-sim-check");
+        let ok = Command::new(check)
+            .args(["--port", &port.to_string(), "--timeout", "60"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .expect("franka-sim-check");
+        assert!(ok.success(), "franka-sim did not come up on port {port}: {}", sim.log_text());
+        Some(sim)
+    }
+
+    fn address(&self) -> String {
+        format!("127.0.0.1:{}", self.port)
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Lines where franka-sim reports a broken limit, a reflex or a lost link.
+    fn violations(&self) -> Vec<String> {
+        violations(&self.log_text())
+    }
+}
+
+fn violations(log: &str) -> Vec<String> {
+    log.lines()
+        .filter(|l| {
+            let l = l.to_lowercase();
+            l.contains("violation") || l.contains("discontinuity") || l.contains("kreflex") || l.contains("aborted")
+        })
+        .map(str::to_owned)
+        .collect()
+}
+
+impl Drop for FrankaSim {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        if std::thread::panicking() {
+            let text = self.log_text();
+            let lines: Vec<&str> = text.lines().collect();
+            eprintln!("--- franka-sim (last lines of {}):", self.log.display());
+            for l in &lines[lines.len().saturating_sub(20)..] {
+                eprintln!("    {l}");
+            }
+        }
+    }
+}
+
+/// The adapter's stop line: (reflexes, period p50 ms, p99 ms, max ms, cycles longer than 1 ms).
+fn stop_line(log: &str) -> (u64, u64, u64, u64, u64) {
+    let line = log
+        .lines()
+        .find(|l| l.contains("strata franka: stopped after"))
+        .unwrap_or_else(|| panic!("no stop line in the adapter's log:\n{log}"));
+    let number_before = |word: &str| -> u64 {
+        let at = line.find(word).unwrap_or_else(|| panic!("'{word}' not in: {line}"));
+        line[..at].trim_end().rsplit(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    let number_after = |word: &str| -> u64 {
+        let at = line.find(word).unwrap_or_else(|| panic!("'{word}' not in: {line}")) + word.len();
+        line[at..].trim_start().split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    (number_before(" reflexes"), number_after("period p50"), number_after("p99"), number_after("max"), number_before(" longer than 1 ms"))
+}
+
+/// `strata franka` on `set`'s bus, connected to `sim`.
+fn adapter(set: &mut Set, sim: &FrankaSim) -> usize {
+    let config = root().join("deploy/hardware/franka.toml");
+    set.spawn("franka", "franka", &["--robot-ip", &sim.address(), "--realtime", "ignore", "--config", config.to_str().unwrap()])
+}
+
+/// The first State on the bus (the adapter is up, its motion running).
+fn first_state(rec: &Recorder) -> State {
+    rec.until("a State from strata franka", Duration::from_secs(30), |_, ev| match ev {
+        common::Ev::State(s) => Some(s.clone()),
+        _ => None,
+    })
+}
+
+/// Every State that arrives within `d`.
+fn states_for(rec: &Recorder, d: Duration) -> Vec<(Instant, State)> {
+    let end = Instant::now() + d;
+    let mut out = Vec::new();
+    while let Ok((at, ev)) = rec.rx.recv_timeout(end.saturating_duration_since(Instant::now())) {
+        if let common::Ev::State(s) = ev {
+            out.push((at, s));
+        }
+    }
+    out
+}
+
+/// The test client as the set's combiner: a liveliness token "combiner/test" and, for every
+/// State, `q_v(state)` as its Command (None: no answer).
+struct TestCombiner {
+    _token: strata_bus::AliveToken,
+    _sub: strata_bus::Subscription,
+}
+
+impl TestCombiner {
+    fn start(bus: &strata_bus::Bus, q_v: impl Fn(&State) -> Option<Vec<f64>> + Send + Sync + 'static) -> TestCombiner {
+        let token = bus.alive_token(Role::Combiner, "test").unwrap();
+        let publisher = bus.publisher::<CommandMsg>(&bus.keys().command()).unwrap();
+        let sub = bus
+            .subscribe::<State, _>(&bus.keys().state(), move |r| {
+                let Ok(s) = r.message else { return };
+                if let Some(q) = q_v(&s) {
+                    let _ = publisher.put(&CommandMsg { seq: s.seq, qdot_v: vec![0.0; q.len()], q_v: q, combiner_id: "test".into() });
+                }
+            })
+            .unwrap();
+        TestCombiner { _token: token, _sub: sub }
+    }
+}
+
+#[test]
+fn the_circle_set_runs_20_s_on_franka_sim_without_a_reflex_and_tracks_the_circle() {
+    let _one = one_at_a_time();
+    if franka_sim_files().is_none() {
+        return;
+    }
+    let out = std::env::temp_dir().join(format!("strata-franka-{}-circle", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let file = root().join("deploy/franka_circle.toml");
+    let mut run = Command::new(strata_bin())
+        .args(["run", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots"])
+        .env("STRATA_VENV", venv())
+        .stdout(Stdio::null())
+        .stderr(File::create(out.join("run.err")).unwrap())
+        .spawn()
+        .unwrap();
+    let status = wait_or_kill(&mut run, Duration::from_secs(240));
+    let err = std::fs::read_to_string(out.join("run.err")).unwrap_or_default();
+    let adapter_log = std::fs::read_to_string(out.join("logs/franka.log")).unwrap_or_default();
+    let sim_log = std::fs::read_to_string(out.join("logs/franka-sim.log")).unwrap_or_default();
+    assert!(status.is_some_and(|s| s.success()), "strata run: {status:?}\n{err}\n--- franka:\n{adapter_log}\n--- franka-sim:\n{sim_log}");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let num = |k: &str| m[k].as_f64().unwrap_or_else(|| panic!("metrics.json: no {k}: {m}"));
+    let (reflexes, p50, p99, max, late) = stop_line(&adapter_log);
+    let (pos_rms, pos_max, ori_max) = (num("position_rms_error_m"), num("position_max_error_m"), num("orientation_max_error_deg"));
+    eprintln!(
+        "franka_circle on franka-sim, 20 s: position RMS {:.2} mm, max {:.2} mm, orientation max {:.3}°; {reflexes} reflexes; \
+         robot cycle p50 {p50} ms, p99 {p99} ms, max {max} ms, {late} longer than 1 ms",
+        pos_rms * 1e3,
+        pos_max * 1e3,
+        ori_max
+    );
+    assert_eq!(reflexes, 0, "{adapter_log}");
+    assert_eq!(violations(&sim_log), Vec::<String>::new(), "franka-sim reported a broken limit");
+    // The circle (R 0.05 m at 0.1 Hz: 31 mm/s) through Λ = 10 lags by about v/Λ = 3 mm.
+    assert!(pos_rms < 0.005 && pos_max < 0.008, "position RMS {pos_rms} m, max {pos_max} m");
+    assert!(ori_max < 1.0, "orientation max {ori_max}°");
+    assert!(num("max_joint_limit_violation_rad") <= 0.0);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_killed_combiner_brings_the_arm_to_rest_within_the_limits_and_it_holds() {
+    let _one = one_at_a_time();
+    let mut set = Set::start("franka-kill");
+    let Some(sim) = FrankaSim::start(&set.dir, "franka-sim") else { return };
+    let rec = Recorder::new(&set.client());
+    let hw = adapter(&mut set, &sim);
+    let circle = set.file(
+        "circle.toml",
+        "id = \"circle\"\npriority = 1\ntype = \"pose\"\ngain = 10.0\n[desired]\nbase = \"initial\"\nin = \"full\"\n\
+         terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.25 } }]\n",
+    );
+    let posture = set.file("posture.toml", "id = \"posture\"\npriority = 2\ntype = \"joint_position\"\ngain = 0.6\n[desired]\nbase = \"initial\"\n");
+    set.spawn("task-circle", "task", &["--config", &circle]);
+    set.spawn("task-posture", "task", &["--config", &posture]);
+    let combiner = set.spawn("combiner", "combiner", &["--expect", "circle", "--expect", "posture"]);
+    first_state(&rec);
+    // Moving: the tool at 79 mm/s on its circle.
+    let moving = states_for(&rec, Duration::from_secs(4));
+    let speed = |s: &State| s.qdot.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let fastest = moving.iter().map(|(_, s)| speed(s)).fold(0.0, f64::max);
+    assert!(fastest > 0.05, "the arm moves: ‖q̇‖ up to {fastest} rad/s");
+    set.proc(combiner).signal("KILL");
+    let killed = Instant::now();
+    let after = states_for(&rec, Duration::from_secs(3));
+    let hold = after.iter().find(|(_, s)| s.flags & State::HOLD != 0).map(|(at, _)| *at - killed);
+    let hold = hold.unwrap_or_else(|| panic!("no State says HOLD after the combiner died"));
+    // At rest: ‖q̇‖ below 5 mrad/s, and q within 0.5 mrad, for the last second.
+    let last: Vec<&State> = after.iter().filter(|(at, _)| *at - killed > Duration::from_secs(2)).map(|(_, s)| s).collect();
+    assert!(!last.is_empty(), "States stopped after the kill");
+    let still = last.iter().map(|s| speed(s)).fold(0.0, f64::max);
+    let drift = last.iter().map(|s| common::max_diff(&s.q, &last[0].q)).fold(0.0, f64::max);
+    let rest_at = after.iter().find(|(_, s)| speed(s) < 0.005).map(|(at, _)| *at - killed);
+    eprintln!(
+        "combiner killed at ‖q̇‖ {fastest:.3} rad/s: HOLD after {:.0} ms, ‖q̇‖ < 5 mrad/s after {:?}; then ‖q̇‖ ≤ {still:.4} rad/s, q within {:.4} mrad",
+        hold.as_secs_f64() * 1e3,
+        rest_at,
+        drift * 1e3
+    );
+    assert!(hold < Duration::from_millis(200), "HOLD {hold:?} after the kill");
+    assert!(still < 0.005 && drift < 5e-4, "not at rest: ‖q̇‖ {still}, drift {drift} rad");
+    assert!(after.iter().all(|(_, s)| s.flags & State::REFLEX == 0), "a reflex");
+    assert_eq!(set.proc(hw).terminate(Duration::from_secs(10)), Some(0), "the adapter ends cleanly");
+    let (reflexes, ..) = stop_line(&set.proc(hw).log_text());
+    assert_eq!(reflexes, 0);
+    assert_eq!(sim.violations(), Vec::<String>::new(), "franka-sim: the deceleration broke a limit");
+}
+
+#[test]
+fn a_0_2_rad_step_is_rate_limited_without_a_reflex_and_a_larger_one_is_refused() {
+    let _one = one_at_a_time();
+    let mut set = Set::start("franka-step");
+    let Some(sim) = FrankaSim::start(&set.dir, "franka-sim") else { return };
+    let bus = set.client();
+    let rec = Recorder::new(&bus);
+    let hw = adapter(&mut set, &sim);
+    let q0 = first_state(&rec).q;
+    // First 0.3 rad (beyond max_step_rad = 0.25: refused), from State 200 on 0.2 rad.
+    let target = Arc::new(q0.clone());
+    let t = target.clone();
+    let _combiner = TestCombiner::start(&bus, move |s| {
+        let mut q = (*t).clone();
+        q[0] += if s.seq < 200 { 0.3 } else { 0.2 };
+        Some(q)
+    });
+    let states = states_for(&rec, Duration::from_secs(4));
+    let rejected = states.iter().filter(|(_, s)| s.flags & State::COMMAND_REJECTED != 0).count();
+    let limited = states.iter().filter(|(_, s)| s.flags & State::SETPOINT_LIMITED != 0).count();
+    let last = &states.last().expect("States").1;
+    let speed = states
+        .windows(2)
+        .map(|w| (w[1].1.q_v[0] - w[0].1.q_v[0]).abs() / (w[1].1.time - w[0].1.time).max(1e-6))
+        .fold(0.0, f64::max);
+    eprintln!(
+        "0.3 then 0.2 rad steps on joint 1: {rejected} States COMMAND_REJECTED, {limited} SETPOINT_LIMITED, q_v at up to {speed:.3} rad/s; \
+         joint 1 at {:.4} rad of {:.4}",
+        last.q[0] - q0[0],
+        0.2
+    );
+    assert!(rejected > 0, "the 0.3 rad step must be refused");
+    assert!(limited > 0, "the 0.2 rad step is bounded by max_qdot_v / max_qddot_v");
+    assert!(speed <= 1.0 + 1e-6, "q_v faster than max_qdot_v: {speed}");
+    assert!((last.q[0] - q0[0] - 0.2).abs() < 2e-3, "joint 1 ends at {} rad from the start", last.q[0] - q0[0]);
+    assert!(states.iter().all(|(_, s)| s.flags & State::REFLEX == 0), "a reflex");
+    assert_eq!(set.proc(hw).terminate(Duration::from_secs(10)), Some(0));
+    assert_eq!(stop_line(&set.proc(hw).log_text()).0, 0);
+    assert_eq!(sim.violations(), Vec::<String>::new());
+}
+
+/// A CSV of franka_joint_motion.py: (t, q) rows.
+fn read_csv(path: &Path) -> Vec<(f64, Vec<f64>)> {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+            (v[0], v[1..8].to_vec())
+        })
+        .collect()
+}
+
+/// `q` of `trace` at time `t`, linearly between samples.
+fn at(trace: &[(f64, Vec<f64>)], t: f64) -> Vec<f64> {
+    let i = trace.partition_point(|(s, _)| *s <= t).clamp(1, trace.len() - 1);
+    let ((t0, a), (t1, b)) = (&trace[i - 1], &trace[i]);
+    let w = if t1 > t0 { ((t - t0) / (t1 - t0)).clamp(0.0, 1.0) } else { 1.0 };
+    a.iter().zip(b).map(|(a, b)| a + (b - a) * w).collect()
+}
+
+#[test]
+fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_trajectory() {
+    let _one = one_at_a_time();
+    // The move: joint 4 by 0.2 rad, q0 + A (1 − cos(π t / T)) / 2 over T = 2 s.
+    let (joint, amplitude, duration) = (3usize, 0.2, 2.0);
+    let profile = move |t: f64| amplitude * (1.0 - (std::f64::consts::PI * t.clamp(0.0, duration) / duration).cos()) / 2.0;
+
+    // Franka's own libfranka (pylibfranka) on a fresh franka-sim.
+    let mut set = Set::start("franka-compare");
+    let reference = {
+        let Some(sim) = FrankaSim::start(&set.dir, "franka-sim-libfranka") else { return };
+        let csv = set.dir.join("libfranka.csv");
+        let script = root().join("tests/tools/franka_joint_motion.py");
+        let status = Command::new(venv().join("bin/python"))
+            .args([script.to_str().unwrap(), "--host", "127.0.0.1", "--port", &sim.port.to_string()])
+            .args(["--joint", &(joint + 1).to_string(), "--amplitude", &amplitude.to_string(), "--duration", &duration.to_string()])
+            .args(["--out", csv.to_str().unwrap()])
+            .stderr(File::create(set.dir.join("libfranka.log")).unwrap())
+            .status()
+            .unwrap();
+        let log = std::fs::read_to_string(set.dir.join("libfranka.log")).unwrap_or_default();
+        assert!(status.success(), "franka_joint_motion.py: {status}\n{log}");
+        assert_eq!(sim.violations(), Vec::<String>::new());
+        read_csv(&csv)
+    };
+
+    // The same q_v(t) as Commands through strata franka, on another fresh franka-sim.
+    let sim = FrankaSim::start(&set.dir, "franka-sim-strata").expect("franka-sim");
+    let bus = set.client();
+    let rec = Recorder::new(&bus);
+    let hw = adapter(&mut set, &sim);
+    let first = first_state(&rec);
+    let (q0, t0) = (first.q.clone(), first.time);
+    let _combiner = TestCombiner::start(&bus, move |s| {
+        let mut q = q0.clone();
+        // Command(k) is applied from tick k + 1: ask for the profile one tick ahead.
+        q[joint] += profile(s.time + 0.002 - t0);
+        Some(q)
+    });
+    let states = states_for(&rec, Duration::from_secs_f64(duration + 1.5));
+    assert_eq!(set.proc(hw).terminate(Duration::from_secs(10)), Some(0));
+    assert_eq!(sim.violations(), Vec::<String>::new());
+    let strata: Vec<(f64, Vec<f64>)> = states.iter().map(|(_, s)| (s.time - t0, s.q.clone())).collect();
+
+    // The two measured trajectories, both from their motion's start, compared at
+    // libfranka's samples up to 0.5 s past the end of the move; the best time offset
+    // within ±10 ms is the difference of the two pipelines' delays.
+    let compare = |offset: f64| {
+        reference
+            .iter()
+            .filter(|(t, _)| *t + offset >= 0.0 && *t <= duration + 0.5)
+            .map(|(t, q)| {
+                let s = at(&strata, t + offset);
+                common::max_diff(q, &s)
+            })
+            .fold(0.0, f64::max)
+    };
+    let (offset, worst) = (-10..=10)
+        .map(|ms| (ms as f64 * 1e-3, compare(ms as f64 * 1e-3)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let aligned = compare(0.0);
+    let end_ref = at(&reference, duration + 0.5);
+    let end_strata = at(&strata, duration + 0.5);
+    eprintln!(
+        "joint 4 by {amplitude} rad in {duration} s: libfranka vs strata franka, measured q: max |Δq| {:.3} mrad at the same robot time, \
+         {:.3} mrad with strata {:+.0} ms; at rest {:.3} mrad apart",
+        aligned * 1e3,
+        worst * 1e3,
+        offset * 1e3,
+        common::max_diff(&end_ref, &end_strata) * 1e3
+    );
+    assert!(worst < 1e-3, "the measured trajectories differ by {worst} rad (best offset {offset} s)");
+    assert!(common::max_diff(&end_ref, &end_strata) < 5e-4);
+}
+
+/// The adapter refuses a config value before it connects, naming the file, line and key.
+#[test]
+fn a_bad_adapter_config_is_refused_with_its_file_line_and_key() {
+    let dir = std::env::temp_dir().join(format!("strata-franka-{}-config", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("franka.toml");
+    std::fs::write(&file, "kind = \"franka\"\n\nmax_qdot_v = 3.0\n").unwrap();
+    let p = Proc::spawn(&dir, "franka", &["franka", "--robot-ip", "127.0.0.1:1", "--config", file.to_str().unwrap()]);
+    let mut p = p;
+    assert_eq!(p.wait_exit(Duration::from_secs(10)), Some(2));
+    let log = p.log_text();
+    assert!(log.contains(&format!("{}:3: max_qdot_v: joint 1: 3 must be positive and at most", file.display())), "{log}");
+    // No robot there: exit 1, naming the address.
+    std::fs::write(&file, "kind = \"franka\"\n").unwrap();
+    let mut p = Proc::spawn(&dir, "franka-none", &["franka", "--robot-ip", "127.0.0.1:1", "--realtime", "ignore", "--config", file.to_str().unwrap()]);
+    assert_eq!(p.wait_exit(Duration::from_secs(20)), Some(1));
+    assert!(p.log_text().contains("connecting (robot at 127.0.0.1:1)"), "{}", p.log_text());
+    let mut p = Proc::spawn(&dir, "franka-lockstep", &["franka", "--robot-ip", "127.0.0.1:1", "--lockstep"]);
+    assert_eq!(p.wait_exit(Duration::from_secs(10)), Some(2));
+    assert!(p.log_text().contains("realtime only"), "{}", p.log_text());
+    let _ = std::fs::remove_dir_all(&dir);
+}
