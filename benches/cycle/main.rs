@@ -191,7 +191,7 @@ fn list(v: &[f64]) -> String {
 fn task_toml(i: usize) -> (String, String) {
     let id = format!("t{i:02}");
     let priority = 1 + i % 4;
-    let text = if i % 2 == 0 {
+    let text = if i.is_multiple_of(2) {
         format!("id = \"{id}\"\npriority = {priority}\ntype = \"pose\"\ngain = 5.0\n[subspace]\naxes = [0, 1, 2]\n[desired]\nbase = \"initial\"\n")
     } else {
         let target: Vec<f64> = Q0.iter().zip([0.3, 0.0, 0.3, 0.0, 0.3, 0.0, 0.3]).map(|(a, b)| a + b).collect();

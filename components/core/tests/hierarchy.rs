@@ -351,7 +351,7 @@ proptest! {
                 let priority = 1 + (rng.next_u64() % 3) as u32;
                 let m = 1 + rng.next_u64() as usize % n;
                 let mut a = conditioned(&mut rng, m, n);
-                if m > 1 && rng.next_u64() % 3 == 0 {
+                if m > 1 && rng.next_u64().is_multiple_of(3) {
                     let first = a.row(0).into_owned();
                     a.row_mut(m - 1).copy_from(&(first * 2.0));
                 }

@@ -32,7 +32,7 @@ pub struct LateStart {
 impl LateStart {
     /// Whether this restart is logged: the first five, then every hundredth.
     pub fn logged(&self) -> bool {
-        self.restarts <= 5 || self.restarts % 100 == 0
+        self.restarts <= 5 || self.restarts.is_multiple_of(100)
     }
 }
 
