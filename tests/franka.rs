@@ -120,6 +120,12 @@ impl Drop for FrankaSim {
 
 /// The adapter's stop line: (reflexes, period p50 ms, p99 ms, max ms, cycles longer than 1 ms).
 fn stop_line(log: &str) -> (u64, u64, u64, u64, u64) {
+    let (r, p50, p99, max, late, _) = stop_line_us(log);
+    (r, p50, p99, max, late)
+}
+
+/// [`stop_line`] and the loop's period on the machine's clock: (p50, p99, max) µs.
+fn stop_line_us(log: &str) -> (u64, u64, u64, u64, u64, (u64, u64, u64)) {
     let line = log
         .lines()
         .find(|l| l.contains("strata franka: stopped after"))
@@ -132,7 +138,19 @@ fn stop_line(log: &str) -> (u64, u64, u64, u64, u64) {
         let at = line.find(word).unwrap_or_else(|| panic!("'{word}' not in: {line}")) + word.len();
         line[at..].trim_start().split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
     };
-    (number_before(" reflexes"), number_after("period p50"), number_after("p99"), number_after("max"), number_before(" longer than 1 ms"))
+    let clock = &line[line.find("machine's clock").unwrap_or_else(|| panic!("no loop period in: {line}"))..];
+    let us = |word: &str| -> u64 {
+        let at = clock.find(word).unwrap_or_else(|| panic!("'{word}' not in: {clock}")) + word.len();
+        clock[at..].trim_start().split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap()
+    };
+    (
+        number_before(" reflexes"),
+        number_after("period p50"),
+        number_after("p99"),
+        number_after("max"),
+        number_before(" longer than 1 ms"),
+        (us("p50"), us("p99"), us("max")),
+    )
 }
 
 /// `strata franka` on `set`'s bus, connected to `sim`.
@@ -217,21 +235,53 @@ fn the_circle_set_runs_20_s_on_franka_sim_without_a_reflex_and_tracks_the_circle
     assert!(status.is_some_and(|s| s.success()), "strata run: {status:?}\n{err}\n--- franka:\n{adapter_log}\n--- franka-sim:\n{sim_log}");
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
     let num = |k: &str| m[k].as_f64().unwrap_or_else(|| panic!("metrics.json: no {k}: {m}"));
-    let (reflexes, p50, p99, max, late) = stop_line(&adapter_log);
+    let (reflexes, p50, p99, max, late, (w50, w99, wmax)) = stop_line_us(&adapter_log);
     let (pos_rms, pos_max, ori_max) = (num("position_rms_error_m"), num("position_max_error_m"), num("orientation_max_error_deg"));
     eprintln!(
         "franka_circle on franka-sim, 20 s: position RMS {:.2} mm, max {:.2} mm, orientation max {:.3}°; {reflexes} reflexes; \
-         robot cycle p50 {p50} ms, p99 {p99} ms, max {max} ms, {late} longer than 1 ms",
+         robot cycle p50 {p50} ms, p99 {p99} ms, max {max} ms, {late} longer than 1 ms; the loop's period on this machine's clock \
+         p50 {w50} µs, p99 {w99} µs, max {wmax} µs",
         pos_rms * 1e3,
         pos_max * 1e3,
         ori_max
     );
+    eprintln!("  {}", adapter_log.lines().find(|l| l.contains("stopped after")).unwrap_or_default());
     assert_eq!(reflexes, 0, "{adapter_log}");
     assert_eq!(violations(&sim_log), Vec::<String>::new(), "franka-sim reported a broken limit");
     // The circle (R 0.05 m at 0.1 Hz: 31 mm/s) through Λ = 10 lags by about v/Λ = 3 mm.
     assert!(pos_rms < 0.005 && pos_max < 0.008, "position RMS {pos_rms} m, max {pos_max} m");
     assert!(ori_max < 1.0, "orientation max {ori_max}°");
     assert!(num("max_joint_limit_violation_rad") <= 0.0);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn the_weak_joint_set_runs_on_franka_sim_with_its_torque_task_free_under_the_held_position() {
+    let _one = one_at_a_time();
+    if franka_sim_files().is_none() {
+        return;
+    }
+    let out = std::env::temp_dir().join(format!("strata-franka-{}-weak", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let file = root().join("deploy/franka_weak_joint.toml");
+    let mut run = Command::new(strata_bin())
+        .args(["run", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--duration", "4"])
+        .env("STRATA_VENV", venv())
+        .stdout(Stdio::null())
+        .stderr(File::create(out.join("run.err")).unwrap())
+        .spawn()
+        .unwrap();
+    let status = wait_or_kill(&mut run, Duration::from_secs(120));
+    let err = std::fs::read_to_string(out.join("run.err")).unwrap_or_default();
+    assert!(status.is_some_and(|s| s.success()), "strata run: {status:?}\n{err}");
+    assert!(!err.contains("no freedom"), "the torque task must keep a freedom under the held position: {err}");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["tasks"].as_object().map(|t| t.len()), Some(2), "{m}");
+    assert!(m["position_max_error_m"].as_f64().unwrap() < 1e-3, "{m}");
+    let adapter_log = std::fs::read_to_string(out.join("logs/franka.log")).unwrap_or_default();
+    assert_eq!(stop_line(&adapter_log).0, 0);
+    assert_eq!(violations(&std::fs::read_to_string(out.join("logs/franka-sim.log")).unwrap_or_default()), Vec::<String>::new());
     let _ = std::fs::remove_dir_all(&out);
 }
 
@@ -559,4 +609,35 @@ fn a_reflex_holds_the_arm_until_strata_recover_and_then_it_moves_again() {
     assert_eq!(set.proc(hw).terminate(Duration::from_secs(10)), Some(0));
     let (reflexes, ..) = stop_line(&set.proc(hw).log_text());
     assert_eq!(reflexes, 1);
+}
+
+/// A Franka set's `[hardware]` is checked before franka-sim starts: a bad value names the
+/// deploy file's line and the dotted key, `--lockstep` is refused, and nothing runs.
+#[test]
+fn a_franka_set_with_a_bad_value_or_lockstep_is_refused_before_anything_starts() {
+    let dir = std::env::temp_dir().join(format!("strata-franka-{}-deploy", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(root().join("deploy/franka_circle.toml")).unwrap();
+    let file = dir.join("bad.toml");
+    std::fs::write(&file, text.replace("max_qdot_v = 1.0", "max_qdot_v = 3.0")).unwrap();
+    let line = text.lines().position(|l| l.starts_with("max_qdot_v")).unwrap() + 1;
+    let run = |args: &[&str]| {
+        let out = Command::new(strata_bin())
+            .arg("run")
+            .args(args)
+            .args(["--out", dir.join("out").to_str().unwrap()])
+            .env("STRATA_VENV", venv())
+            .output()
+            .unwrap();
+        (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let (code, err) = run(&[file.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains(&format!("{}:{line}: hardware.max_qdot_v: joint 1: 3 must be positive", file.display())), "{err}");
+    let (code, err) = run(&[root().join("deploy/franka_circle.toml").to_str().unwrap(), "--lockstep"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("realtime only"), "{err}");
+    assert!(!dir.join("out/logs/franka-sim.log").exists(), "franka-sim was started");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -136,6 +136,42 @@ impl PeriodStats {
     }
 }
 
+/// Durations in microseconds: a histogram of 10 µs buckets up to 20 ms (the last bucket:
+/// that long or longer), allocated once.
+#[derive(Debug)]
+pub struct MicrosHistogram {
+    counts: Vec<u64>,
+}
+
+impl Default for MicrosHistogram {
+    fn default() -> Self {
+        MicrosHistogram { counts: vec![0; 2001] }
+    }
+}
+
+impl MicrosHistogram {
+    /// One duration.
+    pub fn record(&mut self, d: Duration) {
+        let bucket = (d.as_micros() / 10) as usize;
+        let last = self.counts.len() - 1;
+        self.counts[bucket.min(last)] += 1;
+    }
+
+    /// The upper edge of the bucket holding quantile `p` ∈ [0, 1], µs (0 when empty).
+    pub fn quantile(&self, p: f64) -> u64 {
+        let total: u64 = self.counts.iter().sum();
+        let want = (p * total as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (b, c) in self.counts.iter().enumerate() {
+            seen += c;
+            if seen >= want && total > 0 {
+                return (b as u64 + 1) * 10;
+            }
+        }
+        0
+    }
+}
+
 /// The State published for a Snapshot, with the poses and Jacobians of the robot's URDF.
 fn state_message(model: &RobotModel, s: &Snapshot) -> State {
     let at_q = forward_kinematics(model, &s.q);
@@ -183,6 +219,10 @@ struct Control<'a> {
     /// Robot time since the first cycle, s.
     time: f64,
     periods: PeriodStats,
+    /// The control loop's own period (wall clock between two robot states) and its work
+    /// per cycle (from the state's arrival to the set point sent).
+    wall_periods: MicrosHistogram,
+    work: MicrosHistogram,
     refusals: RateLimitedLog,
     reflexes: u64,
 }
@@ -244,12 +284,17 @@ impl Control<'_> {
             .start_joint_position_control(MoveControllerMode::JointImpedance)
             .map_err(robot_error("starting a joint position motion", address))?;
         let mut first = true;
+        let mut last_arrival: Option<std::time::Instant> = None;
         loop {
             let (state, period) = match control.read_once() {
                 Ok(read) => read,
                 Err(FrankaError::Control(e)) => return Ok(Ended::Reflex(e.message)),
                 Err(e) => return Err(robot_error("reading the robot's state", address)(e)),
             };
+            let arrival = std::time::Instant::now();
+            if let Some(last) = last_arrival.replace(arrival) {
+                self.wall_periods.record(arrival - last);
+            }
             let ms = period.as_secs_f64() * 1e3;
             if !first {
                 self.periods.record(ms.round() as u64);
@@ -275,7 +320,9 @@ impl Control<'_> {
             q.copy_from_slice(motion.setpoint(dt));
             let mut out = JointPositions::new(q);
             out.motion_finished = motion.finished();
-            match control.write_once(&out, None) {
+            let sent = control.write_once(&out, None);
+            self.work.record(arrival.elapsed());
+            match sent {
                 Ok(()) => {}
                 Err(FrankaError::Control(e)) => return Ok(Ended::Reflex(e.message)),
                 Err(e) => return Err(robot_error("sending a set point", address)(e)),
@@ -452,6 +499,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
         stop_at: args.duration,
         time: 0.0,
         periods: PeriodStats::default(),
+        wall_periods: MicrosHistogram::default(),
+        work: MicrosHistogram::default(),
         refusals: RateLimitedLog::new("strata franka", "refused commands"),
         reflexes: 0,
     };
@@ -480,7 +529,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let p = &control.periods;
     eprintln!(
         "strata franka: stopped after {} ticks ({:.3} s of robot time); {} commands refused; {} ticks with the set point limited; {} reflexes; \
-         robot cycles {} (period p50 {} ms, p99 {} ms, max {} ms; {} longer than 1 ms)",
+         robot cycles {} (period p50 {} ms, p99 {} ms, max {} ms; {} longer than 1 ms); \
+         loop period on this machine's clock p50 {} µs, p99 {} µs, max {} µs; work per cycle p50 {} µs, p99 {} µs",
         motion.rules().seq(),
         control.time,
         motion.rules().refused_total(),
@@ -490,7 +540,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
         p.quantile(0.5),
         p.quantile(0.99),
         p.quantile(1.0),
-        p.late()
+        p.late(),
+        control.wall_periods.quantile(0.5),
+        control.wall_periods.quantile(0.99),
+        control.wall_periods.quantile(1.0),
+        control.work.quantile(0.5),
+        control.work.quantile(0.99)
     );
     ended?;
     published
@@ -510,5 +565,16 @@ mod tests {
         p.record(30);
         assert_eq!((p.total(), p.late()), (100, 2));
         assert_eq!((p.quantile(0.5), p.quantile(0.98), p.quantile(0.99), p.quantile(1.0)), (1, 1, 2, 20));
+    }
+
+    #[test]
+    fn microsecond_quantiles_are_bucket_edges() {
+        let mut h = MicrosHistogram::default();
+        assert_eq!(h.quantile(0.5), 0);
+        for us in [995, 1000, 1004, 1100] {
+            h.record(Duration::from_micros(us));
+        }
+        h.record(Duration::from_secs(1));
+        assert_eq!((h.quantile(0.2), h.quantile(0.6), h.quantile(0.8), h.quantile(1.0)), (1000, 1010, 1110, 20010));
     }
 }
