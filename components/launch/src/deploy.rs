@@ -558,7 +558,17 @@ mod tests {
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "toml") {
-                Deploy::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                let text = std::fs::read_to_string(&path).unwrap();
+                let file = path.display().to_string();
+                // A Franka set is checked against the URDF its robot serves (tests/franka.rs
+                // runs both against franka-sim's); here its hardware section, and that it
+                // asks for that URDF.
+                if franka_hardware(&file, &text).unwrap_or_else(|e| panic!("{e}")).is_some() {
+                    let e = Deploy::load(&path).unwrap_err();
+                    assert!(e.contains("the URDF the robot serves") || e.contains("a Franka arm's URDF is the one the robot serves"), "{e}");
+                } else {
+                    Deploy::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                }
                 n += 1;
             }
         }
