@@ -417,6 +417,7 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
             .args([script.to_str().unwrap(), "--host", "127.0.0.1", "--port", &sim.port.to_string()])
             .args(["--joint", &(joint + 1).to_string(), "--amplitude", &amplitude.to_string(), "--duration", &duration.to_string()])
             .args(["--out", csv.to_str().unwrap()])
+            .stdout(File::create(set.dir.join("libfranka.out")).unwrap())
             .stderr(File::create(set.dir.join("libfranka.log")).unwrap())
             .status()
             .unwrap();
@@ -469,12 +470,6 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     assert_eq!(sim.violations(), Vec::<String>::new());
     let t0 = start.lock().unwrap().expect("the test combiner answered");
     let strata: Vec<(f64, Vec<f64>)> = states.iter().map(|(_, s)| (s.time - t0, s.q.clone())).collect();
-    // Kept beside libfranka.csv for a failure's analysis.
-    let rows: Vec<String> = strata
-        .iter()
-        .map(|(t, q)| format!("{t},{}", q.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")))
-        .collect();
-    std::fs::write(set.dir.join("strata.csv"), format!("t,q1,q2,q3,q4,q5,q6,q7\n{}\n", rows.join("\n"))).unwrap();
     // Kept beside libfranka.csv for a failure's analysis.
     let rows: Vec<String> = strata
         .iter()
@@ -564,18 +559,22 @@ fn a_reflex_holds_the_arm_until_strata_recover_and_then_it_moves_again() {
     let bus = set.client();
     let rec = Recorder::new(&bus);
     let hw = adapter(&mut set, &sim);
-    // A combiner that follows the measured q plus 0.05 rad on joint 1 once asked to.
+    // A combiner that answers State's q_v, plus 2 mrad on joint 1 once asked to push.
     let push = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let pushing = push.clone();
     let _combiner = TestCombiner::start(&bus, move |s| {
         let mut q = s.q_v.clone();
-        if pushing.load(std::sync::atomic::Ordering::SeqCst) && s.flags & State::REFLEX == 0 {
+        if pushing.load(std::sync::atomic::Ordering::SeqCst) {
             q[0] += 0.002;
         }
         Some(q)
     });
     first_state(&rec);
     states_for(&rec, Duration::from_millis(500));
+    // Nothing to recover from yet: refused, and it does not arm a later recovery.
+    let mut early = Proc::spawn(&set.dir, "recover-early", &["recover", "--connect", &set.endpoint]);
+    assert_eq!(early.wait_exit(Duration::from_secs(10)), Some(1), "{}", early.log_text());
+    assert!(early.log_text().contains("no reflex to recover from"), "{}", early.log_text());
     set.proc(hw).signal("STOP");
     std::thread::sleep(Duration::from_millis(200));
     set.proc(hw).signal("CONT");

@@ -185,8 +185,9 @@ impl State {
     /// Flag: the robot stopped itself (a real arm's reflex: a limit, a collision, lost
     /// packets); the State also says HOLD, and q_v is the measured q until it is recovered.
     pub const REFLEX: u32 = 32;
-    /// Flag: the link to the robot is losing packets (a real arm: fewer than 90 of the
-    /// last 100 set points arrived in time).
+    /// Flag: the link to the robot is losing packets (a real arm during a motion: its
+    /// share of the last 100 set points that arrived in time is below the adapter's
+    /// `link_degraded_below`, default 0.9).
     pub const LINK_DEGRADED: u32 = 64;
 
     /// Whether every bit of `flag` is set in `flags`.

@@ -140,6 +140,12 @@ impl FrankaConfig {
         if let Some(sim) = self.simulator.as_deref().filter(|s| *s != "franka-sim") {
             return Err(Problem::new("simulator", format!("\"{sim}\": the only simulator strata run can start is \"franka-sim\"")));
         }
+        if let (Some(_), Some(ip)) = (&self.simulator, &self.robot_ip) {
+            return Err(Problem::new("robot_ip", format!("\"{ip}\" beside simulator = \"franka-sim\": give one of them")));
+        }
+        if !(self.margin > 0.0 && self.margin <= 1.0) {
+            return Err(Problem::new("margin", format!("{} must be in (0, 1]", self.margin)));
+        }
         if self.tool_link.trim().is_empty() {
             return Err(Problem::new("tool_link", "must name a link of the robot's URDF"));
         }
@@ -165,9 +171,6 @@ impl FrankaConfig {
                     ));
                 }
             }
-        }
-        if !(self.margin > 0.0 && self.margin <= 1.0) {
-            return Err(Problem::new("margin", format!("{} must be in (0, 1]", self.margin)));
         }
         if self.stiffness.len() != DOF || self.stiffness.iter().any(|k| !(k.is_finite() && *k > 0.0)) {
             return Err(Problem::new("stiffness", format!("needs {DOF} positive values, got {:?}", self.stiffness)));
@@ -229,6 +232,8 @@ mod tests {
         assert_eq!(key("max_qdot_v = 2.5"), "max_qdot_v", "beyond 0.9 × 2.175");
         assert_eq!(key("max_qddot_v = [1, 2, 3]"), "max_qddot_v");
         assert_eq!(key("margin = 1.5"), "margin");
+        assert_eq!(key("margin = 0"), "margin", "checked before the bounds that use it");
+        assert_eq!(key("simulator = \"franka-sim\"\nrobot_ip = \"10.0.0.2\""), "robot_ip");
         assert_eq!(key("stiffness = [1, 2]"), "stiffness");
         assert_eq!(key("damping = [1, 2, 3, 4, 5, 6, -7]"), "damping");
         assert_eq!(key("collision_torque = [40, 20]"), "collision_torque");

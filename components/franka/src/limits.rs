@@ -29,6 +29,9 @@ pub const FR3_MAX_ACCELERATION: f64 = 10.0;
 /// The FR3's joint jerk bound (libfranka ≥ 0.10, every joint), rad/s³.
 pub const FR3_MAX_JERK: f64 = 5000.0;
 
+/// How far inside the envelope's dead stretch a set point stays from a position limit, rad.
+const KEEP_OFF_RAD: f64 = 0.02;
+
 /// Per joint: the bounds the adapter keeps its 1 kHz set points within (already scaled by
 /// the margin, except the position range).
 #[derive(Debug, Clone, PartialEq)]
@@ -92,7 +95,7 @@ impl MotionLimits {
     /// acceleration and jerk, all but the position range scaled by `margin` ∈ (0, 1].
     pub fn franka(joints: &[JointLimits], envelope: &[Option<(f64, f64)>], margin: f64) -> Result<Self, String> {
         if joints.len() != 7 || envelope.len() != 7 {
-            return Err(format!("a Franka arm has 7 joints; the robot's URDF gives {}", joints.len()));
+            return Err(format!("a Franka arm has 7 joints; the robot's URDF gives {} joints and {} envelopes", joints.len(), envelope.len()));
         }
         if !(margin > 0.0 && margin <= 1.0) {
             return Err(format!("margin {margin} must be in (0, 1]"));
@@ -111,6 +114,15 @@ impl MotionLimits {
                 return Err(format!("joint {}: position range [{}, {}] is not a finite interval", j + 1, lim.lower, lim.upper));
             }
             let (offset, deceleration) = envelope[j].unwrap_or((0.0, f64::INFINITY));
+            let keep_off = if deceleration.is_finite() { offset * offset / (2.0 * margin * deceleration) + KEEP_OFF_RAD } else { 0.0 };
+            if lim.upper - lim.lower <= 2.0 * keep_off {
+                return Err(format!(
+                    "joint {}: range [{}, {}] leaves no room inside its velocity envelope ({keep_off:.3} rad at each end)",
+                    j + 1,
+                    lim.lower,
+                    lim.upper
+                ));
+            }
             limits.lower.push(lim.lower);
             limits.upper.push(lim.upper);
             limits.max_velocity.push(margin * PANDA_MAX_VELOCITY[j].min(lim.velocity));
@@ -130,6 +142,14 @@ impl MotionLimits {
     /// Whether there are no joints.
     pub fn is_empty(&self) -> bool {
         self.lower.is_empty()
+    }
+
+    /// The positions joint `j`'s set point is kept within: the position range less, at
+    /// each end, the stretch where the envelope allows no motion towards the limit
+    /// (v_off²/(2d)) and 0.02 rad.
+    pub fn target_range(&self, j: usize) -> (f64, f64) {
+        let keep_off = if self.deceleration[j].is_finite() { self.velocity_offset[j].powi(2) / (2.0 * self.deceleration[j]) + KEEP_OFF_RAD } else { 0.0 };
+        (self.lower[j] + keep_off, self.upper[j] - keep_off)
     }
 
     /// The velocity range joint `j` may be commanded at position `q`: the cap, narrowed by

@@ -41,8 +41,14 @@ pub struct MotionLoop {
     /// The reference of the current tick runs from `from` to `to`.
     from: Vec<f64>,
     to: Vec<f64>,
+    /// The reference at this cycle and its velocity (kept, not allocated per cycle).
+    reference: Vec<f64>,
+    reference_velocity: Vec<f64>,
     phase: Phase,
 }
+
+/// The robot's cycle, s.
+pub const ROBOT_CYCLE: f64 = 1e-3;
 
 impl MotionLoop {
     /// A motion starting at rest at the measured `q`.
@@ -55,6 +61,8 @@ impl MotionLoop {
             since_tick: 0.0,
             from: q.to_vec(),
             to: q.to_vec(),
+            reference: q.to_vec(),
+            reference_velocity: vec![0.0; q.len()],
             phase: Phase::Moving,
         }
     }
@@ -103,14 +111,28 @@ impl MotionLoop {
         watchdog
     }
 
-    /// The set point for the cycle that just began, `period` s after the last.
+    /// The set point for the cycle that just began, `period` s after the last. Robot
+    /// cycles lost in between (a period of n > 1 ms) were carried on by the robot at
+    /// constant acceleration; the tracker does the same before it steps, so the robot's
+    /// differences to the new set point keep the bounds.
     pub fn setpoint(&mut self, period: f64) -> &[f64] {
+        if !(period > 0.0) {
+            return self.tracker.position();
+        }
+        let cycles = (period / ROBOT_CYCLE).round().max(1.0) as usize;
+        for _ in 1..cycles {
+            self.tracker.extrapolate(ROBOT_CYCLE);
+        }
         match self.phase {
-            Phase::Stopping => self.tracker.brake(period),
+            Phase::Stopping => self.tracker.brake(ROBOT_CYCLE),
             Phase::Moving => {
                 let s = (self.since_tick / self.tick).clamp(0.0, 1.0);
-                let (x, v): (Vec<f64>, Vec<f64>) = self.from.iter().zip(&self.to).map(|(a, b)| (a + (b - a) * s, (b - a) / self.tick)).unzip();
-                self.tracker.step(&x, &v, period)
+                for j in 0..self.to.len() {
+                    let (a, b) = (self.from[j], self.to[j]);
+                    self.reference[j] = a + (b - a) * s;
+                    self.reference_velocity[j] = (b - a) / self.tick;
+                }
+                self.tracker.step(&self.reference, &self.reference_velocity, ROBOT_CYCLE)
             }
         }
     }
@@ -290,6 +312,45 @@ mod tests {
         assert_within_franka_bounds(&sent);
         let end = sent.len() - 1;
         assert!(crate::tracker::backward_differences(&sent[end - 1..], 1e-3)[0].iter().all(|v| *v < 1e-3), "at rest when finished");
+    }
+
+    #[test]
+    fn lost_robot_cycles_are_carried_on_at_constant_acceleration_within_the_bounds() {
+        let mut m = motion(10);
+        // Joint 0 accelerating towards 0.3 rad/s; every 37th cycle comes 2 ms late.
+        let target = |seq: u64| {
+            let mut q = vec![0.0; 7];
+            q[0] = 0.3 * (seq + 1) as f64 * 0.002;
+            Some(q)
+        };
+        let mut seen = vec![m.tracker().position().to_vec()];
+        let mut pending: Option<Command> = None;
+        for k in 1..600 {
+            let period = if k % 37 == 0 { 2e-3 } else { 1e-3 };
+            if period > 1e-3 {
+                // What the robot did with the lost cycle: the last set point carried on.
+                let t = m.tracker();
+                seen.push(
+                    t.position()
+                        .iter()
+                        .zip(t.velocity())
+                        .zip(t.acceleration())
+                        .map(|((q, v), a)| q + (v + a * 1e-3) * 1e-3)
+                        .collect(),
+                );
+            }
+            for _ in 0..m.advance(period) {
+                if let Some(c) = pending.take() {
+                    m.rules_mut().command(Ok(c));
+                }
+                m.end_tick();
+                let header = m.rules_mut().state_header(&[false; 7], &[0.0; 7]);
+                pending = target(header.seq).map(|q_v| Command { seq: header.seq, q_v, qdot_v: vec![0.0; 7], combiner_id: "c".into() });
+            }
+            seen.push(m.setpoint(period).to_vec());
+        }
+        assert_within_franka_bounds(&seen);
+        assert!(seen.last().unwrap()[0] > 0.1, "it moved: {}", seen.last().unwrap()[0]);
     }
 
     #[test]

@@ -84,6 +84,44 @@ struct Snapshot {
 /// The newest Snapshot not yet published (an older one is overwritten, never queued).
 type Slot = Arc<(Mutex<Option<Snapshot>>, Condvar)>;
 
+/// What the recovery request and the control thread share.
+#[derive(Debug, Default)]
+struct Recovery {
+    /// The arm is held after a reflex.
+    in_reflex: AtomicBool,
+    /// An operator asked for recovery while it was.
+    asked: AtomicBool,
+}
+
+/// A thread's scheduling policy and priority, to give another thread.
+#[derive(Debug, Clone, Copy)]
+struct Scheduling {
+    policy: libc::c_int,
+    priority: libc::c_int,
+}
+
+impl Scheduling {
+    fn of_this_thread() -> Scheduling {
+        let mut param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: plain syscalls on the calling thread with a valid out-parameter.
+        let policy = unsafe {
+            libc::sched_getparam(0, &mut param);
+            libc::sched_getscheduler(0)
+        };
+        Scheduling { policy: policy.max(0), priority: param.sched_priority }
+    }
+
+    /// Gives the calling thread this scheduling (best effort: an unprivileged process can
+    /// only lower its own).
+    fn apply(&self) {
+        let param = libc::sched_param { sched_priority: self.priority };
+        // SAFETY: as above.
+        unsafe {
+            libc::sched_setscheduler(0, self.policy, &param);
+        }
+    }
+}
+
 /// What the control thread receives from the bus.
 enum Input {
     Command(Received<Command>),
@@ -213,7 +251,13 @@ struct Control<'a> {
     inbox: &'a Mutex<Vec<Input>>,
     slot: &'a Slot,
     stop: &'a AtomicBool,
-    recover: &'a AtomicBool,
+    recovery: &'a Recovery,
+    /// The publisher thread failed: the motion is brought to rest and the node ends.
+    publisher_failed: &'a AtomicBool,
+    /// The robot's clock at the first state, s.
+    t0: f64,
+    /// The seq of the State published last.
+    last_published: Option<u64>,
     /// Robot time at which to stop, s since the first cycle.
     stop_at: Option<f64>,
     /// Robot time since the first cycle, s.
@@ -251,7 +295,12 @@ impl Control<'_> {
     }
 
     /// Hands State(seq) for the robot's `state` to the publisher.
-    fn publish(&self, motion: &mut MotionLoop, state: &RobotState, extra_flags: u32) {
+    fn publish(&mut self, motion: &mut MotionLoop, state: &RobotState, extra_flags: u32) {
+        // A new motion's first cycle after a hold ends no tick: that State is out already.
+        if self.last_published == Some(motion.rules().seq()) {
+            return;
+        }
+        self.last_published = Some(motion.rules().seq());
         let header = motion.rules_mut().state_header(&[false; DOF], &state.q);
         let mut flags = header.flags | extra_flags;
         if state.control_command_success_rate < self.config.link_degraded_below && state.robot_mode == RobotMode::Move {
@@ -274,15 +323,22 @@ impl Control<'_> {
     }
 
     fn stop_due(&self) -> bool {
-        self.stop.load(Ordering::SeqCst) || self.stop_at.is_some_and(|t| self.time >= t)
+        self.stop.load(Ordering::SeqCst) || self.publisher_failed.load(Ordering::SeqCst) || self.stop_at.is_some_and(|t| self.time >= t)
+    }
+
+    /// The robot's own clock, s since the adapter's first state.
+    fn clock(&mut self, state: &RobotState) {
+        self.time = state.time.as_secs_f64() - self.t0;
     }
 
     /// One motion, from rest at the measured q to a stop or a reflex.
     fn run_motion(&mut self, motion: &mut MotionLoop, address: &str) -> Result<Ended, Exit> {
-        let mut control = self
-            .robot
-            .start_joint_position_control(MoveControllerMode::JointImpedance)
-            .map_err(robot_error("starting a joint position motion", address))?;
+        let mut control = match self.robot.start_joint_position_control(MoveControllerMode::JointImpedance) {
+            Ok(c) => c,
+            // After a recovery the robot may still refuse (a user stop engaged): hold again.
+            Err(e) if self.reflexes > 0 => return Ok(Ended::Reflex(format!("no new motion after the recovery: {e}"))),
+            Err(e) => return Err(robot_error("starting a joint position motion", address)(e)),
+        };
         let mut first = true;
         let mut last_arrival: Option<std::time::Instant> = None;
         loop {
@@ -300,7 +356,7 @@ impl Control<'_> {
                 self.periods.record(ms.round() as u64);
             }
             let dt = period.as_secs_f64();
-            self.time += dt;
+            self.clock(&state);
             if self.stop_due() && motion.phase() == crate::motion::Phase::Moving {
                 motion.stop();
             }
@@ -336,6 +392,15 @@ impl Control<'_> {
     /// After a reflex: State with HOLD | REFLEX and q_v = q at every tick until an
     /// operator asks for recovery (true) or the adapter is stopped (false).
     fn hold_until_recovered(&mut self, motion: &mut MotionLoop, address: &str) -> Result<bool, Exit> {
+        // A request made before this reflex does not count: the operator decides after it.
+        self.recovery.asked.store(false, Ordering::SeqCst);
+        self.recovery.in_reflex.store(true, Ordering::SeqCst);
+        let held = self.hold(motion, address);
+        self.recovery.in_reflex.store(false, Ordering::SeqCst);
+        held
+    }
+
+    fn hold(&mut self, motion: &mut MotionLoop, address: &str) -> Result<bool, Exit> {
         // The robot sends its state every millisecond: a tick is this many of them.
         let per_tick = (1000.0 / self.config.rate_hz).round() as usize;
         loop {
@@ -346,16 +411,16 @@ impl Control<'_> {
             for _ in 1..per_tick {
                 state = self.robot.read_once().map_err(robot_error("reading the robot's state", address))?;
             }
-            self.time += per_tick as f64 * 1e-3;
+            self.clock(&state);
             self.take_inputs(motion);
             motion.end_tick();
             motion.rules_mut().restart_at(&state.q);
             self.publish(motion, &state, State::HOLD | State::REFLEX);
-            if self.recover.swap(false, Ordering::SeqCst) {
+            if self.recovery.asked.swap(false, Ordering::SeqCst) {
                 eprintln!("strata franka: recovery asked for: running the robot's automatic error recovery");
                 match self.robot.automatic_error_recovery() {
                     Ok(()) => return Ok(true),
-                    Err(e) => eprintln!("strata franka: the recovery failed: {e}; still holding"),
+                    Err(e) => eprintln!("strata franka: the recovery failed: {e}; still holding (ask again with strata recover)"),
                 }
             }
         }
@@ -385,12 +450,18 @@ pub fn run(args: Args) -> Result<(), Exit> {
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
 
-    // The robot first: no token on the bus until there is an arm behind it.
+    // The robot first: no token on the bus until there is an arm behind it. franka-rs
+    // raises this thread to SCHED_FIFO 99 where it may: the control thread's priority.
+    // The publisher and zenoh's threads get the process's scheduling (--rt-priority,
+    // --cpus); the control thread, after franka-rs, its own, above them.
+    strata_runtime::apply_scheduling(args.bus.rt_priority, args.bus.cpus.as_ref().map(|c| c.0.as_slice()))?;
+    let base_scheduling = Scheduling::of_this_thread();
     let realtime = match args.realtime {
         Realtime::Enforce => RealtimeConfig::Enforce,
         Realtime::Ignore => RealtimeConfig::Ignore,
     };
     let robot = Robot::new(&address, realtime).map_err(robot_error("connecting", &address))?;
+    let control_scheduling = Scheduling::of_this_thread();
     let urdf = robot.robot_model().map_err(robot_error("asking for the robot's URDF", &address))?;
     let model = RobotModel::from_urdf_str(&urdf, None, Some(&config.tool_link))
         .map_err(|e| Exit::Input(format!("the URDF the robot at {address} serves, tool_link \"{}\": {e}", config.tool_link)))?;
@@ -399,6 +470,11 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let envelope =
         position_based_velocity_limits(&urdf, &model.joint_names()).map_err(|e| Exit::Input(format!("the URDF the robot at {address} serves: {e}")))?;
+    for (name, e) in model.joint_names().iter().zip(&envelope) {
+        if e.is_none() {
+            eprintln!("strata franka: warning: joint {name} of the robot's URDF has no <position_based_velocity_limits>: its set point is bounded by the velocity cap alone");
+        }
+    }
     let limits =
         MotionLimits::franka(&model.limits(), &envelope, config.margin).map_err(|e| Exit::Input(format!("the URDF the robot at {address} serves: {e}")))?;
     let [t_lo, t_hi] = config.collision_torque;
@@ -436,11 +512,14 @@ pub fn run(args: Args) -> Result<(), Exit> {
         rate_hz: config.rate_hz,
     };
     let _model_service = bus.serve(&keys.model(), move || model_message.clone())?;
-    let recover = Arc::new(AtomicBool::new(false));
-    let asked = recover.clone();
+    let recovery = Arc::new(Recovery::default());
+    let asked = recovery.clone();
     let _recover_service = bus.serve_text(&keys.hardware("recover"), move |_| {
-        asked.store(true, Ordering::SeqCst);
-        Ok("recovery asked for: the hardware runs the robot's error recovery at its next tick and starts a new motion at rest".into())
+        if !asked.in_reflex.load(Ordering::SeqCst) {
+            return Err("no reflex to recover from: the arm is not held".into());
+        }
+        asked.asked.store(true, Ordering::SeqCst);
+        Ok("asked: the hardware runs the robot's automatic error recovery at its next tick; State's REFLEX flag clears when a new motion has started".into())
     })?;
     let inbox = Arc::new(Mutex::new(Vec::<Input>::new()));
     let queued = inbox.clone();
@@ -451,11 +530,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let slot: Slot = Arc::new((Mutex::new(None), Condvar::new()));
     let state_pub = bus.publisher_for::<State>(&keys.state(), false)?;
     let publishing = Arc::new(AtomicBool::new(true));
+    let publisher_failed = Arc::new(AtomicBool::new(false));
     let publisher = {
-        let (slot, publishing, model) = (slot.clone(), publishing.clone(), model.clone());
+        let (slot, publishing, model, failed) = (slot.clone(), publishing.clone(), model.clone(), publisher_failed.clone());
         std::thread::Builder::new()
             .name("state-publisher".into())
             .spawn(move || -> Result<(), Exit> {
+                // franka-rs raised this process's main thread to SCHED_FIFO 99 where it
+                // may; the publisher goes back to the scheduling the process had before.
+                base_scheduling.apply();
                 let (slot, ready) = &*slot;
                 loop {
                     let next = {
@@ -466,13 +549,21 @@ pub fn run(args: Args) -> Result<(), Exit> {
                         s.take()
                     };
                     match next {
-                        Some(snapshot) => state_pub.put(&state_message(&model, &snapshot))?,
+                        Some(snapshot) => {
+                            if let Err(e) = state_pub.put(&state_message(&model, &snapshot)) {
+                                failed.store(true, Ordering::SeqCst);
+                                eprintln!("strata franka: cannot publish State ({e}): bringing the arm to rest and stopping");
+                                return Err(e.into());
+                            }
+                        }
                         None => return Ok(()),
                     }
                 }
             })
             .map_err(|e| Exit::Failure(format!("cannot start the State publisher: {e}")))?
     };
+    // Opening the bus applied the process's scheduling to this thread again.
+    control_scheduling.apply();
     let _token = bus.alive_token(Role::Hardware, &args.id)?;
     eprintln!("strata franka: realtime at {} Hz on {}; the robot's cycle 1 kHz", config.rate_hz, keys.state());
 
@@ -495,7 +586,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
         inbox: &inbox,
         slot: &slot,
         stop: &stop,
-        recover: &recover,
+        recovery: &recovery,
+        publisher_failed: &publisher_failed,
+        t0: start.time.as_secs_f64(),
+        last_published: None,
         stop_at: args.duration,
         time: 0.0,
         periods: PeriodStats::default(),

@@ -85,15 +85,31 @@ impl SetpointTracker {
         for j in 0..self.q.len() {
             let l = &self.limits;
             // Targets stay where the envelope still allows motion (a target on the limit
-            // itself could only be reached at zero speed).
-            let keep_off = if l.deceleration[j].is_finite() { l.velocity_offset[j].powi(2) / (2.0 * l.deceleration[j]) + 0.02 } else { 0.0 };
-            let x = target[j].clamp(l.lower[j] + keep_off, l.upper[j] - keep_off);
+            // itself could only be reached at zero speed); a clamped target stands still.
+            let (lo, hi) = l.target_range(j);
+            let x = target[j].clamp(lo, hi);
+            let feed_forward = if x == target[j] { target_velocity[j] } else { 0.0 };
             let e = x - self.q[j];
             let closing = (POSITION_GAIN * e.abs()).min((l.max_acceleration[j] * e.abs()).sqrt());
-            let wanted = target_velocity[j] + e.signum() * closing;
+            let wanted = feed_forward + e.signum() * closing;
             self.advance(j, wanted, dt);
         }
         &self.q
+    }
+
+    /// A robot cycle that came and went without a set point (a lost packet): the robot
+    /// carries the last one on at constant acceleration (libfranka's rate limiting
+    /// assumes so), and so does the tracker, so that the next set point's differences are
+    /// taken from where the robot believes it is.
+    pub fn extrapolate(&mut self, dt: f64) {
+        for j in 0..self.q.len() {
+            let l = &self.limits;
+            let (lo, hi) = l.velocity_range(j, self.q[j]);
+            let v = (self.v[j] + self.a[j] * dt).clamp(lo, hi);
+            self.a[j] = (v - self.v[j]) / dt;
+            self.v[j] = v;
+            self.q[j] = (self.q[j] + v * dt).clamp(l.lower[j], l.upper[j]);
+        }
     }
 
     /// One cycle of `dt` s towards rest, as fast as the bounds allow.
@@ -111,6 +127,13 @@ impl SetpointTracker {
         let l = &self.limits;
         let (lo, hi) = l.velocity_range(j, self.q[j]);
         let (amax, jmax) = (l.max_acceleration[j], l.max_jerk[j]);
+        // Towards a limit no faster than the set point can still stop at the edge of the
+        // target range, braking at half the acceleration (room for the jerk ramps) or at
+        // the envelope's own deceleration, whichever is less: the envelope's hard clamp
+        // below then never acts.
+        let (t_lo, t_hi) = l.target_range(j);
+        let braking = 0.5 * amax.min(l.deceleration[j]);
+        let (lo, hi) = (lo.max(-(2.0 * braking * (self.q[j] - t_lo).max(0.0)).sqrt()), hi.min((2.0 * braking * (t_hi - self.q[j]).max(0.0)).sqrt()));
         let dv = wanted.clamp(lo, hi) - self.v[j];
         let a_wanted = dv.signum() * amax.min(VELOCITY_GAIN * dv.abs()).min((jmax * dv.abs()).sqrt());
         let jerk = ((a_wanted - self.a[j]) / dt).clamp(-jmax, jmax);
@@ -251,18 +274,40 @@ mod tests {
     }
 
     #[test]
-    fn a_target_beyond_a_position_limit_stops_short_of_it() {
-        let (out, _) = run(|t| (vec![if t > 0.0 { 3.0 } else { 0.0 }; 7], vec![0.0; 7]), 3.0);
+    fn a_ramp_into_a_position_limit_stops_short_of_it_within_every_bound() {
+        // q_v running at 1 rad/s into the limit (and past it), as a ramp the rules would
+        // stop dead at the limit: the set point stops where the envelope still allows
+        // motion, and never breaks a bound on the way. Joint 4 has the envelope (0.35, 17):
+        // following it would need 11 rad/s² at 1 rad/s.
+        let (out, _) = run(|t| (vec![t.min(3.0); 7], vec![if t < 3.0 { 1.0 } else { 0.0 }; 7]), 4.0);
+        assert_within_the_robots_bounds(&out);
         let l = limits(1.0);
-        for q in &out {
-            for j in 0..7 {
-                assert!(q[j] < l.upper[j], "joint {j} at {}", q[j]);
-                let (lo, hi) = l.velocity_range(j, q[j]);
-                assert!(lo <= 0.0 && hi >= 0.0);
-            }
+        let last = out.last().unwrap();
+        for j in 0..7 {
+            assert!(out.iter().all(|q| q[j] < l.upper[j]), "joint {j} reached its limit");
+            let hi = limits(0.9).target_range(j).1;
+            assert!((last[j] - hi).abs() < 1e-6, "joint {j} at rest at {} (its target range ends at {hi})", last[j]);
         }
-        // Where the envelope allows no more: within keep_off of the limit.
-        assert!(out.last().unwrap()[0] > 2.5 - 0.3f64.powi(2) / (2.0 * 6.0 * 0.9) - 0.021);
+    }
+
+    #[test]
+    fn a_lost_cycle_is_carried_on_as_the_robot_does_and_the_next_set_point_keeps_every_bound() {
+        // Accelerating hard when a cycle is lost: the robot extrapolates at constant
+        // acceleration; the sequence it sees (with the extrapolated point) keeps the bounds.
+        let mut t = SetpointTracker::new(limits(0.9), &[0.0; 7]);
+        let mut seen = vec![t.position().to_vec()];
+        for k in 1..=1000 {
+            if k % 50 == 0 {
+                t.extrapolate(DT);
+                seen.push(t.position().to_vec());
+                t.step(&[0.5; 7], &[0.0; 7], DT);
+            } else {
+                t.step(&[0.5; 7], &[0.0; 7], DT);
+            }
+            seen.push(t.position().to_vec());
+        }
+        assert_within_the_robots_bounds(&seen);
+        assert!(seen.last().unwrap().iter().all(|q| (q - 0.5).abs() < 1e-3), "it still arrives: {:?}", seen.last());
     }
 
     #[test]

@@ -89,7 +89,13 @@ pub fn prepare(file: &str, config: &FrankaConfig, logs: &Path, lockstep: bool) -
 fn served_urdf(address: &str, mut simulator: Option<&mut Child>) -> Result<String, String> {
     let started = Instant::now();
     loop {
-        match strata_franka::node::served_urdf(address) {
+        // On a thread of its own: franka-rs raises the thread that connects to SCHED_FIFO
+        // 99 where it may, and the launcher's children would inherit it.
+        let asked = address.to_owned();
+        let answer = std::thread::spawn(move || strata_franka::node::served_urdf(&asked))
+            .join()
+            .unwrap_or_else(|_| Err("asking for the URDF panicked".into()));
+        match answer {
             Ok(urdf) => return Ok(urdf),
             Err(e) => {
                 let Some(sim) = simulator.as_deref_mut() else {
