@@ -211,25 +211,33 @@ impl TestCombiner {
     }
 }
 
+/// `strata run deploy/<set>.toml --out DIR --no-plots ARGS…` with franka-sim from the venv:
+/// its exit status (None: killed after `timeout`), the run directory and its stderr.
+fn run_set(set: &str, args: &[&str], timeout: Duration) -> (Option<std::process::ExitStatus>, PathBuf, String) {
+    let out = std::env::temp_dir().join(format!("strata-franka-{}-{set}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    std::fs::create_dir_all(&out).unwrap();
+    let file = root().join(format!("deploy/{set}.toml"));
+    let mut run = Command::new(strata_bin())
+        .args(["run", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots"])
+        .args(args)
+        .env("STRATA_VENV", venv())
+        .stdout(Stdio::null())
+        .stderr(File::create(out.join("run.err")).unwrap())
+        .spawn()
+        .unwrap();
+    let status = wait_or_kill(&mut run, timeout);
+    let err = std::fs::read_to_string(out.join("run.err")).unwrap_or_default();
+    (status, out, err)
+}
+
 #[test]
 fn the_circle_set_runs_20_s_on_franka_sim_without_a_reflex_and_tracks_the_circle() {
     let _one = one_at_a_time();
     if franka_sim_files().is_none() {
         return;
     }
-    let out = std::env::temp_dir().join(format!("strata-franka-{}-circle", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    std::fs::create_dir_all(&out).unwrap();
-    let file = root().join("deploy/franka_circle.toml");
-    let mut run = Command::new(strata_bin())
-        .args(["run", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots"])
-        .env("STRATA_VENV", venv())
-        .stdout(Stdio::null())
-        .stderr(File::create(out.join("run.err")).unwrap())
-        .spawn()
-        .unwrap();
-    let status = wait_or_kill(&mut run, Duration::from_secs(240));
-    let err = std::fs::read_to_string(out.join("run.err")).unwrap_or_default();
+    let (status, out, err) = run_set("franka_circle", &[], Duration::from_secs(240));
     let adapter_log = std::fs::read_to_string(out.join("logs/franka.log")).unwrap_or_default();
     let sim_log = std::fs::read_to_string(out.join("logs/franka-sim.log")).unwrap_or_default();
     assert!(status.is_some_and(|s| s.success()), "strata run: {status:?}\n{err}\n--- franka:\n{adapter_log}\n--- franka-sim:\n{sim_log}");
@@ -261,19 +269,7 @@ fn the_weak_joint_set_runs_on_franka_sim_with_its_torque_task_free_under_the_hel
     if franka_sim_files().is_none() {
         return;
     }
-    let out = std::env::temp_dir().join(format!("strata-franka-{}-weak", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    std::fs::create_dir_all(&out).unwrap();
-    let file = root().join("deploy/franka_weak_joint.toml");
-    let mut run = Command::new(strata_bin())
-        .args(["run", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--no-plots", "--duration", "4"])
-        .env("STRATA_VENV", venv())
-        .stdout(Stdio::null())
-        .stderr(File::create(out.join("run.err")).unwrap())
-        .spawn()
-        .unwrap();
-    let status = wait_or_kill(&mut run, Duration::from_secs(120));
-    let err = std::fs::read_to_string(out.join("run.err")).unwrap_or_default();
+    let (status, out, err) = run_set("franka_weak_joint", &["--duration", "4"], Duration::from_secs(120));
     assert!(status.is_some_and(|s| s.success()), "strata run: {status:?}\n{err}");
     assert!(!err.contains("no freedom"), "the torque task must keep a freedom under the held position: {err}");
     let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
