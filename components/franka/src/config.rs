@@ -83,13 +83,13 @@ fn default_rate_hz() -> f64 {
     500.0
 }
 fn default_watchdog() -> u32 {
-    5
+    strata_hardware::DEFAULT_WATCHDOG
 }
 fn default_max_step() -> f64 {
     0.25
 }
 fn default_max_lag() -> u64 {
-    2
+    strata_hardware::DEFAULT_MAX_LAG
 }
 fn default_max_qdot_v() -> PerJoint {
     PerJoint::All(1.0)

@@ -27,7 +27,7 @@ use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
 use strata_core::RobotModel;
 use strata_hardware::{RulesConfig, Verdict};
-use strata_runtime::{stop_flag, BusArgs, Exit, RateLimitedLog};
+use strata_runtime::{realtime, stop_flag, BusArgs, Exit, RateLimitedLog};
 use strata_schemas::{Command, Matrix, Model, Pose, State};
 
 /// What franka-rs requires of the machine.
@@ -91,35 +91,6 @@ struct Recovery {
     in_reflex: AtomicBool,
     /// An operator asked for recovery while it was.
     asked: AtomicBool,
-}
-
-/// A thread's scheduling policy and priority, to give another thread.
-#[derive(Debug, Clone, Copy)]
-struct Scheduling {
-    policy: libc::c_int,
-    priority: libc::c_int,
-}
-
-impl Scheduling {
-    fn of_this_thread() -> Scheduling {
-        let mut param = libc::sched_param { sched_priority: 0 };
-        // SAFETY: plain syscalls on the calling thread with a valid out-parameter.
-        let policy = unsafe {
-            libc::sched_getparam(0, &mut param);
-            libc::sched_getscheduler(0)
-        };
-        Scheduling { policy: policy.max(0), priority: param.sched_priority }
-    }
-
-    /// Gives the calling thread this scheduling (best effort: an unprivileged process can
-    /// only lower its own).
-    fn apply(&self) {
-        let param = libc::sched_param { sched_priority: self.priority };
-        // SAFETY: as above.
-        unsafe {
-            libc::sched_setscheduler(0, self.policy, &param);
-        }
-    }
 }
 
 /// What the control thread receives from the bus.
@@ -249,6 +220,8 @@ struct Control<'a> {
     robot: &'a Robot,
     config: &'a FrankaConfig,
     inbox: &'a Mutex<Vec<Input>>,
+    /// The inputs of the tick being taken (the inbox's other buffer).
+    inputs: Vec<Input>,
     slot: &'a Slot,
     stop: &'a AtomicBool,
     recovery: &'a Recovery,
@@ -274,8 +247,9 @@ struct Control<'a> {
 impl Control<'_> {
     /// Feeds what the bus brought to the rules.
     fn take_inputs(&mut self, motion: &mut MotionLoop) {
-        let inputs = std::mem::take(&mut *self.inbox.lock().expect("inbox"));
-        for input in inputs {
+        // Swapped with a buffer of our own, so that neither side allocates per tick.
+        std::mem::swap(&mut *self.inbox.lock().expect("inbox"), &mut self.inputs);
+        for input in self.inputs.drain(..) {
             match input {
                 Input::Command(received) => {
                     let verdict = motion.rules_mut().command(received.message);
@@ -455,13 +429,13 @@ pub fn run(args: Args) -> Result<(), Exit> {
     // The publisher and zenoh's threads get the process's scheduling (--rt-priority,
     // --cpus); the control thread, after franka-rs, its own, above them.
     strata_runtime::apply_scheduling(args.bus.rt_priority, args.bus.cpus.as_ref().map(|c| c.0.as_slice()))?;
-    let base_scheduling = Scheduling::of_this_thread();
+    let base_scheduling = realtime::current_policy();
     let realtime = match args.realtime {
         Realtime::Enforce => RealtimeConfig::Enforce,
         Realtime::Ignore => RealtimeConfig::Ignore,
     };
     let robot = Robot::new(&address, realtime).map_err(robot_error("connecting", &address))?;
-    let control_scheduling = Scheduling::of_this_thread();
+    let control_scheduling = realtime::current_policy();
     let urdf = robot.robot_model().map_err(robot_error("asking for the robot's URDF", &address))?;
     let model = RobotModel::from_urdf_str(&urdf, None, Some(&config.tool_link))
         .map_err(|e| Exit::Input(format!("the URDF the robot at {address} serves, tool_link \"{}\": {e}", config.tool_link)))?;
@@ -538,7 +512,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
             .spawn(move || -> Result<(), Exit> {
                 // franka-rs raised this process's main thread to SCHED_FIFO 99 where it
                 // may; the publisher goes back to the scheduling the process had before.
-                base_scheduling.apply();
+                if let Some(p) = base_scheduling {
+                    let _ = realtime::set_policy(p);
+                }
                 let (slot, ready) = &*slot;
                 loop {
                     let next = {
@@ -563,7 +539,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
             .map_err(|e| Exit::Failure(format!("cannot start the State publisher: {e}")))?
     };
     // Opening the bus applied the process's scheduling to this thread again.
-    control_scheduling.apply();
+    if let Some(p) = control_scheduling {
+        let _ = realtime::set_policy(p);
+    }
     let _token = bus.alive_token(Role::Hardware, &args.id)?;
     eprintln!("strata franka: realtime at {} Hz on {}; the robot's cycle 1 kHz", config.rate_hz, keys.state());
 
@@ -584,6 +562,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         robot: &robot,
         config: &config,
         inbox: &inbox,
+        inputs: Vec::with_capacity(16),
         slot: &slot,
         stop: &stop,
         recovery: &recovery,

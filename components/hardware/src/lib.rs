@@ -29,5 +29,7 @@
 mod rules;
 mod schedule;
 
-pub use rules::{check_command, Applied, FollowEvent, HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent};
+pub use rules::{
+    check_command, Applied, FollowEvent, HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent, DEFAULT_MAX_LAG, DEFAULT_WATCHDOG,
+};
 pub use schedule::{LateStart, TickSchedule};

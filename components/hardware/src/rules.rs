@@ -54,6 +54,11 @@
 use strata_core::JointLimits;
 use strata_schemas::{Command, DecodeError, State};
 
+/// Ticks without a valid Command an adapter tolerates by default (10 ms at 500 Hz).
+pub const DEFAULT_WATCHDOG: u32 = 5;
+/// How many ticks older than the newest State a Command may answer by default.
+pub const DEFAULT_MAX_LAG: u64 = 2;
+
 /// What the rules need to know of the robot and the adapter's config.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RulesConfig {

@@ -58,13 +58,13 @@ pub struct NodeConfig {
 }
 
 fn default_watchdog() -> u32 {
-    5
+    strata_hardware::DEFAULT_WATCHDOG
 }
 fn default_max_step() -> f64 {
     0.02
 }
 fn default_max_lag() -> u64 {
-    2
+    strata_hardware::DEFAULT_MAX_LAG
 }
 fn default_max_qddot_v() -> PerJoint {
     PerJoint::All(100.0)

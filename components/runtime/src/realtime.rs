@@ -108,6 +108,12 @@ pub fn current_policy() -> Option<(i32, i32)> {
     imp::current()
 }
 
+/// Gives the calling thread a `(policy, priority)` that [`current_policy`] reported (for
+/// one thread to take another's; an unprivileged process can only lower its own).
+pub fn set_policy((policy, priority): (i32, i32)) -> Result<(), RealtimeError> {
+    imp::set_policy(policy, priority)
+}
+
 #[cfg(target_os = "linux")]
 mod imp {
     use super::RealtimeError;
@@ -139,6 +145,17 @@ mod imp {
         }
     }
 
+    pub fn set_policy(policy: i32, priority: i32) -> Result<(), RealtimeError> {
+        let param = libc::sched_param { sched_priority: priority };
+        // pid 0: the calling thread.
+        let rc = unsafe { libc::sched_setscheduler(0, policy, &param) };
+        if rc == 0 {
+            Ok(())
+        } else {
+            Err(RealtimeError::Refused(std::io::Error::last_os_error().to_string()))
+        }
+    }
+
     pub fn current() -> Option<(i32, i32)> {
         let policy = unsafe { libc::sched_getscheduler(0) };
         let mut param = libc::sched_param { sched_priority: 0 };
@@ -156,6 +173,10 @@ mod imp {
     }
 
     pub fn set_affinity(_cpus: &[usize]) -> Result<(), RealtimeError> {
+        Err(RealtimeError::Unsupported)
+    }
+
+    pub fn set_policy(_policy: i32, _priority: i32) -> Result<(), RealtimeError> {
         Err(RealtimeError::Unsupported)
     }
 
