@@ -31,6 +31,9 @@ if grep -qv '^\s*\(#\|$\)' schemas/python/requirements.txt; then
 fi
 # The test tools (tests/tools.rs reads the MCAP recording with Python's mcap).
 .venv/bin/pip install --quiet --disable-pip-version-check -r tests/tools/requirements.txt
+# zenoh-ros2-sdk (tests/ros2.rs) reads message definitions from a folder beside it and, when
+# one is missing, git-clones ROS 2's repositories: give it schemas/ros2/ instead.
+.venv/bin/python tests/tools/install_ros2_msgs.py schemas/ros2
 # franka-sim, pylibfranka and the hand-less FR3 model, for the Franka adapter's tests
 # (tests/franka.rs); nothing is fetched at run time.
 bash deploy/scripts/install_franka_sim.sh .venv

@@ -14,6 +14,7 @@
 //! does for the cycle's hardware, tasks and combiner).
 
 pub mod keys;
+pub mod ros2;
 
 use std::fmt;
 use std::marker::PhantomData;
