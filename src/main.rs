@@ -4,6 +4,7 @@
 mod certs;
 mod kin;
 mod recover;
+mod render;
 mod router;
 mod solve;
 
@@ -38,6 +39,8 @@ enum Command {
     Task(strata_task::node::Args),
     /// The constraint estimator: the direction of allowed tool motion (doors, drawers), published every cycle.
     Estimator(strata_estimator::node::Args),
+    /// The arm as ROS 2 sees it over rmw_zenoh: /joint_states, /tf, /wrench, /robot_description, /diagnostics (plain sets only: --certs is refused).
+    Ros2(strata_ros2::node::Args),
     /// Run a deploy set (router, hardware, tasks, combiner as child processes) and write metrics.
     Run(strata_launch::Args),
     /// Add a task (a `strata task --config` file) to a running `strata run` set.
@@ -46,6 +49,8 @@ enum Command {
     RemoveTask(strata_launch::control::RemoveArgs),
     /// Make the secure profile's CA, one certificate per component and the access control of a set.
     Certs(certs::Args),
+    /// Draw a recording (DIR/recording.mcap of `strata run`) at simulated time T as a PNG: the arm, the scene, the contact forces.
+    Render(render::Args),
     /// Reproduce a figure of the paper's section VI (fig3: stiffness sweep, fig4: speed sweep, fig5: ‖q̇_v‖ constrained vs relaxed) from lockstep runs.
     Experiment(strata_launch::experiment::Args),
 }
@@ -83,10 +88,12 @@ fn main() -> ExitCode {
         Command::Combiner(args) => ("strata combiner", quiet(strata_combiner::node::run(args))),
         Command::Task(args) => ("strata task", quiet(strata_task::node::run(args))),
         Command::Estimator(args) => ("strata estimator", quiet(strata_estimator::node::run(args))),
+        Command::Ros2(args) => ("strata ros2", quiet(strata_ros2::node::run(args))),
         Command::Run(args) => ("strata run", quiet(strata_launch::run(args))),
         Command::AddTask(args) => ("strata add-task", quiet(strata_launch::control::add_task(args))),
         Command::RemoveTask(args) => ("strata remove-task", quiet(strata_launch::control::remove_task(args))),
         Command::Certs(args) => ("strata certs", quiet(certs::run(args))),
+        Command::Render(args) => ("strata render", quiet(render::run(args))),
         Command::Experiment(args) => ("strata experiment", quiet(strata_launch::experiment::run(args))),
     };
     finish(command, result)

@@ -25,19 +25,12 @@ use strata_core::RobotModel;
 
 mod common;
 
-use common::{start_run, wait_or_kill};
+use common::{repo, start_run, wait_or_kill};
 
 const URDF: &str = include_str!("../deploy/robots/kuka_lwr4.urdf");
 
 fn dir(test: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("strata-ros2-{}-{test}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn repo(p: &str) -> String {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p).display().to_string()
+    common::test_dir("ros2", test)
 }
 
 fn python() -> PathBuf {
@@ -261,7 +254,8 @@ fn bad_ros2_settings_are_refused_before_anything_starts() {
     ] {
         let file = d.join("set.toml");
         std::fs::write(&file, format!("{base}\n{section}")).unwrap();
-        let line = base.lines().count() + 2;
+        // The base's lines, the blank line, `[ros2]`: the key is on the line after.
+        let key_line = base.lines().count() + 3;
         let o = Command::new(env!("CARGO_BIN_EXE_strata"))
             .args(["run", file.to_str().unwrap(), "--out", d.join("o").to_str().unwrap()])
             .output()
@@ -269,7 +263,7 @@ fn bad_ros2_settings_are_refused_before_anything_starts() {
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(2), "{err}");
         assert!(err.contains(needle), "{err}");
-        assert!(err.contains(&format!("set.toml:{}", if needle.starts_with("unknown") { line + 1 } else { line + 1 })), "{err}");
+        assert!(err.contains(&format!("set.toml:{key_line}: ")), "{err}");
     }
     let o = Command::new(env!("CARGO_BIN_EXE_strata"))
         .args(["run", &repo("deploy/surface_tracking.toml"), "--ros2", "--secure", "--out", d.join("o").to_str().unwrap()])
@@ -282,4 +276,93 @@ fn bad_ros2_settings_are_refused_before_anything_starts() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--namespace 'lab': not a ROS 2 namespace"), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(!d.join("o").join("metrics.json").exists());
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// A broken or hostile peer on the State key (bytes that are no State, a State of another
+/// robot's size) costs the face a log line per kind, nothing else: it goes on publishing
+/// the good States, every JointState it puts has the robot's 7 joints, and it stops
+/// cleanly. The Model is served by the test, so that every State the face sees is the
+/// test's (it keeps only the newest, and a hardware at 500 Hz would hide the bad ones).
+#[test]
+fn bad_states_are_skipped_and_the_face_goes_on() {
+    use strata_ros2::cdr::CdrReader;
+    use strata_schemas::{Matrix, Model, Pose, State};
+    use zenoh::Wait;
+
+    let mut set = common::Set::start("ros2-hostile");
+    let bus = set.client();
+    let model = Model {
+        robot: "lwr".into(),
+        urdf: URDF.into(),
+        base_link: "lwr_base_link".into(),
+        tool_link: "lwr_tool_link".into(),
+        joint_names: (1..=7).map(|i| format!("lwr_joint_{i}")).collect(),
+        base_pose: Pose::IDENTITY,
+        stiffness: vec![1000.0; 7],
+        damping: vec![10.0; 7],
+        rate_hz: 500.0,
+    };
+    let _served = bus.serve::<Model, _>(&bus.keys().model(), move || model.clone()).unwrap();
+    let face = set.spawn("ros2", "ros2", &[]);
+    wait_for("the ROS 2 face", Duration::from_secs(30), || set.procs[face].log_text().contains("publishing"));
+    let positions = std::sync::Arc::new(std::sync::Mutex::new(Vec::<usize>::new()));
+    let seen = positions.clone();
+    let _sub = bus
+        .session()
+        .declare_subscriber("0/joint_states/**")
+        .callback(move |s| {
+            let bytes = s.payload().to_bytes();
+            let mut r = CdrReader::new(&bytes).expect("a CDR payload");
+            let (_sec, _ns, _frame) = (r.i32().unwrap(), r.u32().unwrap(), r.string().unwrap());
+            let _names = r.string_sequence().unwrap();
+            seen.lock().unwrap().push(r.f64_sequence().unwrap().len());
+        })
+        .wait()
+        .unwrap();
+    let states = bus.publisher::<State>(&bus.keys().state()).unwrap();
+    let state = |seq: u64, n: usize| State {
+        seq,
+        time: seq as f64 * 0.002,
+        command_seq: State::NO_COMMAND,
+        q: vec![0.1; n],
+        qdot: vec![0.0; n],
+        q_v: vec![0.1; n],
+        tau_measured: vec![0.0; n],
+        wrench: [0.0; 6],
+        tool_pose: Pose::IDENTITY,
+        tool_pose_virtual: Pose::IDENTITY,
+        jacobian: Matrix { rows: 0, cols: 0, data: vec![] },
+        jacobian_virtual: Matrix { rows: 0, cols: 0, data: vec![] },
+        flags: 0,
+        sent_ns: 0,
+    };
+    // Each 25 ms apart: more than the face's 10 ms period, so that it sees every one.
+    let pause = || std::thread::sleep(Duration::from_millis(25));
+    let good = 20;
+    for i in 0..good {
+        states.put_raw(vec![0xde, 0xad, 0xbe, 0xef]).unwrap();
+        pause();
+        states.put(&state(1000 + i, 3)).unwrap();
+        pause();
+        states.put(&state(i + 1, 7)).unwrap();
+        pause();
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(set.procs[face].running(), "the face died: {}", set.procs[face].log_text());
+    let got = positions.lock().unwrap().clone();
+    assert!(got.iter().all(|&n| n == 7), "a JointState of another size: {got:?}");
+    // Every good State, give or take one the face's period let the next overtake.
+    assert!(got.len() as u64 >= good - 2, "only {} JointStates for {good} good States", got.len());
+    let code = set.procs[face].terminate(Duration::from_secs(10));
+    let log = set.procs[face].log_text();
+    assert_eq!(code, Some(0), "{log}");
+    assert_eq!(log.matches("does not decode").count(), 1, "said once: {log}");
+    assert_eq!(log.matches("joint positions for a 7-joint robot").count(), 1, "said once: {log}");
+    let skipped: u64 = log
+        .split(" puts failed, ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .expect("the stop line counts them");
+    assert!(skipped >= good - 2, "{skipped} malformed States skipped: {log}");
 }

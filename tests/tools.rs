@@ -111,7 +111,12 @@ fn run_writes_an_mcap_recording_and_png_plots() {
     assert!(states >= cycles && states <= cycles + cycles / 20 + 50, "{states} States recorded, {cycles} cycles");
     assert!(last_time >= 3.0 - 1e-6, "last recorded State at {last_time} s");
     assert_eq!(json_seqs.len() as u64, states);
-    assert_eq!(m["recording"]["messages"].as_u64().unwrap(), per_topic.iter().filter(|(t, _)| !t.starts_with("json/")).map(|(_, n)| n).sum::<u64>());
+    // `messages` counts the bus's samples: their raw channels (the JSON copies and the
+    // derived ROS 2 and scene channels are not samples of their own).
+    assert_eq!(m["recording"]["messages"].as_u64().unwrap(), per_topic.iter().filter(|(t, _)| t.starts_with("strata/")).map(|(_, n)| n).sum::<u64>());
+    for derived in ["/tf", "/joint_states", "/robot_description", "/scene"] {
+        assert!(m["recording"]["topics"][derived].as_u64().is_some_and(|n| n > 0), "{derived} not in metrics.json's recording.topics");
+    }
 
     // Plots: real PNGs of the stated size with lines and text (many colours).
     let plots: Vec<String> = m["plots"].as_array().unwrap().iter().map(|p| p.as_str().unwrap().to_owned()).collect();

@@ -21,6 +21,19 @@ pub fn strata_bin() -> String {
     std::env::var("STRATA_BENCH_BIN").unwrap_or_else(|_| env!("CARGO_BIN_EXE_strata").to_owned())
 }
 
+/// A fresh directory for one test: `$TMP/strata-<suite>-<pid>-<test>`.
+pub fn test_dir(suite: &str, test: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("strata-{suite}-{}-{test}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A path in the repository, as a string.
+pub fn repo(p: &str) -> String {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p).display().to_string()
+}
+
 /// `strata run ARGS…` with stderr to `dir/run.err`.
 pub fn start_run(dir: &std::path::Path, args: &[&str]) -> Child {
     let err = File::create(dir.join("run.err")).expect("run.err");

@@ -22,6 +22,8 @@ pub enum ChildRole {
     Task,
     Estimator,
     Combiner,
+    /// The ROS 2 face (`[ros2]`).
+    Ros2,
 }
 
 /// One child process to start: `strata <args…>`, its log `DIR/logs/<name>.log`.
@@ -195,6 +197,12 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     }
     comb.extend(launch.scheduling.iter().cloned());
     specs.push(ChildSpec { name: "combiner".into(), role: ChildRole::Combiner, args: comb });
+    // The ROS 2 face: a client of the router, off the cycle (never realtime-scheduled).
+    if let Some(r) = &set.ros2 {
+        let mut a = component(launch, "ros2");
+        a.extend(r.args());
+        specs.push(ChildSpec { name: "ros2".into(), role: ChildRole::Ros2, args: a });
+    }
     specs
 }
 

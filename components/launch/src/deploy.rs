@@ -21,6 +21,9 @@
 //! [estimator]                    # optional; exactly a `strata estimator --config` file
 //! id = "door"
 //!
+//! [ros2]                         # optional; the ROS 2 face (`strata ros2`, docs/ROS2.md)
+//! domain_id = 0                  # and node = "strata", namespace = "/", rate_hz = 100
+//!
 //! [[task]]                       # exactly a `strata task --config` file each
 //! id = ".."
 //! [task.subspace]
@@ -89,6 +92,51 @@ pub struct Deploy {
     pub security: crate::placement::Security,
     /// `[hosts]` and `[placement]`: where each component runs, for a set across hosts.
     pub placement: Option<crate::placement::Placement>,
+    /// `[ros2]` (or `strata run --ros2`): the ROS 2 face.
+    pub ros2: Option<Ros2Face>,
+}
+
+/// The `[ros2]` section: how `strata ros2` shows the set to ROS 2 (its options of the same
+/// names).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Ros2Face {
+    pub domain_id: u32,
+    pub node: String,
+    pub namespace: String,
+    pub rate_hz: f64,
+}
+
+impl Default for Ros2Face {
+    fn default() -> Self {
+        Ros2Face { domain_id: 0, node: "strata".into(), namespace: "/".into(), rate_hz: 100.0 }
+    }
+}
+
+impl Ros2Face {
+    /// What `strata ros2` would refuse, as `ros2.<key>: reason`.
+    pub fn check(&self) -> Result<(), Problem> {
+        if self.domain_id > strata_ros2::node::MAX_DOMAIN_ID {
+            return Err(Problem::new("ros2.domain_id", format!("{}: ROS 2 domain ids are 0–{}", self.domain_id, strata_ros2::node::MAX_DOMAIN_ID)));
+        }
+        strata_ros2::node::check_name("node", &self.node, false).map_err(|e| Problem::new("ros2.node", e))?;
+        strata_ros2::node::check_name("namespace", &self.namespace, true).map_err(|e| Problem::new("ros2.namespace", e))?;
+        strata_ros2::node::check_rate(self.rate_hz).map_err(|e| Problem::new("ros2.rate_hz", e))
+    }
+
+    /// The options of `strata ros2`.
+    pub fn args(&self) -> Vec<String> {
+        vec![
+            "--domain-id".into(),
+            self.domain_id.to_string(),
+            "--node".into(),
+            self.node.clone(),
+            "--namespace".into(),
+            self.namespace.clone(),
+            "--rate-hz".into(),
+            format!("{:?}", self.rate_hz),
+        ]
+    }
 }
 
 /// The hardware of a set.
@@ -163,6 +211,8 @@ struct RawDeploy {
     #[serde(default)]
     #[allow(dead_code)]
     placement: Option<toml::Table>,
+    #[serde(default)]
+    ros2: Option<Ros2Face>,
 }
 
 #[derive(Deserialize, Default)]
@@ -293,6 +343,10 @@ impl Deploy {
         };
         let c = raw.combiner.unwrap_or_default();
         let in_file = |p: Problem| p.in_file(file, text).to_string();
+        let ros2 = raw.ros2;
+        if let Some(r) = &ros2 {
+            r.check().map_err(in_file)?;
+        }
         let cycles = |key: &str, v: Option<i64>| match v {
             Some(v) if v < 0 => Err(in_file(Problem::new(format!("combiner.{key}"), format!("{v}: expected a number of cycles ≥ 0")))),
             v => Ok(v.map(|v| v as u64)),
@@ -396,6 +450,7 @@ impl Deploy {
             estimator,
             security,
             placement,
+            ros2,
         })
     }
 }

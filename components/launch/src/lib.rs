@@ -36,6 +36,9 @@ pub mod overrides;
 pub mod placement;
 pub mod plot;
 pub mod record;
+pub mod record_ros;
+pub mod render;
+pub mod scene3d;
 pub mod secure;
 pub mod series;
 
@@ -112,6 +115,11 @@ pub struct Args {
     /// endpoints can then command the robot.
     #[arg(long, conflicts_with = "secure")]
     pub insecure: bool,
+    /// Show the set to ROS 2 as well: start `strata ros2` (/joint_states, /tf, /wrench,
+    /// /robot_description, /diagnostics over rmw_zenoh, docs/ROS2.md) with the set's
+    /// `[ros2]` section, or domain 0 and node `strata` when it has none.
+    #[arg(long)]
+    pub ros2: bool,
 }
 
 /// How long the set may take to publish its first State.
@@ -186,6 +194,12 @@ impl Site {
         let secure = args.secure || set.security.secure;
         if secure && args.insecure {
             return Err(Exit::Input(format!("--insecure: {} asks for the secure profile ([security] secure = true)", args.file.display())));
+        }
+        if secure && set.ros2.is_some() {
+            return Err(Exit::Input(format!(
+                "{}: [ros2] (or --ros2) in a secure set: the ROS 2 face's keys (<domain>/…, @ros2_lv/…) are outside the set's access control; run the ROS 2 face on a plain loopback set (docs/ROS2.md)",
+                args.file.display()
+            )));
         }
         let site = Site { secure, scheme: if secure { strata_bus::SECURE_SCHEME } else { "tcp" }, host: args.host.clone() };
         match (&set.placement, &args.host) {
@@ -267,7 +281,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     // franka-sim, if started, is stopped however this function ends.
     let prepared = franka::StopOnDrop(prepared);
-    let set = overrides::check(&file, &edited, prepared.0.as_ref().map(|p| p.urdf.as_str())).map_err(Exit::Input)?;
+    let mut set = overrides::check(&file, &edited, prepared.0.as_ref().map(|p| p.urdf.as_str())).map_err(Exit::Input)?;
+    if args.ros2 && set.ros2.is_none() {
+        set.ros2 = Some(deploy::Ros2Face::default());
+    }
     let duration = args.duration.unwrap_or(set.duration_s);
     if !(duration.is_finite() && duration > 0.0) {
         return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {duration}")));
@@ -401,6 +418,7 @@ fn placed_here(run: &Run, spec: &children::ChildSpec) -> bool {
         children::ChildRole::Hardware => &p.hardware,
         children::ChildRole::Combiner => &p.combiner,
         children::ChildRole::Estimator => &p.estimator,
+        children::ChildRole::Ros2 => &p.router,
         children::ChildRole::Task => p.task_host(spec.name.strip_prefix("task-").unwrap_or(&spec.name)),
     };
     run.site.here(host)
@@ -512,7 +530,13 @@ fn start_recording(run: &Run, bus: &Bus) -> Result<(Option<record::Recorder>, Op
         ("lockstep".to_owned(), args.lockstep.to_string()),
         ("duration_s".to_owned(), run.duration.to_string()),
     ]);
-    let r = record::Recorder::create(&run.out.join("recording.mcap"), args.record == "json", meta)?;
+    // The scene in 3D (`/scene`) of a simulated set; a scene that cannot be drawn is
+    // reported and the run is recorded without it.
+    let scene = scene3d::shapes_for_set(run.set).unwrap_or_else(|e| {
+        eprintln!("strata run: the scene cannot be drawn ({e}); the recording has no /scene");
+        None
+    });
+    let r = record::Recorder::create(&run.out.join("recording.mcap"), args.record == "json", meta, scene)?;
     let sub = bus.subscribe_raw(&bus.keys().all(), r.sink()).map_err(|e| format!("cannot subscribe: {e}"))?;
     Ok((Some(r), Some(sub)))
 }
@@ -650,6 +674,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     let out = run.out.display();
     eprintln!("strata run: change the running set with `strata add-task FILE.toml --run {out}` / `strata remove-task ID --run {out}`");
     let mut estimator_exits = 0;
+    let mut ros2_exited = false;
     let mut changes = TaskChanges::default();
     // The recorder that still waits for the Model (None once recorded, or not recording).
     let mut model_recorder = recorder.as_ref();
@@ -678,6 +703,15 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             if estimator_exits == 0 {
                 estimator_exits += 1;
                 eprintln!("strata run: the estimator (pid {}) exited ({}); its tasks fall back to zero force, the run goes on", c.pid(), c.exited.unwrap());
+            }
+            exited.remove(k);
+        }
+        // The ROS 2 face is outside the cycle: its end is reported, the run goes on.
+        if let Some(k) = exited.iter().position(|&i| children[i].name == "ros2") {
+            let c = &children[exited[k]];
+            if !ros2_exited {
+                ros2_exited = true;
+                eprintln!("strata run: the ROS 2 face (pid {}) exited ({}); see {}; the run goes on", c.pid(), c.exited.unwrap(), c.log.display());
             }
             exited.remove(k);
         }

@@ -100,13 +100,19 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
     Some((lo - pad, hi + pad))
 }
 
-/// Writes `charts` stacked vertically into one PNG of `size` pixels. A chart without
-/// finite points is drawn as an empty frame that says so.
-pub fn write_png(path: &Path, charts: &[Chart], size: (u32, u32)) -> Result<(), String> {
+/// Makes the bundled font plotters' "sans-serif" (once per process), for every picture the
+/// launcher draws.
+pub(crate) fn register_font() {
     REGISTER.call_once(|| {
         // The font is ours and valid; a failure would show as missing text, not a crash.
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     });
+}
+
+/// Writes `charts` stacked vertically into one PNG of `size` pixels. A chart without
+/// finite points is drawn as an empty frame that says so.
+pub fn write_png(path: &Path, charts: &[Chart], size: (u32, u32)) -> Result<(), String> {
+    register_font();
     let e = |x: &dyn std::fmt::Display| format!("{}: {x}", path.display());
     let root = BitMapBackend::new(path, size).into_drawing_area();
     root.fill(&WHITE).map_err(|x| e(&x))?;

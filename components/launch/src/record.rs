@@ -15,11 +15,20 @@
 //! the launcher asks for it once the first State has come and records the answer on
 //! `strata/{robot}/model` like any sample, so a recording says which robot it is of.
 //!
+//! And, with `json` and `raw` alike, what Foxglove's 3D panel needs: the ROS 2 channels
+//! `/robot_description`, `/tf`, `/joint_states` ([`crate::record_ros`]) and, for a
+//! simulated set, the scene in 3D: `/scene`, Foxglove's
+//! `foxglove.SceneUpdate` in JSON (schema encoding `jsonschema`), one message per
+//! [`crate::scene3d::SCENE_PERIOD_S`] (50 ms) of simulated time at most, made from the
+//! Truth samples in the writer thread: every object at its pose and the contact forces
+//! as arrows ([`crate::scene3d`]; [`SceneChannel`]).
+//!
 //! Log time is the launcher's receive time (ns since the Unix epoch); the simulated time
 //! is in every message's `time` field. Samples reach the writer thread through a bounded
 //! queue: when it is full the sample is dropped and counted (never blocking the bus
 //! callback, so recording cannot stall the control loop).
 
+use crate::scene3d;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
@@ -28,6 +37,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::Arc;
 use std::thread::JoinHandle;
+use strata_lwr_sim::visual::SceneShape;
 use strata_schemas::{decode, Kind, Message, HEADER_LEN, SCHEMA_VERSION};
 
 /// Samples the queue holds before new ones are dropped (a few seconds of a lockstep run).
@@ -51,7 +61,8 @@ pub struct Summary {
     pub messages: u64,
     /// Samples dropped because the writer fell behind.
     pub dropped: u64,
-    /// Messages per topic (raw and JSON channels).
+    /// Messages per channel: the raw and JSON channels of the bus's samples, and the
+    /// channels derived from them (`/tf`, `/joint_states`, `/robot_description`, `/scene`).
     pub per_topic: BTreeMap<String, u64>,
 }
 
@@ -65,7 +76,8 @@ pub struct Recorder {
 impl Recorder {
     /// Creates `path` (so that an unwritable directory shows before the run) and starts
     /// the writer thread; `metadata` goes into an MCAP metadata record named `strata`.
-    pub fn create(path: &Path, json: bool, metadata: BTreeMap<String, String>) -> Result<Recorder, String> {
+    /// `scene`: the set's scene shapes (a simulated set), for `/scene`.
+    pub fn create(path: &Path, json: bool, metadata: BTreeMap<String, String>, scene: Option<Vec<SceneShape>>) -> Result<Recorder, String> {
         let file = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
         let mut writer = mcap::WriteOptions::new()
             // zstd at its fastest level: JSON shrinks ~10×, at little CPU.
@@ -79,9 +91,10 @@ impl Recorder {
             .map_err(|e| format!("{}: {e}", path.display()))?;
         let (tx, rx) = sync_channel(QUEUE);
         let p = path.to_owned();
+        let scene = scene.map(SceneChannel::new);
         let thread = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || write_all(writer, rx, json, p))
+            .spawn(move || write_all(writer, rx, json, scene, p))
             .map_err(|e| format!("cannot start the recorder thread: {e}"))?;
         Ok(Recorder { tx, dropped: Arc::new(AtomicU64::new(0)), thread })
     }
@@ -166,6 +179,28 @@ impl Channels {
         Ok(id)
     }
 
+    /// A ROS 2 message on its channel (crate::record_ros): message encoding `cdr`, schema
+    /// `ros2msg`.
+    fn write_ros(&mut self, w: &mut W, sample: &crate::record_ros::RosSample, log_time: u64) -> mcap::McapResult<()> {
+        if !self.ids.contains_key(sample.topic) {
+            let key = (sample.type_name.to_owned(), false);
+            let schema = match self.schemas.get(&key) {
+                Some(id) => *id,
+                None => {
+                    let id = w.add_schema(sample.type_name, "ros2msg", crate::record_ros::schema(sample.type_name).as_bytes())?;
+                    self.schemas.insert(key, id);
+                    id
+                }
+            };
+            let id = w.add_channel(schema, sample.topic, "cdr", &BTreeMap::new())?;
+            self.ids.insert(sample.topic.to_owned(), (id, 0));
+        }
+        let e = self.ids.get_mut(sample.topic).unwrap();
+        let header = mcap::records::MessageHeader { channel_id: e.0, sequence: e.1, log_time, publish_time: log_time };
+        e.1 = e.1.wrapping_add(1);
+        w.write_to_known_channel(&header, &sample.cdr)
+    }
+
     fn write(&mut self, w: &mut W, topic: &str, kind: Option<Kind>, json: bool, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
         if !self.ids.contains_key(topic) {
             let schema = self.schema(w, kind, json)?;
@@ -180,22 +215,76 @@ impl Channels {
     }
 }
 
-fn write_all(mut w: W, rx: Receiver<Item>, json: bool, path: PathBuf) -> Result<Summary, String> {
+fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneChannel>, path: PathBuf) -> Result<Summary, String> {
     let err = |e: mcap::McapError| format!("{}: {e}", path.display());
     let mut ch = Channels { ids: BTreeMap::new(), schemas: BTreeMap::new() };
     let mut messages = 0;
+    let mut ros = crate::record_ros::RosChannels::default();
     // Ends on Stop, or when every sender is gone.
     while let Ok(Item::Sample { key, payload, log_time }) = rx.recv() {
         let kind = kind_of(&payload);
         ch.write(&mut w, &key, kind, false, log_time, &payload).map_err(err)?;
+        if let Some(k) = kind {
+            for s in ros.on_sample(k, &payload, log_time) {
+                ch.write_ros(&mut w, &s, log_time).map_err(err)?;
+            }
+        }
         if json {
             if let Some((kind, j)) = json_of(&payload) {
                 ch.write(&mut w, &format!("{JSON_PREFIX}{key}"), Some(kind), true, log_time, &j).map_err(err)?;
             }
         }
+        if let Some(sc) = scene.as_mut().filter(|_| kind == Some(Kind::Truth)) {
+            sc.on_truth(&mut w, &payload, log_time).map_err(err)?;
+        }
         messages += 1;
     }
     w.finish().map_err(err)?;
-    let per_topic = ch.ids.iter().map(|(t, (_, n))| (t.clone(), *n as u64)).collect();
+    let mut per_topic: BTreeMap<String, u64> = ch.ids.iter().map(|(t, (_, n))| (t.clone(), *n as u64)).collect();
+    if let Some(sc) = scene.filter(|s| s.written > 0) {
+        per_topic.insert(scene3d::SCENE_TOPIC.to_owned(), sc.written);
+    }
     Ok(Summary { path, messages, dropped: 0, per_topic })
+}
+
+// ---- `/scene`: the scene in 3D (foxglove.SceneUpdate, JSON) from the Truth samples ----
+
+/// The `/scene` channel: the set's shapes, and when the last update was written.
+pub struct SceneChannel {
+    shapes: Vec<SceneShape>,
+    /// Channel id, once added.
+    channel: Option<u16>,
+    /// Simulated time of the last update.
+    last: Option<f64>,
+    written: u64,
+}
+
+impl SceneChannel {
+    pub fn new(shapes: Vec<SceneShape>) -> SceneChannel {
+        SceneChannel { shapes, channel: None, last: None, written: 0 }
+    }
+
+    /// A Truth sample (raw bytes, logged at `log_time`): a scene update on `/scene`
+    /// (logged at the same time) if one is due ([`scene3d::due`]); a Truth that does not
+    /// decode is skipped.
+    fn on_truth(&mut self, w: &mut W, payload: &[u8], log_time: u64) -> mcap::McapResult<()> {
+        let Ok(truth) = decode::<strata_schemas::Truth>(payload) else { return Ok(()) };
+        if !scene3d::due(self.last, truth.time) {
+            return Ok(());
+        }
+        self.last = Some(truth.time);
+        let data = serde_json::to_vec(&scene3d::scene_update(&self.shapes, &truth, scene3d::FRAME_ID, log_time)).expect("JSON of a Value");
+        let id = match self.channel {
+            Some(id) => id,
+            None => {
+                let schema = w.add_schema(scene3d::SCENE_SCHEMA_NAME, "jsonschema", scene3d::SCENE_UPDATE_SCHEMA.as_bytes())?;
+                let id = w.add_channel(schema, scene3d::SCENE_TOPIC, "json", &BTreeMap::new())?;
+                self.channel = Some(id);
+                id
+            }
+        };
+        let header = mcap::records::MessageHeader { channel_id: id, sequence: self.written as u32, log_time, publish_time: log_time };
+        self.written += 1;
+        w.write_to_known_channel(&header, &data)
+    }
 }

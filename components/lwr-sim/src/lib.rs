@@ -25,6 +25,7 @@
 pub mod config;
 pub mod node;
 pub mod scene;
+pub mod visual;
 
 pub use scene::{SceneConfig, SceneTruth};
 

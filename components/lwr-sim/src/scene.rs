@@ -25,6 +25,7 @@ use rapier3d::prelude::*;
 use rapier3d::utils::OrthonormalBasis;
 use serde::{Deserialize, Serialize};
 
+use crate::visual::Primitive;
 use crate::SimError;
 use strata_runtime::Problem;
 
@@ -361,7 +362,7 @@ impl SceneConfig {
                 let Hinge { point: hinge, axis, .. } = d.hinge(&mount.rotation, tool_at_q0)?;
                 Some(Mechanism::Revolute { hinge, axis, handle: *tool_at_q0 })
             }
-            SceneConfig::Drawer(d) => Some(Mechanism::Prismatic { axis: mount.rotation * unit(d.axis, "axis")?, handle: *tool_at_q0 }),
+            SceneConfig::Drawer(d) => Some(Mechanism::Prismatic { axis: d.frame(&mount.rotation, tool_at_q0)?.1, handle: *tool_at_q0 }),
             _ => None,
         })
     }
@@ -747,6 +748,101 @@ fn rotation_between(from: &Vector3<f64>, to: &Vector3<f64>) -> UnitQuaternion<f6
     })
 }
 
+/// Where a scene object's body sits at rest and its collider: the one place for these
+/// numbers, read by the physics ([`Scene::build`]) and the picture
+/// ([`SceneConfig::shapes`]) alike.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Layout {
+    /// The body's world pose at rest.
+    pub body: Isometry3<f64>,
+    /// Its collider.
+    pub collider: Part,
+}
+
+/// A collider on a body: its pose in the body frame and its shape.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Part {
+    pub local: Isometry3<f64>,
+    pub primitive: Primitive,
+}
+
+impl Part {
+    /// The rapier collider of this shape at its place on the body.
+    fn builder(&self) -> ColliderBuilder {
+        let b = match self.primitive {
+            Primitive::Cuboid { half_extents: h } => ColliderBuilder::cuboid(h.x as Real, h.y as Real, h.z as Real),
+            Primitive::Ball { radius } => ColliderBuilder::ball(radius as Real),
+        };
+        b.position(to_pose(&self.local))
+    }
+
+    /// The collider's world pose when its body is at `body`.
+    pub fn world(&self, body: &Isometry3<f64>) -> Isometry3<f64> {
+        body * self.local
+    }
+}
+
+impl FlexibleSurface {
+    /// The plate: its body frame has its origin at the sphere's centre, `radius_m` behind
+    /// the apex along base x, and the base axes; the collider is that ball.
+    pub(crate) fn layout(&self, mount: &Isometry3<f64>) -> Layout {
+        let x = mount.rotation * Vector3::x();
+        let centre = (mount * nalgebra::Point3::from(v3(self.position))).coords + x * self.radius_m;
+        Layout {
+            body: Isometry3::from_parts(Translation3::from(centre), mount.rotation),
+            collider: Part { local: Isometry3::identity(), primitive: Primitive::Ball { radius: self.radius_m } },
+        }
+    }
+}
+
+impl Plane {
+    /// The plane: body frame at the face centre with local −x = the outward normal; the
+    /// collider a box `thickness` deep behind the face, `size` across it.
+    pub(crate) fn layout(&self, mount: &Isometry3<f64>) -> Result<Layout, SimError> {
+        let n = mount.rotation * unit(self.normal, "normal")?;
+        let r = rotation_between(&-Vector3::x(), &n);
+        let centre = mount * nalgebra::Point3::from(v3(self.position));
+        let half_extents = Vector3::new(self.thickness / 2.0, self.size[0] / 2.0, self.size[1] / 2.0);
+        Ok(Layout {
+            body: Isometry3::from_parts(Translation3::from(centre.coords), r),
+            collider: Part { local: Isometry3::translation(self.thickness / 2.0, 0.0, 0.0), primitive: Primitive::Cuboid { half_extents } },
+        })
+    }
+}
+
+impl Obstacle {
+    /// The box: body frame at its centre with the base axes, the collider that box.
+    pub(crate) fn layout(&self, mount: &Isometry3<f64>) -> Layout {
+        let centre = mount * nalgebra::Point3::from(v3(self.position));
+        Layout {
+            body: Isometry3::from_parts(Translation3::from(centre.coords), mount.rotation),
+            collider: Part { local: Isometry3::identity(), primitive: Primitive::Cuboid { half_extents: v3(self.half_extents) } },
+        }
+    }
+}
+
+impl Door {
+    /// The door's body frame for a handle at `handle` (world) and a base rotation `rot`:
+    /// origin at the hinge, x = the hinge axis (opening positive), y towards the handle,
+    /// z = x × y (the way the handle moves as the door opens); and the hinge.
+    pub(crate) fn frame(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<(Isometry3<f64>, Hinge), SimError> {
+        let hinge = self.hinge(rot, handle)?;
+        let (ax, towards) = (hinge.axis, hinge.towards_handle);
+        let frame = nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
+        Ok((Isometry3::from_parts(Translation3::from(hinge.point), UnitQuaternion::from_rotation_matrix(&frame)), hinge))
+    }
+}
+
+impl Drawer {
+    /// The drawer's body frame for a handle at `handle` (world) and a base rotation
+    /// `rot`: origin at the handle at rest, x = the opening direction (the rotation from
+    /// x onto it); and that direction, world frame.
+    pub(crate) fn frame(&self, rot: &UnitQuaternion<f64>, handle: &Vector3<f64>) -> Result<(Isometry3<f64>, Vector3<f64>), SimError> {
+        let axis = rot * unit(self.axis, "axis")?;
+        Ok((Isometry3::from_parts(Translation3::from(*handle), rotation_between(&Vector3::x(), &axis)), axis))
+    }
+}
+
 fn pose_of(world: &PhysicsWorld, h: RigidBodyHandle) -> Isometry3<f64> {
     let iso: nalgebra::Isometry3<f32> = (*world.bodies[h].position()).into();
     iso.cast::<f64>()
@@ -794,7 +890,6 @@ impl Scene {
             push_wrench: [0.0; 3],
         };
         let rot = mount.rotation;
-        let point = |p: [f64; 3]| mount * nalgebra::Point3::from(v3(p));
         match config {
             SceneConfig::FreeSpace => {}
             SceneConfig::FlexibleSurface(c) => scene.add_flexible_surface(world, mount, c)?,
@@ -810,10 +905,11 @@ impl Scene {
                 world.colliders.insert_with_parent(pen, tool, &mut world.bodies);
             }
             SceneConfig::Obstacle(o) => {
-                let pose = Isometry3::from_parts(Translation3::from(point(o.position).coords), rot);
-                let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
-                let [hx, hy, hz] = o.half_extents;
-                let collider = ColliderBuilder::cuboid(hx as Real, hy as Real, hz as Real)
+                let layout = o.layout(mount);
+                let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&layout.body)));
+                let collider = layout
+                    .collider
+                    .builder()
                     .friction(o.friction as Real)
                     .friction_combine_rule(CoefficientCombineRule::Multiply)
                     .enabled(o.appear_at_s <= 0.0);
@@ -831,10 +927,7 @@ impl Scene {
             SceneConfig::Door(d) => {
                 let tool_pose = pose_of(world, tool);
                 config.check_start(mount, &tool_pose)?;
-                let handle = tool_pose.translation.vector;
-                let Hinge { point: hinge, axis: ax, towards_handle: towards } = d.hinge(&rot, &handle)?;
-                let frame = nalgebra::Rotation3::from_basis_unchecked(&[ax, towards, ax.cross(&towards)]);
-                let door_pose = Isometry3::from_parts(Translation3::from(hinge), UnitQuaternion::from_rotation_matrix(&frame));
+                let (door_pose, Hinge { axis: ax, .. }) = d.frame(&rot, &tool_pose.translation.vector)?;
                 // A uniform leaf from hinge to handle: COM at r/2, I about the hinge m r²/3.
                 let r = d.radius_m;
                 let m = d.mass_kg;
@@ -862,12 +955,9 @@ impl Scene {
                 scene.add_grasp(world, &d.name, body, door_pose, JointKind::Revolute, ax, local, &d.grasp)?;
             }
             SceneConfig::Drawer(d) => {
-                let axis = rot * unit(d.axis, "axis")?;
                 let tool_pose = pose_of(world, tool);
                 config.check_start(mount, &tool_pose)?;
-                // Drawer frame: origin at the handle at rest, x = the opening direction.
-                let frame = rotation_between(&Vector3::x(), &axis);
-                let pose = Isometry3::from_parts(Translation3::from(tool_pose.translation.vector), frame);
+                let (pose, axis) = d.frame(&rot, &tool_pose.translation.vector)?;
                 let m = d.mass_kg;
                 let body = world.bodies.insert(
                     RigidBodyBuilder::dynamic()
@@ -909,12 +999,10 @@ impl Scene {
     }
 
     fn add_flexible_surface(&mut self, world: &mut PhysicsWorld, mount: &Isometry3<f64>, c: &FlexibleSurface) -> Result<(), SimError> {
-        let rot = mount.rotation;
-        let point = |p: [f64; 3]| mount * nalgebra::Point3::from(v3(p));
-        let x = rot * Vector3::x();
-        let centre = point(c.position).coords + x * c.radius_m;
-        // The body frame: origin at the sphere's centre, axes = base axes.
-        let body_pose = Isometry3::from_parts(Translation3::from(centre), rot);
+        let layout = c.layout(mount);
+        let body_pose = layout.body;
+        // The spring's axis: the body's x (base x), as the joint below is built.
+        let x = body_pose.rotation * Vector3::x();
         let body = world.bodies.insert(
             RigidBodyBuilder::dynamic()
                 .pose(to_pose(&body_pose))
@@ -923,7 +1011,9 @@ impl Scene {
         );
         // A ball: ball-ball contacts are analytic in parry (a ball-cylinder pair
         // goes through GJK, whose contact was seen to drop out for single steps).
-        let collider = ColliderBuilder::ball(c.radius_m as Real)
+        let collider = layout
+            .collider
+            .builder()
             .density(0.0)
             .friction(c.friction as Real)
             .friction_combine_rule(CoefficientCombineRule::Multiply);
@@ -940,14 +1030,11 @@ impl Scene {
     }
 
     fn add_plane(&mut self, world: &mut PhysicsWorld, mount: &Isometry3<f64>, p: &Plane) -> Result<(), SimError> {
-        let n = mount.rotation * unit(p.normal, "normal")?;
-        // Body frame: origin at the face centre, local −x = the outward normal.
-        let r = rotation_between(&-Vector3::x(), &n);
-        let centre = mount * nalgebra::Point3::from(v3(p.position));
-        let pose = Isometry3::from_parts(Translation3::from(centre.coords), r);
-        let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&pose)));
-        let collider = ColliderBuilder::cuboid((p.thickness / 2.0) as Real, (p.size[0] / 2.0) as Real, (p.size[1] / 2.0) as Real)
-            .position(to_pose(&Isometry3::translation(p.thickness / 2.0, 0.0, 0.0)))
+        let layout = p.layout(mount)?;
+        let body = world.bodies.insert(RigidBodyBuilder::fixed().pose(to_pose(&layout.body)));
+        let collider = layout
+            .collider
+            .builder()
             .friction(p.friction as Real)
             .friction_combine_rule(CoefficientCombineRule::Multiply);
         let ch = world.colliders.insert_with_parent(collider, body, &mut world.bodies);
@@ -996,6 +1083,19 @@ impl Scene {
     /// Names of the objects, in Truth order.
     pub fn object_names(&self) -> Vec<String> {
         self.objects.iter().map(|o| o.name.clone()).collect()
+    }
+
+    /// Every object's colliders by object name (what the picture's shapes are checked
+    /// against).
+    #[cfg(test)]
+    pub(crate) fn object_colliders(&self) -> Vec<(String, ColliderHandle)> {
+        self.objects.iter().flat_map(|o| o.colliders.iter().map(|c| (o.name.clone(), *c))).collect()
+    }
+
+    /// Whether `body` is one of the arm's.
+    #[cfg(test)]
+    pub(crate) fn is_robot_body(&self, body: RigidBodyHandle) -> bool {
+        self.robot_bodies.contains(&body)
     }
 
     /// Before each physics step at simulated time `t`: obstacles appear, the person pushes.

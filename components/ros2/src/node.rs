@@ -224,11 +224,19 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let period = Duration::from_secs_f64(1.0 / args.rate_hz);
     let mut next = Instant::now();
     let mut last_seq = None;
+    let mut malformed = 0u64;
     while !stop.load(Ordering::SeqCst) {
         if let Some(s) = states.take() {
             // A State older than the last one published (a hardware restart starts over
             // at seq 0, and is published: only exact repeats are skipped).
-            if last_seq != Some(s.seq) {
+            let n = frames.model.dof();
+            if [s.q.len(), s.qdot.len(), s.tau_measured.len()] != [n; 3] {
+                // Not this robot's State (a broken or hostile peer): skipped, said once.
+                malformed += 1;
+                if malformed == 1 {
+                    eprintln!("strata ros2: skipped a State of seq {} with {} joint positions for a {n}-joint robot", s.seq, s.q.len());
+                }
+            } else if last_seq != Some(s.seq) {
                 last_seq = Some(s.seq);
                 let stamp = Time::from_ns(if s.sent_ns > 0 { s.sent_ns } else { strata_bus::unix_time_ns() });
                 joints.put(&frames.joint_state(&s, stamp));
@@ -248,7 +256,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         }
     }
     eprintln!(
-        "strata ros2: stopped; published {} joint_states, {} tf, {} wrench, {} diagnostics ({} puts failed)",
+        "strata ros2: stopped; published {} joint_states, {} tf, {} wrench, {} diagnostics ({} puts failed, {malformed} States skipped as malformed)",
         joints.sequence,
         tf.sequence,
         wrench.sequence,
