@@ -189,6 +189,11 @@ fn a_short_contact_run_is_drawn_where_forward_kinematics_puts_the_arm() {
     }
     // And the top-right corner is sky.
     assert!(!arm_coloured(pixels[80 * w + w - 20]));
+    // The scene is drawn too: the plate (blue) and the contact arrow (red).
+    let blue = pixels.iter().filter(|[r, g, b]| *b as i32 > *r as i32 + 40 && *b > *g).count();
+    let red = pixels.iter().filter(|[r, g, b]| *r > 180 && *g < 70 && *b < 70).count();
+    assert!(blue > 2000, "{blue} plate-coloured pixels");
+    assert!(red > 20, "{red} arrow-coloured pixels");
 
     // A time outside the recording is refused with the range.
     let o = strata().args(["render", recording.to_str().unwrap(), "--at", "99"]).output().unwrap();

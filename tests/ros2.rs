@@ -155,10 +155,27 @@ fn a_live_set_is_seen_by_a_ros2_client_with_its_values() {
     let mut names: Vec<&str> = pubs.iter().map(|p| p["topic"].as_str().unwrap()).collect();
     names.sort();
     assert_eq!(names, ["/diagnostics", "/joint_states", "/robot_description", "/tf", "/wrench"], "{disc}");
+    // The QoS as rmw_zenoh reads it (an empty depth would be its default, 42), in the raw
+    // tokens: reliable, volatile, depth 10; transient local depth 1; tf depth 100.
+    let tokens: Vec<&str> = disc["liveliness_keys"].as_array().unwrap().iter().map(|k| k.as_str().unwrap()).collect();
+    for (topic, qos) in [
+        ("%joint_states", "::,10:,:,:,,"),
+        ("%robot_description", ":1:,1:,:,:,,"),
+        ("%tf", "::,100:,:,:,,"),
+        ("%wrench", "::,10:,:,:,,"),
+        ("%diagnostics", "::,10:,:,:,,"),
+    ] {
+        assert!(
+            tokens
+                .iter()
+                .any(|t| t.contains("/MP/%/%/strata/") && t.contains(&format!("/{topic}/")) && t.ends_with(&format!("/{qos}"))),
+            "{topic} {qos} in {tokens:?}"
+        );
+    }
     assert!(
         pubs.iter()
             .any(|p| p["topic"] == "/robot_description" && p["qos"].as_str().unwrap().starts_with(":1:")),
-        "transient local in the token"
+        "transient local in the SDK's view"
     );
 
     // Values: each JointState, transform and wrench equals the State with the same stamp.
@@ -193,6 +210,9 @@ fn a_live_set_is_seen_by_a_ros2_client_with_its_values() {
         let f = r.inverse() * Vector3::new(wr[0], wr[1], wr[2]);
         let got = floats(&w["force"]);
         assert!((Vector3::new(got[0], got[1], got[2]) - f).norm() < 1e-9, "{got:?} vs {f}");
+        let m = r.inverse() * Vector3::new(wr[3], wr[4], wr[5]);
+        let got = floats(&w["torque"]);
+        assert!((Vector3::new(got[0], got[1], got[2]) - m).norm() < 1e-9, "{got:?} vs {m}");
     }
     assert!(w_matched >= 50);
     // Contact: the tool presses the surface, so the wrench is not zero.
@@ -270,7 +290,17 @@ fn bad_ros2_settings_are_refused_before_anything_starts() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("in a secure set"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--ros2: the ROS 2 face in a secure set"), "{}", String::from_utf8_lossy(&o.stderr));
+    // In a file, the refusal names its line; with --lockstep too.
+    let file = d.join("lockstep.toml");
+    std::fs::write(&file, format!("{base}\n[ros2]\ndomain_id = 1\n")).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["run", file.to_str().unwrap(), "--lockstep", "--out", d.join("o").to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("lockstep.toml:{}: ros2: the ROS 2 face with --lockstep", base.lines().count() + 2)), "{err}");
     let o = Command::new(env!("CARGO_BIN_EXE_strata")).args(["ros2", "--namespace", "lab"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--namespace 'lab': not a ROS 2 namespace"), "{}", String::from_utf8_lossy(&o.stderr));

@@ -146,9 +146,15 @@ fn another_robot_name_reaches_every_key_expression() {
     assert!(m["cycles"].as_u64().unwrap() > 0, "{m}");
     let topics: Vec<&String> = m["recording"]["topics"].as_object().expect("recording.topics").keys().collect();
     assert!(topics.iter().any(|t| *t == "strata/arm2/state"), "{topics:?}");
+    // Every channel of bus samples is the robot's; the channels derived from them for
+    // Foxglove (README, "3D in Foxglove") carry no robot name.
+    const DERIVED: [&str; 4] = ["/joint_states", "/robot_description", "/scene", "/tf"];
     for t in &topics {
-        assert!(t.starts_with("strata/arm2/") || t.starts_with("json/strata/arm2/"), "{t} is not the robot's: {topics:?}");
+        assert!(t.starts_with("strata/arm2/") || t.starts_with("json/strata/arm2/") || DERIVED.contains(&t.as_str()), "{t} is not the robot's: {topics:?}");
         assert!(!t.contains("strata/lwr/"), "{t}");
+    }
+    for t in DERIVED {
+        assert!(topics.iter().any(|x| *x == t), "{t} missing: {topics:?}");
     }
     assert_eq!(std::fs::read_to_string(out.join("robot")).unwrap().trim(), "arm2");
     let sim_log = std::fs::read_to_string(out.join("logs/lwr-sim.log")).unwrap_or_default();

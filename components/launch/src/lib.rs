@@ -195,11 +195,19 @@ impl Site {
         if secure && args.insecure {
             return Err(Exit::Input(format!("--insecure: {} asks for the secure profile ([security] secure = true)", args.file.display())));
         }
-        if secure && set.ros2.is_some() {
-            return Err(Exit::Input(format!(
-                "{}: [ros2] (or --ros2) in a secure set: the ROS 2 face's keys (<domain>/…, @ros2_lv/…) are outside the set's access control; run the ROS 2 face on a plain loopback set (docs/ROS2.md)",
-                args.file.display()
-            )));
+        if set.ros2.is_some() && (secure || args.lockstep) {
+            // Where the face was asked for: the file's [ros2], or the flag.
+            let at = std::fs::read_to_string(&args.file)
+                .ok()
+                .and_then(|t| strata_runtime::key_line(&t, "ros2"))
+                .map(|line| format!("{}:{line}: ros2", args.file.display()))
+                .unwrap_or_else(|| "--ros2".to_owned());
+            let why = if secure {
+                "in a secure set: the ROS 2 face's keys (<domain>/…, @ros2_lv/…) are outside the set's access control; run it on a plain loopback set"
+            } else {
+                "with --lockstep: a lockstep set publishes its States losslessly, so a stalled ROS 2 face could hold up the cycle; run it in realtime (a lockstep recording has /tf and /robot_description for Foxglove anyway)"
+            };
+            return Err(Exit::Input(format!("{at}: the ROS 2 face {why} (docs/ROS2.md)")));
         }
         let site = Site { secure, scheme: if secure { strata_bus::SECURE_SCHEME } else { "tcp" }, host: args.host.clone() };
         match (&set.placement, &args.host) {
@@ -533,7 +541,7 @@ fn start_recording(run: &Run, bus: &Bus) -> Result<(Option<record::Recorder>, Op
     // The scene in 3D (`/scene`) of a simulated set; a scene that cannot be drawn is
     // reported and the run is recorded without it.
     let scene = scene3d::shapes_for_set(run.set).unwrap_or_else(|e| {
-        eprintln!("strata run: the scene cannot be drawn ({e}); the recording has no /scene");
+        eprintln!("strata run: {}: hardware.scene cannot be drawn ({e}); the recording has no /scene", run.args.file.display());
         None
     });
     let r = record::Recorder::create(&run.out.join("recording.mcap"), args.record == "json", meta, scene)?;

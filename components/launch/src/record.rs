@@ -215,6 +215,19 @@ impl Channels {
     }
 }
 
+/// The last part of the key a message of `kind` comes on (docs/ARCHITECTURE.md §3).
+fn own_key(kind: Kind) -> &'static str {
+    match kind {
+        Kind::State => "state",
+        Kind::Truth => "truth",
+        Kind::Model => "model",
+        Kind::Command => "command",
+        Kind::Status => "status",
+        // Keyed by their ids; no derived channel takes them.
+        Kind::Contribution | Kind::Constraint => "",
+    }
+}
+
 fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneChannel>, path: PathBuf) -> Result<Summary, String> {
     let err = |e: mcap::McapError| format!("{}: {e}", path.display());
     let mut ch = Channels { ids: BTreeMap::new(), schemas: BTreeMap::new() };
@@ -224,7 +237,11 @@ fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneCh
     while let Ok(Item::Sample { key, payload, log_time }) = rx.recv() {
         let kind = kind_of(&payload);
         ch.write(&mut w, &key, kind, false, log_time, &payload).map_err(err)?;
-        if let Some(k) = kind {
+        // The derived channels take a message only from its own key (a State on
+        // strata/{robot}/state, …): another peer's sample of that kind elsewhere is
+        // recorded as it came, and nothing more.
+        let own = |k: Kind| key.rsplit('/').next() == Some(own_key(k));
+        if let Some(k) = kind.filter(|&k| own(k)) {
             for s in ros.on_sample(k, &payload, log_time) {
                 ch.write_ros(&mut w, &s, log_time).map_err(err)?;
             }
@@ -234,7 +251,7 @@ fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneCh
                 ch.write(&mut w, &format!("{JSON_PREFIX}{key}"), Some(kind), true, log_time, &j).map_err(err)?;
             }
         }
-        if let Some(sc) = scene.as_mut().filter(|_| kind == Some(Kind::Truth)) {
+        if let Some(sc) = scene.as_mut().filter(|_| kind == Some(Kind::Truth) && own(Kind::Truth)) {
             sc.on_truth(&mut w, &payload, log_time).map_err(err)?;
         }
         messages += 1;

@@ -1,5 +1,6 @@
-//! The recording's ROS 2 channels, which Foxglove's 3D panel (and any rosbag2 tool) reads
-//! with no setup: `/robot_description` (std_msgs/String: the URDF of the Model, once),
+//! The recording's ROS 2 channels, which Foxglove's 3D panel reads with no setup (and
+//! rosbags decodes; they carry no rosbag2 QoS metadata, so `ros2 bag play` would replay
+//! `/robot_description` as volatile): `/robot_description` (std_msgs/String: the URDF of the Model, once),
 //! `/tf` (tf2_msgs/TFMessage: `world` → base link → every link, from the State's q by
 //! strata-core's forward kinematics) and `/joint_states` (sensor_msgs/JointState), each
 //! State at most every [`TF_PERIOD_S`] of simulated time. Message encoding `cdr`, schema
@@ -49,7 +50,7 @@ impl RosChannels {
             Kind::State => {
                 let Some(frames) = &self.frames else { return Vec::new() };
                 let Ok(s) = decode::<State>(payload) else { return Vec::new() };
-                if s.q.len() != frames.model.dof() || self.last_tf.is_some_and(|t| s.time < t + TF_PERIOD_S - 1e-9 && s.time >= t) {
+                if s.q.len() != frames.model.dof() || !s.time.is_finite() || self.last_tf.is_some_and(|t| s.time < t + TF_PERIOD_S - 1e-9 && s.time >= t) {
                     return Vec::new();
                 }
                 self.last_tf = Some(s.time);

@@ -180,6 +180,11 @@ pub fn scene_update(shapes: &[SceneShape], truth: &Truth, frame_id: &str, stamp_
 /// [`SCENE_PERIOD_S`]; `last` is the time of the last one written. A time before it (a
 /// new start of the hardware) starts over.
 pub fn due(last: Option<f64>, t: f64) -> bool {
+    // A time that is no number (a broken peer's Truth) is never drawn, and never becomes
+    // the time the next update is measured from.
+    if !t.is_finite() {
+        return false;
+    }
     match last {
         None => true,
         Some(l) => t < l || t >= l + SCENE_PERIOD_S - 1e-9,
@@ -383,6 +388,7 @@ mod tests {
         assert!(due(Some(0.002), 0.052));
         assert!(!due(Some(0.052), 0.052), "a repeated Truth");
         assert!(due(Some(3.0), 0.002), "a new start");
+        assert!(!due(None, f64::NAN) && !due(Some(1.0), f64::INFINITY), "no number, no update");
     }
 
     /// A small JSON Schema check (type, required, properties, items, min/max,

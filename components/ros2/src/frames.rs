@@ -62,8 +62,9 @@ impl RobotFrames {
         }
     }
 
-    /// The State's wrench (base axes, at the tool origin) in the tool link's axes, as an
-    /// F/T sensor at the tool reports it; frame_id = the tool link.
+    /// The State's wrench (at the tool origin, in the axes `tool_pose` is given in) in the
+    /// tool link's own axes, as an F/T sensor at the tool reports it; frame_id = the tool
+    /// link.
     pub fn tool_wrench(&self, s: &State, stamp: Time) -> WrenchStamped {
         let r = s.tool_pose.isometry().rotation.inverse();
         let f = r * Vector3::new(s.wrench[0], s.wrench[1], s.wrench[2]);
@@ -115,7 +116,14 @@ mod tests {
         // Every link of the URDF but the base appears once, parented to the base.
         let children: Vec<&str> = tf.transforms[1..].iter().map(|t| t.child_frame_id.as_str()).collect();
         assert_eq!(children, (1..=7).map(|i| format!("lwr_link_{i}")).chain(["lwr_tool_link".into()]).collect::<Vec<_>>());
-        // The tool: world pose = base pose × FK, FK computed afresh here.
+        // Every link where forward kinematics, computed afresh here link by link, puts it.
+        for t in &tf.transforms[1..] {
+            let id = f.model.frame_id(&t.child_frame_id).unwrap();
+            let fk = pose(&f.model, &q, id);
+            assert!((iso(t).translation.vector - fk.translation.vector).norm() < 1e-12, "{}", t.child_frame_id);
+            assert!(iso(t).rotation.angle_to(&fk.rotation) < 1e-12, "{}", t.child_frame_id);
+        }
+        // The tool: world pose = base pose × FK.
         let tool = tf.transforms.iter().find(|t| t.child_frame_id == "lwr_tool_link").unwrap();
         let fk = pose(&f.model, &q, f.model.tip);
         assert!((iso(tool).translation.vector - fk.translation.vector).norm() < 1e-12);

@@ -241,7 +241,7 @@ mod tests {
     use super::*;
 
     /// The hashes rosbags 0.11.9 computes from its own ROS 2 Jazzy definitions
-    /// (`get_typestore(Stores.ROS2_JAZZY).hash_rihs01(name)`; Kilted's and the latest
+    /// (`get_typestore(Stores.ROS2_JAZZY).hash_rihs01(name)`; Kilted's, Lyrical's and the latest
     /// store's are the same); JointState's is also what zenoh-ros2-sdk 0.1.8 computes.
     #[test]
     fn type_hashes_equal_those_of_ros2_jazzy() {

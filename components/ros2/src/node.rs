@@ -33,7 +33,8 @@ pub struct Args {
     /// ROS 2 node name.
     #[arg(long, default_value = "strata")]
     pub node: String,
-    /// ROS 2 namespace of the node and its topics (`/` = none).
+    /// ROS 2 namespace of the node and its topics but `/tf`, which stays absolute as tf2's
+    /// (`/` = none).
     #[arg(long, default_value = "/")]
     pub namespace: String,
     /// Rate of `/joint_states`, `/tf` and `/wrench` (Hz); each carries the newest State.
@@ -188,14 +189,16 @@ pub fn run(args: Args) -> Result<(), Exit> {
     // No certificate is presented (secure sets are refused above); the identity only names it.
     let bus = args.bus.open_as(&strata_security::Identity::Operator)?;
     let model = strata_runtime::wait_for_model_as(&bus, "strata ros2", args.model_timeout, &stop)?;
-    let frames = RobotFrames::from_model(&model).map_err(Exit::Failure)?;
+    let frames = RobotFrames::from_model(&model).map_err(|e| Exit::Failure(format!("the Model on {}: {e}", bus.keys().model())))?;
     let robot = args.bus.robot.clone();
     let node = Node { domain: args.domain_id, zid: bus.zid(), id: 0, namespace: args.namespace.clone(), name: args.node.clone(), enclave: "/".into() };
     let _node_token = bus.raw_token(&node.token())?;
     let topic = |name: &str, ty: &str, qos: Qos| Topic::new(&qualified(&args.namespace, name), ty, qos).map_err(|e| Exit::Failure(e.to_string()));
     let mut description = Outlet::declare(&bus, &node, 1, topic("robot_description", StringMsg::TYPE, Qos::LATCHED)?)?;
     let mut joints = Outlet::declare(&bus, &node, 2, topic("joint_states", crate::msgs::JointState::TYPE, Qos::DEFAULT)?)?;
-    let mut tf = Outlet::declare(&bus, &node, 3, topic("tf", crate::msgs::TfMessage::TYPE, Qos::TF)?)?;
+    // `/tf` is absolute whatever the namespace, as tf2_ros broadcasts it.
+    let tf_topic = Topic::new("/tf", crate::msgs::TfMessage::TYPE, Qos::TF).map_err(|e| Exit::Failure(e.to_string()))?;
+    let mut tf = Outlet::declare(&bus, &node, 3, tf_topic)?;
     let mut wrench = Outlet::declare(&bus, &node, 4, topic("wrench", crate::msgs::WrenchStamped::TYPE, Qos::DEFAULT)?)?;
     let mut diag = Outlet::declare(&bus, &node, 5, topic("diagnostics", DiagnosticArray::TYPE, Qos::DEFAULT)?)?;
     description.put(&StringMsg { data: model.urdf.clone() });

@@ -7,8 +7,10 @@
 //!   `/<topic>/<DDS type>/<type hash>/<QoS>` for a publisher (`MP`); every `/` inside a
 //!   name becomes `%`, an empty name is `%`;
 //! - QoS in a token: `reliability:durability:history,depth:deadline s,ns:lifespan s,ns:
-//!   liveliness,lease s,ns`, each field empty where it equals the default
-//!   (reliable, volatile, keep last 10, infinite durations, automatic liveliness);
+//!   liveliness,lease s,ns`, each field empty where it equals rmw_zenoh's default
+//!   (reliable, volatile, keep last, infinite durations, automatic liveliness). The
+//!   default depth is rmw_zenoh's own, 42 (`RMW_ZENOH_DEFAULT_HISTORY_DEPTH`), not ROS
+//!   2's 10: Strata always writes the depth, as rmw_zenoh does for every depth but 42;
 //! - every put carries an attachment: the sequence number (i64 LE), the source timestamp
 //!   in ns (i64 LE), the GID length (one byte, 16) and the publisher's 16-byte GID, as
 //!   zenoh's serializer writes an (i64, i64, bytes) tuple.
@@ -40,7 +42,7 @@ pub struct Qos {
 }
 
 impl Qos {
-    /// ROS 2's default: reliable, volatile, keep last 10.
+    /// ROS 2's default profile: reliable, volatile, keep last 10.
     pub const DEFAULT: Qos = Qos { reliable: true, transient_local: false, depth: 10 };
     /// robot_state_publisher's `/robot_description`: reliable, transient local, depth 1.
     pub const LATCHED: Qos = Qos { reliable: true, transient_local: true, depth: 1 };
@@ -48,12 +50,12 @@ impl Qos {
     pub const TF: Qos = Qos { reliable: true, transient_local: false, depth: 100 };
 
     /// The token form (rmw_zenoh's `qos_to_keyexpr`; rmw enum values: reliable 1,
-    /// best effort 2; transient local 1, volatile 2).
+    /// best effort 2; transient local 1, volatile 2). The depth is always written: an
+    /// empty one would read as rmw_zenoh's default, 42.
     pub fn encode(&self) -> String {
         let reliability = if self.reliable { "" } else { "2" };
         let durability = if self.transient_local { "1" } else { "" };
-        let depth = if self.depth == Qos::DEFAULT.depth { String::new() } else { self.depth.to_string() };
-        format!("{reliability}:{durability}:,{depth}:,:,:,,")
+        format!("{reliability}:{durability}:,{}:,:,:,,", self.depth)
     }
 }
 
@@ -156,15 +158,15 @@ mod tests {
         assert_eq!(node().token(), "@ros2_lv/0/a1b2/0/0/NN/%/%/strata");
         assert_eq!(
             node().publisher_token(3, &t),
-            "@ros2_lv/0/a1b2/0/3/MP/%/%/strata/%joint_states/sensor_msgs::msg::dds_::JointState_/RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e/::,:,:,:,,"
+            "@ros2_lv/0/a1b2/0/3/MP/%/%/strata/%joint_states/sensor_msgs::msg::dds_::JointState_/RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e/::,10:,:,:,,"
         );
         let ns = Node { namespace: "/lab/arm".into(), domain: 7, ..node() };
         assert!(ns.token().starts_with("@ros2_lv/7/a1b2/0/0/NN/%/%lab%arm/strata"));
     }
 
     #[test]
-    fn qos_fields_are_empty_where_default() {
-        assert_eq!(Qos::DEFAULT.encode(), "::,:,:,:,,");
+    fn qos_fields_are_empty_where_default_but_the_depth() {
+        assert_eq!(Qos::DEFAULT.encode(), "::,10:,:,:,,");
         assert_eq!(Qos::LATCHED.encode(), ":1:,1:,:,:,,");
         assert_eq!(Qos::TF.encode(), "::,100:,:,:,,");
         assert_eq!(Qos { reliable: false, transient_local: false, depth: 5 }.encode(), "2::,5:,:,:,,");
