@@ -253,6 +253,18 @@ fn the_recording_carries_the_urdf_and_every_link_transform() {
     let n = ros2["/tf"]["count"].as_u64().unwrap();
     assert!((120..=200).contains(&n), "{n} transforms for 1.5 s");
     assert_eq!(ros2["/joint_states"]["count"].as_u64(), Some(n));
+    // The arm for Foxglove's 3D panel without a URDF layer: one entity per link, in the
+    // link's frame and following it.
+    let robot = &r["foxglove"]["/robot"];
+    assert_eq!(robot["count"], 1, "{robot}");
+    let entities = robot["first"]["entities"].as_array().unwrap();
+    assert_eq!(entities.len(), model().frames.len(), "one per link");
+    for e in entities {
+        let link = e["frame_id"].as_str().unwrap();
+        assert_eq!(e["id"], format!("robot/{link}"));
+        assert!(model().frame_id(link).is_some(), "{link}");
+        assert_eq!(e["frame_locked"], true);
+    }
     let joints = ros2["/joint_states"]["messages"].as_array().unwrap();
     for (k, tf) in ros2["/tf"]["messages"].as_array().unwrap().iter().enumerate() {
         let js = &joints[k];

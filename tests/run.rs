@@ -148,7 +148,7 @@ fn another_robot_name_reaches_every_key_expression() {
     assert!(topics.iter().any(|t| *t == "strata/arm2/state"), "{topics:?}");
     // Every channel of bus samples is the robot's; the channels derived from them for
     // Foxglove (README, "3D in Foxglove") carry no robot name.
-    const DERIVED: [&str; 4] = ["/joint_states", "/robot_description", "/scene", "/tf"];
+    const DERIVED: [&str; 5] = ["/joint_states", "/robot", "/robot_description", "/scene", "/tf"];
     for t in &topics {
         assert!(t.starts_with("strata/arm2/") || t.starts_with("json/strata/arm2/") || DERIVED.contains(&t.as_str()), "{t} is not the robot's: {topics:?}");
         assert!(!t.contains("strata/lwr/"), "{t}");

@@ -114,7 +114,7 @@ fn run_writes_an_mcap_recording_and_png_plots() {
     // `messages` counts the bus's samples: their raw channels (the JSON copies and the
     // derived ROS 2 and scene channels are not samples of their own).
     assert_eq!(m["recording"]["messages"].as_u64().unwrap(), per_topic.iter().filter(|(t, _)| t.starts_with("strata/")).map(|(_, n)| n).sum::<u64>());
-    for derived in ["/tf", "/joint_states", "/robot_description", "/scene"] {
+    for derived in ["/tf", "/joint_states", "/robot_description", "/scene", "/robot"] {
         assert!(m["recording"]["topics"][derived].as_u64().is_some_and(|n| n > 0), "{derived} not in metrics.json's recording.topics");
     }
 

@@ -16,7 +16,8 @@
 //! `strata/{robot}/model` like any sample, so a recording says which robot it is of.
 //!
 //! And, with `json` and `raw` alike, what Foxglove's 3D panel needs: the ROS 2 channels
-//! `/robot_description`, `/tf`, `/joint_states` ([`crate::record_ros`]) and, for a
+//! `/robot_description`, `/tf`, `/joint_states` ([`crate::record_ros`]), the arm's own
+//! shapes on `/robot` ([`crate::scene3d::robot_update`], once, from the Model) and, for a
 //! simulated set, the scene in 3D: `/scene`, Foxglove's
 //! `foxglove.SceneUpdate` in JSON (schema encoding `jsonschema`), one message per
 //! [`crate::scene3d::SCENE_PERIOD_S`] (50 ms) of simulated time at most, made from the
@@ -179,26 +180,47 @@ impl Channels {
         Ok(id)
     }
 
-    /// A ROS 2 message on its channel (crate::record_ros): message encoding `cdr`, schema
-    /// `ros2msg`.
-    fn write_ros(&mut self, w: &mut W, sample: &crate::record_ros::RosSample, log_time: u64) -> mcap::McapResult<()> {
-        if !self.ids.contains_key(sample.topic) {
-            let key = (sample.type_name.to_owned(), false);
-            let schema = match self.schemas.get(&key) {
+    /// A message on a channel derived from the bus's samples (crate::record_ros,
+    /// crate::scene3d): its schema `schema.0` with encoding `schema.1` and text
+    /// `schema.2()` (made only when first needed), message encoding `encoding`.
+    fn write_derived(
+        &mut self,
+        w: &mut W,
+        topic: &str,
+        schema: (&str, &str, &dyn Fn() -> String),
+        encoding: &str,
+        log_time: u64,
+        data: &[u8],
+    ) -> mcap::McapResult<()> {
+        if !self.ids.contains_key(topic) {
+            let key = (schema.0.to_owned(), encoding == "json");
+            let schema_id = match self.schemas.get(&key) {
                 Some(id) => *id,
                 None => {
-                    let id = w.add_schema(sample.type_name, "ros2msg", crate::record_ros::schema(sample.type_name).as_bytes())?;
+                    let id = w.add_schema(schema.0, schema.1, schema.2().as_bytes())?;
                     self.schemas.insert(key, id);
                     id
                 }
             };
-            let id = w.add_channel(schema, sample.topic, "cdr", &BTreeMap::new())?;
-            self.ids.insert(sample.topic.to_owned(), (id, 0));
+            let id = w.add_channel(schema_id, topic, encoding, &BTreeMap::new())?;
+            self.ids.insert(topic.to_owned(), (id, 0));
         }
-        let e = self.ids.get_mut(sample.topic).unwrap();
+        let e = self.ids.get_mut(topic).unwrap();
         let header = mcap::records::MessageHeader { channel_id: e.0, sequence: e.1, log_time, publish_time: log_time };
         e.1 = e.1.wrapping_add(1);
-        w.write_to_known_channel(&header, &sample.cdr)
+        w.write_to_known_channel(&header, data)
+    }
+
+    /// A ROS 2 message on its channel: message encoding `cdr`, schema `ros2msg`.
+    fn write_ros(&mut self, w: &mut W, sample: &crate::record_ros::RosSample, log_time: u64) -> mcap::McapResult<()> {
+        let text = || crate::record_ros::schema(sample.type_name);
+        self.write_derived(w, sample.topic, (sample.type_name, "ros2msg", &text), "cdr", log_time, &sample.cdr)
+    }
+
+    /// A foxglove.SceneUpdate in JSON on `topic` (the robot's shapes, crate::scene3d).
+    fn write_foxglove(&mut self, w: &mut W, topic: &str, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
+        let text = || scene3d::SCENE_UPDATE_SCHEMA.to_owned();
+        self.write_derived(w, topic, (scene3d::SCENE_SCHEMA_NAME, "jsonschema", &text), "json", log_time, data)
     }
 
     fn write(&mut self, w: &mut W, topic: &str, kind: Option<Kind>, json: bool, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
@@ -253,6 +275,17 @@ fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneCh
         }
         if let Some(sc) = scene.as_mut().filter(|_| kind == Some(Kind::Truth) && own(Kind::Truth)) {
             sc.on_truth(&mut w, &payload, log_time).map_err(err)?;
+        }
+        if kind == Some(Kind::Model) && own(Kind::Model) {
+            match decode::<strata_schemas::Model>(&payload)
+                .map_err(|e| e.to_string())
+                .and_then(|m| scene3d::robot_update(&m, log_time))
+            {
+                Ok(update) => ch
+                    .write_foxglove(&mut w, scene3d::ROBOT_TOPIC, log_time, &serde_json::to_vec(&update).expect("JSON of a Value"))
+                    .map_err(err)?,
+                Err(e) => eprintln!("strata run: recording: no {} channel: {e}", scene3d::ROBOT_TOPIC),
+            }
         }
         messages += 1;
     }

@@ -346,12 +346,6 @@ impl Mesh {
     }
 }
 
-fn isometry_of(p: &urdf_rs::Pose) -> Isometry3<f64> {
-    let [x, y, z] = p.xyz.0;
-    let [r, pi, w] = p.rpy.0;
-    Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::from_euler_angles(r, pi, w))
-}
-
 /// The arm's visuals at `q`; returns the number of mesh visuals left out.
 fn arm(mesh: &mut Mesh, model: &Model, q: &[f64]) -> Result<usize, String> {
     let urdf = urdf_rs::read_from_string(&model.urdf).map_err(|e| format!("the Model's URDF does not parse ({e})"))?;
@@ -367,7 +361,7 @@ fn arm(mesh: &mut Mesh, model: &Model, q: &[f64]) -> Result<usize, String> {
         let pose = base * frame_pose(&robot, &placements, frame);
         let c = if link.name == model.tool_link { TOOL } else { ARM[k % 2] };
         for v in &link.visual {
-            let p = pose * isometry_of(&v.origin);
+            let p = pose * crate::scene3d::isometry_of(&v.origin);
             match &v.geometry {
                 urdf_rs::Geometry::Box { size } => mesh.cuboid(&p, Vector3::from(size.0) / 2.0, c),
                 urdf_rs::Geometry::Cylinder { radius, length } => mesh.frustum(&p, *radius, *radius, -length / 2.0, length / 2.0, c),

@@ -176,6 +176,67 @@ pub fn scene_update(shapes: &[SceneShape], truth: &Truth, frame_id: &str, stamp_
     json!({"deletions": [], "entities": entities})
 }
 
+/// The recording's channel of the robot's own shapes ([`robot_update`]).
+pub const ROBOT_TOPIC: &str = "/robot";
+/// The arm's colour in Foxglove (the orange `strata render` draws it in).
+const ROBOT_COLOUR: [f64; 4] = [0.95, 0.52, 0.12, 1.0];
+
+/// The pose of a URDF `<origin>` (rpy: roll about x, then pitch about y, then yaw about
+/// z, in fixed axes).
+pub(crate) fn isometry_of(p: &urdf_rs::Pose) -> Isometry3<f64> {
+    let [x, y, z] = p.xyz.0;
+    let [roll, pitch, yaw] = p.rpy.0;
+    Isometry3::from_parts(nalgebra::Translation3::new(x, y, z), UnitQuaternion::from_euler_angles(roll, pitch, yaw))
+}
+
+/// The arm as Foxglove scene entities, so that the 3D panel shows it with no URDF layer:
+/// one entity `robot/<link>` per link of the chain, in the link's own frame and
+/// `frame_locked` (it follows the link as `/tf` moves it), holding the link's URDF visuals
+/// — boxes, spheres, cylinders (a capsule as a cylinder and two spheres); meshes are not
+/// drawn (their files are not in the recording) and counted in the entity's metadata.
+/// Written once, when the Model is recorded (lifetime 0: until replaced).
+pub fn robot_update(model: &strata_schemas::Model, stamp_ns: u64) -> Result<Value, String> {
+    let urdf = urdf_rs::read_from_string(&model.urdf).map_err(|e| format!("the Model's URDF does not parse ({e})"))?;
+    let chain = strata_core::RobotModel::from_urdf(&urdf, Some(&model.base_link), Some(&model.tool_link)).map_err(|e| format!("the Model's URDF: {e}"))?;
+    let time = timestamp(stamp_ns);
+    let c = colour(ROBOT_COLOUR);
+    let mut entities = Vec::new();
+    for link in urdf.links.iter().filter(|l| chain.frame_id(&l.name).is_some()) {
+        let (mut cubes, mut spheres, mut cylinders, mut meshes) = (Vec::new(), Vec::new(), Vec::new(), 0);
+        for v in &link.visual {
+            let at = isometry_of(&v.origin);
+            let sphere = |at: &Isometry3<f64>, r: f64| json!({"pose": pose(at), "size": {"x": 2.0 * r, "y": 2.0 * r, "z": 2.0 * r}, "color": c});
+            let cylinder =
+                |r: f64, l: f64| json!({"pose": pose(&at), "size": {"x": 2.0 * r, "y": 2.0 * r, "z": l}, "bottom_scale": 1.0, "top_scale": 1.0, "color": c});
+            match &v.geometry {
+                urdf_rs::Geometry::Box { size } => cubes.push(json!({"pose": pose(&at), "size": {"x": size.0[0], "y": size.0[1], "z": size.0[2]}, "color": c})),
+                urdf_rs::Geometry::Sphere { radius } => spheres.push(sphere(&at, *radius)),
+                urdf_rs::Geometry::Cylinder { radius, length } => cylinders.push(cylinder(*radius, *length)),
+                urdf_rs::Geometry::Capsule { radius, length } => {
+                    cylinders.push(cylinder(*radius, *length));
+                    for z in [-length / 2.0, length / 2.0] {
+                        spheres.push(sphere(&(at * nalgebra::Translation3::new(0.0, 0.0, z)), *radius));
+                    }
+                }
+                urdf_rs::Geometry::Mesh { .. } => meshes += 1,
+            }
+        }
+        let mut e = entity(
+            &format!("robot/{}", link.name),
+            &time,
+            &link.name,
+            vec![json!({"key": "meshes_not_drawn", "value": meshes.to_string()})],
+            vec![],
+            cubes,
+            spheres,
+        );
+        e["frame_locked"] = json!(true);
+        e["cylinders"] = json!(cylinders);
+        entities.push(e);
+    }
+    Ok(json!({"deletions": [], "entities": entities}))
+}
+
 /// Whether a scene update is due at simulated time `t`, at most one per
 /// [`SCENE_PERIOD_S`]; `last` is the time of the last one written. A time before it (a
 /// new start of the hardware) starts over.
@@ -213,7 +274,7 @@ pub fn shapes_for_set(set: &crate::deploy::Deploy) -> Result<Option<Vec<SceneSha
 pub const SCENE_UPDATE_SCHEMA: &str = r##"{
   "$schema": "https://json-schema.org/draft/2020-12/schema",
   "title": "foxglove.SceneUpdate",
-  "description": "An update to the entities of a 3D scene (Strata's simulated scene: one entity per object, one of contact force arrows)",
+  "description": "An update to the entities of a 3D scene (Strata's simulated scene: one entity per object, one of contact force arrows; or the robot: one entity per link, in the link's frame)",
   "type": "object",
   "required": ["deletions", "entities"],
   "$defs": {
@@ -249,7 +310,7 @@ pub const SCENE_UPDATE_SCHEMA: &str = r##"{
         "properties": {
           "timestamp": {"$ref": "#/$defs/time", "description": "The recording's log time of the Truth shown (its simulated time: metadata sim_time_s)"},
           "frame_id": {"type": "string"},
-          "id": {"type": "string", "description": "The object's name, or contact_forces"},
+          "id": {"type": "string", "description": "The object's name, contact_forces, or robot/<link>"},
           "lifetime": {"$ref": "#/$defs/time", "description": "0: until replaced"},
           "frame_locked": {"type": "boolean"},
           "metadata": {
@@ -275,7 +336,15 @@ pub const SCENE_UPDATE_SCHEMA: &str = r##"{
           },
           "cubes": {"type": "array", "items": {"$ref": "#/$defs/solid", "title": "foxglove.CubePrimitive"}},
           "spheres": {"type": "array", "items": {"$ref": "#/$defs/solid", "title": "foxglove.SpherePrimitive"}},
-          "cylinders": {"$ref": "#/$defs/none"},
+          "cylinders": {
+            "type": "array",
+            "items": {
+              "title": "foxglove.CylinderPrimitive",
+              "type": "object",
+              "required": ["pose", "size", "bottom_scale", "top_scale", "color"],
+              "properties": {"pose": {"$ref": "#/$defs/pose"}, "size": {"$ref": "#/$defs/size"}, "bottom_scale": {"type": "number", "minimum": 0}, "top_scale": {"type": "number", "minimum": 0}, "color": {"$ref": "#/$defs/color"}}
+            }
+          },
           "lines": {"$ref": "#/$defs/none"},
           "triangles": {"$ref": "#/$defs/none"},
           "texts": {"$ref": "#/$defs/none"},
@@ -439,6 +508,49 @@ mod tests {
                 check(root, items, x, &format!("{at}[{i}]"));
             }
         }
+    }
+
+    /// Every link of the LWR's chain is an entity in its own frame, following it, with
+    /// the link's visual cylinders at their URDF origins.
+    #[test]
+    fn the_robot_is_one_entity_per_link_with_its_visuals() {
+        let urdf = include_str!("../../../deploy/robots/kuka_lwr4.urdf");
+        let model = strata_schemas::Model {
+            robot: "lwr".into(),
+            urdf: urdf.into(),
+            base_link: "lwr_base_link".into(),
+            tool_link: "lwr_tool_link".into(),
+            joint_names: (1..=7).map(|i| format!("lwr_joint_{i}")).collect(),
+            base_pose: strata_schemas::Pose::IDENTITY,
+            stiffness: vec![1.0; 7],
+            damping: vec![1.0; 7],
+            rate_hz: 500.0,
+        };
+        let u = robot_update(&model, 7).unwrap();
+        let schema: Value = serde_json::from_str(SCENE_UPDATE_SCHEMA).unwrap();
+        check(&schema, &schema, &u, "$");
+        let parsed = urdf_rs::read_from_string(urdf).unwrap();
+        let entities = u["entities"].as_array().unwrap();
+        assert_eq!(entities.len(), 9, "base, 7 links, tool");
+        for link in &parsed.links {
+            let e = entities
+                .iter()
+                .find(|e| e["id"] == format!("robot/{}", link.name))
+                .unwrap_or_else(|| panic!("{}", link.name));
+            assert_eq!(e["frame_id"], link.name.as_str());
+            assert_eq!(e["frame_locked"], true);
+            let cylinders = e["cylinders"].as_array().unwrap();
+            let expected: Vec<&urdf_rs::Visual> = link.visual.iter().filter(|v| matches!(v.geometry, urdf_rs::Geometry::Cylinder { .. })).collect();
+            assert_eq!(cylinders.len(), expected.len(), "{}", link.name);
+            for (c, v) in cylinders.iter().zip(expected) {
+                let urdf_rs::Geometry::Cylinder { radius, length } = v.geometry else { unreachable!() };
+                assert_eq!(v3(&c["size"]), Vector3::new(2.0 * radius, 2.0 * radius, length));
+                assert!((v3(&c["pose"]["position"]) - Vector3::from(v.origin.xyz.0)).norm() < 1e-12);
+            }
+        }
+        let mut m = model.clone();
+        m.urdf = "<robot".into();
+        assert!(robot_update(&m, 0).unwrap_err().contains("does not parse"));
     }
 
     #[test]
