@@ -180,6 +180,14 @@ impl Channels {
         Ok(id)
     }
 
+    /// The next message on `topic`'s channel, which exists.
+    fn put(&mut self, w: &mut W, topic: &str, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
+        let e = self.ids.get_mut(topic).expect("the channel was added");
+        let header = mcap::records::MessageHeader { channel_id: e.0, sequence: e.1, log_time, publish_time: log_time };
+        e.1 = e.1.wrapping_add(1);
+        w.write_to_known_channel(&header, data)
+    }
+
     /// A message on a channel derived from the bus's samples (crate::record_ros,
     /// crate::scene3d): its schema `schema.0` with encoding `schema.1` and text
     /// `schema.2()` (made only when first needed), message encoding `encoding`.
@@ -205,10 +213,7 @@ impl Channels {
             let id = w.add_channel(schema_id, topic, encoding, &BTreeMap::new())?;
             self.ids.insert(topic.to_owned(), (id, 0));
         }
-        let e = self.ids.get_mut(topic).unwrap();
-        let header = mcap::records::MessageHeader { channel_id: e.0, sequence: e.1, log_time, publish_time: log_time };
-        e.1 = e.1.wrapping_add(1);
-        w.write_to_known_channel(&header, data)
+        self.put(w, topic, log_time, data)
     }
 
     /// A ROS 2 message on its channel: message encoding `cdr`, schema `ros2msg`.
@@ -217,7 +222,7 @@ impl Channels {
         self.write_derived(w, sample.topic, (sample.type_name, "ros2msg", &text), "cdr", log_time, &sample.cdr)
     }
 
-    /// A foxglove.SceneUpdate in JSON on `topic` (the robot's shapes, crate::scene3d).
+    /// A foxglove.SceneUpdate in JSON on `topic` (`/scene`, `/robot`: crate::scene3d).
     fn write_foxglove(&mut self, w: &mut W, topic: &str, log_time: u64, data: &[u8]) -> mcap::McapResult<()> {
         let text = || scene3d::SCENE_UPDATE_SCHEMA.to_owned();
         self.write_derived(w, topic, (scene3d::SCENE_SCHEMA_NAME, "jsonschema", &text), "json", log_time, data)
@@ -230,10 +235,7 @@ impl Channels {
             let id = w.add_channel(schema, topic, encoding, &BTreeMap::new())?;
             self.ids.insert(topic.to_owned(), (id, 0));
         }
-        let e = self.ids.get_mut(topic).unwrap();
-        let header = mcap::records::MessageHeader { channel_id: e.0, sequence: e.1, log_time, publish_time: log_time };
-        e.1 = e.1.wrapping_add(1);
-        w.write_to_known_channel(&header, data)
+        self.put(w, topic, log_time, data)
     }
 }
 
@@ -273,8 +275,12 @@ fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneCh
                 ch.write(&mut w, &format!("{JSON_PREFIX}{key}"), Some(kind), true, log_time, &j).map_err(err)?;
             }
         }
-        if let Some(sc) = scene.as_mut().filter(|_| kind == Some(Kind::Truth) && own(Kind::Truth)) {
-            sc.on_truth(&mut w, &payload, log_time).map_err(err)?;
+        if let Some(update) = scene
+            .as_mut()
+            .filter(|_| kind == Some(Kind::Truth) && own(Kind::Truth))
+            .and_then(|sc| sc.on_truth(&payload, log_time))
+        {
+            ch.write_foxglove(&mut w, scene3d::SCENE_TOPIC, log_time, &update).map_err(err)?;
         }
         if kind == Some(Kind::Model) && own(Kind::Model) {
             match decode::<strata_schemas::Model>(&payload)
@@ -290,51 +296,33 @@ fn write_all(mut w: W, rx: Receiver<Item>, json: bool, mut scene: Option<SceneCh
         messages += 1;
     }
     w.finish().map_err(err)?;
-    let mut per_topic: BTreeMap<String, u64> = ch.ids.iter().map(|(t, (_, n))| (t.clone(), *n as u64)).collect();
-    if let Some(sc) = scene.filter(|s| s.written > 0) {
-        per_topic.insert(scene3d::SCENE_TOPIC.to_owned(), sc.written);
-    }
+    let per_topic = ch.ids.iter().map(|(t, (_, n))| (t.clone(), *n as u64)).collect();
     Ok(Summary { path, messages, dropped: 0, per_topic })
 }
 
 // ---- `/scene`: the scene in 3D (foxglove.SceneUpdate, JSON) from the Truth samples ----
 
-/// The `/scene` channel: the set's shapes, and when the last update was written.
+/// What `/scene` shows: the set's shapes, and when the last update was made.
 pub struct SceneChannel {
     shapes: Vec<SceneShape>,
-    /// Channel id, once added.
-    channel: Option<u16>,
     /// Simulated time of the last update.
     last: Option<f64>,
-    written: u64,
 }
 
 impl SceneChannel {
     pub fn new(shapes: Vec<SceneShape>) -> SceneChannel {
-        SceneChannel { shapes, channel: None, last: None, written: 0 }
+        SceneChannel { shapes, last: None }
     }
 
-    /// A Truth sample (raw bytes, logged at `log_time`): a scene update on `/scene`
-    /// (logged at the same time) if one is due ([`scene3d::due`]); a Truth that does not
-    /// decode is skipped.
-    fn on_truth(&mut self, w: &mut W, payload: &[u8], log_time: u64) -> mcap::McapResult<()> {
-        let Ok(truth) = decode::<strata_schemas::Truth>(payload) else { return Ok(()) };
+    /// A Truth sample (raw bytes, logged at `log_time`): the scene update (JSON) to write
+    /// on `/scene` at the same log time, if one is due ([`scene3d::due`]); a Truth that
+    /// does not decode gives none.
+    fn on_truth(&mut self, payload: &[u8], log_time: u64) -> Option<Vec<u8>> {
+        let truth = decode::<strata_schemas::Truth>(payload).ok()?;
         if !scene3d::due(self.last, truth.time) {
-            return Ok(());
+            return None;
         }
         self.last = Some(truth.time);
-        let data = serde_json::to_vec(&scene3d::scene_update(&self.shapes, &truth, scene3d::FRAME_ID, log_time)).expect("JSON of a Value");
-        let id = match self.channel {
-            Some(id) => id,
-            None => {
-                let schema = w.add_schema(scene3d::SCENE_SCHEMA_NAME, "jsonschema", scene3d::SCENE_UPDATE_SCHEMA.as_bytes())?;
-                let id = w.add_channel(schema, scene3d::SCENE_TOPIC, "json", &BTreeMap::new())?;
-                self.channel = Some(id);
-                id
-            }
-        };
-        let header = mcap::records::MessageHeader { channel_id: id, sequence: self.written as u32, log_time, publish_time: log_time };
-        self.written += 1;
-        w.write_to_known_channel(&header, &data)
+        Some(serde_json::to_vec(&scene3d::scene_update(&self.shapes, &truth, scene3d::FRAME_ID, log_time)).expect("JSON of a Value"))
     }
 }

@@ -53,7 +53,7 @@ const ARROW_COLOUR: [f64; 4] = [0.90, 0.10, 0.10, 1.0];
 /// The rotation taking +x onto `direction` (any non-zero vector): an arrow's
 /// orientation. Antiparallel to x it is half a turn about z.
 pub fn arrow_orientation(direction: &Vector3<f64>) -> UnitQuaternion<f64> {
-    UnitQuaternion::rotation_between(&Vector3::x(), direction).unwrap_or_else(|| UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI))
+    strata_lwr_sim::scene::rotation_between(&Vector3::x(), direction)
 }
 
 /// The length of the arrow drawn for a force of `newtons`, m.

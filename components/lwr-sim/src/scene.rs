@@ -738,8 +738,8 @@ impl Grasp {
     }
 }
 
-/// The rotation taking `from` onto `to` (unit vectors), well defined when antiparallel.
-fn rotation_between(from: &Vector3<f64>, to: &Vector3<f64>) -> UnitQuaternion<f64> {
+/// The rotation taking `from` onto `to`, well defined when antiparallel.
+pub fn rotation_between(from: &Vector3<f64>, to: &Vector3<f64>) -> UnitQuaternion<f64> {
     UnitQuaternion::rotation_between(from, to).unwrap_or_else(|| {
         // Antiparallel: half a turn about any axis orthogonal to `from`.
         let ortho = if from.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
