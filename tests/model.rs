@@ -17,7 +17,7 @@ use strata_schemas::{Command, Model, Pose};
 const Q0: [f64; 7] = [0.0, 0.6, 0.0, -1.2, 0.0, 0.8, 0.0];
 
 /// What "not a Model" decodes to: its first two bytes read as the schema version.
-const TEXT_REASON: &str = "schema version 28526, expected 3";
+const TEXT_REASON: &str = "schema version 28526, expected 4";
 /// A Command served on the Model's key.
 const COMMAND_REASON: &str = "payload is a Command (2), expected a Model (7)";
 
@@ -141,7 +141,7 @@ fn only_garbage_fails_after_the_whole_timeout_naming_the_reasons_and_a_late_mode
     let waited = started.elapsed();
     assert!(waited >= Duration::from_millis(1500), "gave up after {waited:?}, before the timeout");
     assert!(message.starts_with("only undecodable replies on strata/lwr/model within 1.5 s ("), "{message}");
-    assert!(message.contains("none a Model of schema version 3"), "{message}");
+    assert!(message.contains("none a Model of schema version 4"), "{message}");
     assert!(message.contains(TEXT_REASON) && message.contains(COMMAND_REASON), "{message}");
     assert_eq!(message.matches(TEXT_REASON).count(), 1, "each reason once: {message}");
 

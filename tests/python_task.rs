@@ -118,7 +118,7 @@ fn the_python_task_skips_a_garbage_model_reply_and_starts_on_the_real_one() {
         .spawn()
         .unwrap_or_else(|e| panic!("cannot run python3 {script}: {e} (tests/run_all.sh installs it in .venv)"));
     let mut python = Python(python);
-    let skipped = "weak_joint_task: skipped a Model reply that does not decode: schema version 28526, expected 3";
+    let skipped = "weak_joint_task: skipped a Model reply that does not decode: schema version 28526, expected 4";
     let text = || std::fs::read_to_string(&log).unwrap_or_default();
     let deadline = std::time::Instant::now() + LONG;
     while !text().contains(skipped) {

@@ -153,6 +153,7 @@ fn from_constraint_takes_sigma_d_from_the_estimators_direction() {
         axis_point: [0.0; 3],
         axis_direction: [0.0; 3],
         radius: 0.0,
+        flags: 0,
     };
     let after = rec.until("a contribution with the constraint", LONG, |_, ev| {
         constraints.put(&c).unwrap();

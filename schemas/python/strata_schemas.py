@@ -1,4 +1,4 @@
-"""Pure-Python codec for Strata's wire format (schema version 3).
+"""Pure-Python codec for Strata's wire format (schema version 4).
 
 Standard library only; Python 3.9+. This module is an independent
 implementation of the byte-level spec in ``schemas/README.md``; the tests
@@ -41,7 +41,7 @@ __all__ = [
 ]
 
 #: Version of the wire format; the first two bytes (u16 LE) of every payload.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 #: Header bytes in front of every body: u16 version, u8 kind.
 HEADER_LEN = 3
 #: The most body bytes a decoder accounts for; larger lengths are refused.
@@ -417,6 +417,7 @@ class State:
     SETPOINT_LIMITED: ClassVar[int] = 16
     REFLEX: ClassVar[int] = 32
     LINK_DEGRADED: ClassVar[int] = 64
+    ENERGY_LIMITED: ClassVar[int] = 128
 
     seq: int = _w(_U64)
     time: float = _w(_F)
@@ -474,6 +475,9 @@ class Constraint:
     axis_point: List[float] = _w(_Array(_F, 3))
     axis_direction: List[float] = _w(_Array(_F, 3))
     radius: float = _w(_F)
+    flags: int = _w(_U32)
+
+    AT_END: ClassVar[int] = 1
 
 
 @dataclass

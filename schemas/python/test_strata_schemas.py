@@ -64,7 +64,7 @@ class GoldenFiles(unittest.TestCase):
     def test_command_layout_by_hand(self):
         data = ss.encode(small_command())
         want = (
-            struct.pack("<HB", 3, 2)
+            struct.pack("<HB", 4, 2)
             + struct.pack("<Q", 41)
             + struct.pack("<Qdd", 2, 0.25, -1.5)
             + struct.pack("<Qdd", 2, 0.0, -0.125)
@@ -97,12 +97,14 @@ class DecodeErrors(unittest.TestCase):
 
     def test_wrong_version(self):
         data = ss.encode(small_command())
-        # Version 1 (before TaskStatus.projected_rank) and 2 (before State.sent_ns and
-        # Command.combiner_id) are refused.
+        # Version 1 (before TaskStatus.projected_rank), 2 (before State.sent_ns and
+        # Command.combiner_id) and 3 (before Constraint.flags) are refused.
         msg = self.assertReason("wrong_version", ss.Command, b"\x01\x00" + data[2:])
-        self.assertIn("schema version 1, expected 3", msg)
+        self.assertIn("schema version 1, expected 4", msg)
         msg = self.assertReason("wrong_version", ss.Command, b"\x02\x00" + data[2:])
-        self.assertIn("schema version 2, expected 3", msg)
+        self.assertIn("schema version 2, expected 4", msg)
+        msg = self.assertReason("wrong_version", ss.Command, b"\x03\x00" + data[2:])
+        self.assertIn("schema version 3, expected 4", msg)
 
     def test_trailing_bytes(self):
         data = ss.encode(small_command())

@@ -249,7 +249,7 @@ mod tests {
     fn command_bytes_are_exactly_the_documented_layout() {
         let got = encode(&command());
         let want = concat!(
-            "0300",             // version 3, u16 LE
+            "0400",             // version 4, u16 LE
             "02",               // Kind::Command
             "0201000000000000", // seq u64 LE
             "0200000000000000", // q_v length, u64
@@ -283,16 +283,17 @@ mod tests {
             axis_point: [0.0; 3],
             axis_direction: [0.0; 3],
             radius: 0.0,
+            flags: 0,
         };
         let b = encode(&c);
-        assert_eq!(&b[..3], &[3, 0, 4]);
+        assert_eq!(&b[..3], &[4, 0, 4]);
         assert_eq!(&b[3..11], &1u64.to_le_bytes());
         // String: u64 byte count, then UTF-8 bytes.
         assert_eq!(&b[11..21], &[2, 0, 0, 0, 0, 0, 0, 0, 0xc3, 0xa9]);
         // Unit enum: u32 variant index.
         assert_eq!(&b[21..25], &[2, 0, 0, 0]);
-        // [f64; 3] ×3 and two f64, with no length prefixes.
-        assert_eq!(b.len(), 25 + 8 * (3 + 1 + 3 + 3 + 1));
+        // [f64; 3] ×3 and two f64, with no length prefixes, then the u32 flags.
+        assert_eq!(b.len(), 25 + 8 * (3 + 1 + 3 + 3 + 1) + 4);
 
         let m = Matrix { rows: 7, cols: 0x0100, data: vec![] };
         let body = bincode::serde::encode_to_vec(&m, encode_config()).unwrap();
@@ -306,11 +307,11 @@ mod tests {
         assert_eq!(decode::<Command>(&good[..2]), Err(DecodeError::MissingHeader { len: 2 }));
 
         // Version 1 (before TaskStatus.projected_rank), 2 (before State.sent_ns and
-        // Command.combiner_id) and a future version 4 are refused.
-        for version in [1, 2, 4] {
+        // Command.combiner_id), 3 (before Constraint.flags) and a future version 5 are refused.
+        for version in [1, 2, 3, 5] {
             let mut other = good.clone();
             other[0] = version;
-            assert_eq!(decode::<Command>(&other), Err(DecodeError::WrongVersion { found: version.into(), expected: 3 }));
+            assert_eq!(decode::<Command>(&other), Err(DecodeError::WrongVersion { found: version.into(), expected: 4 }));
         }
 
         let err = decode::<Contribution>(&good).unwrap_err();
@@ -387,6 +388,7 @@ mod tests {
             axis_point: [0.0; 3],
             axis_direction: [0.0; 3],
             radius: 0.0,
+            flags: 0,
         };
         let mut b = encode(&c);
         let at = HEADER_LEN + 8 + 8; // after seq and the empty string's prefix

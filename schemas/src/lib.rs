@@ -16,7 +16,7 @@
 //!
 //! let cmd = Command { seq: 7, q_v: vec![0.1, -0.2], qdot_v: vec![0.0, 0.5], combiner_id: "main".into() };
 //! let bytes = encode(&cmd);
-//! assert_eq!(&bytes[..3], &[3, 0, 2]); // version 3, Kind::Command
+//! assert_eq!(&bytes[..3], &[4, 0, 2]); // version 4, Kind::Command
 //! assert_eq!(decode::<Command>(&bytes).unwrap(), cmd);
 //! assert!(cmd.check(2).is_ok());
 //! ```
@@ -39,7 +39,7 @@ use serde::{Deserialize, Serialize};
 ///
 /// Bumped whenever the bytes of any message change meaning (see the versioning
 /// policy in `README.md`); a decoder refuses any other version.
-pub const SCHEMA_VERSION: u16 = 3;
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// Which message a payload carries: the third byte of every payload.
 ///

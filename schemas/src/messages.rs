@@ -158,7 +158,8 @@ pub struct State {
     pub jacobian_virtual: Matrix,
     /// Bit set of [`State::HOLD`], [`State::COMMAND_REJECTED`],
     /// [`State::TORQUE_SATURATED`], [`State::AT_JOINT_LIMIT`],
-    /// [`State::SETPOINT_LIMITED`], [`State::REFLEX`] and [`State::LINK_DEGRADED`]. Unassigned bits are sent as 0 and ignored by
+    /// [`State::SETPOINT_LIMITED`], [`State::REFLEX`], [`State::LINK_DEGRADED`] and
+    /// [`State::ENERGY_LIMITED`]. Unassigned bits are sent as 0 and ignored by
     /// receivers, so new flags need no version bump.
     pub flags: u32,
     /// The hardware's clock when it published this State: nanoseconds since the Unix
@@ -179,8 +180,9 @@ impl State {
     pub const TORQUE_SATURATED: u32 = 4;
     /// Flag: at least one joint is at its position limit.
     pub const AT_JOINT_LIMIT: u32 = 8;
-    /// Flag: the applied set point was limited to the hardware's q̇_v / q̈_v bounds (it
-    /// is not the q_v the last Command asked for).
+    /// Flag: the applied set point was limited to the hardware's q̇_v / q̈_v bounds or
+    /// its spring-energy bound (then [`State::ENERGY_LIMITED`] too): it is not the q_v the
+    /// last Command asked for.
     pub const SETPOINT_LIMITED: u32 = 16;
     /// Flag: the robot stopped itself (a real arm's reflex: a limit, a collision, lost
     /// packets); the State also says HOLD, and q_v is the measured q until it is recovered.
@@ -189,6 +191,11 @@ impl State {
     /// share of the last 100 set points that arrived in time is below the adapter's
     /// `link_degraded_below`, default 0.9).
     pub const LINK_DEGRADED: u32 = 64;
+    /// Flag: the hardware's bound on the energy ½ (q_v − q)ᵀ K (q_v − q) of its joint
+    /// impedance controller's spring pulled the applied set point towards q (an adapter
+    /// configured with one, e.g. `max_spring_energy_j` of strata lwr-sim); always with
+    /// [`State::SETPOINT_LIMITED`].
+    pub const ENERGY_LIMITED: u32 = 128;
 
     /// Whether every bit of `flag` is set in `flags`.
     pub fn has_flag(&self, flag: u32) -> bool {
@@ -267,6 +274,21 @@ pub struct Constraint {
     pub axis_direction: [f64; 3],
     /// For `Revolute`: distance from the axis to the tool (m). Zero otherwise.
     pub radius: f64,
+    /// Bit set of [`Constraint::AT_END`]. Unassigned bits are sent as 0 and ignored by
+    /// receivers, so new flags need no version bump.
+    pub flags: u32,
+}
+
+impl Constraint {
+    /// The mechanism has reached the end of its travel: it stopped while the pull along
+    /// `direction` rose (an end stop, or a spring it cannot be pulled past). A task that
+    /// pulls along `direction` should go to a holding force.
+    pub const AT_END: u32 = 1;
+
+    /// Whether [`Constraint::AT_END`] is set.
+    pub fn at_end(&self) -> bool {
+        self.flags & Constraint::AT_END != 0
+    }
 }
 
 /// One active task as the combiner saw it in a cycle (part of [`Status`]).

@@ -3,7 +3,8 @@
 //! Fed [`Combiner::alive`] (liveliness events), [`Combiner::contribution`] (every payload
 //! received on `strata/{robot}/tasks/{id}`) and [`Combiner::cycle`] (one State), it
 //! decides which tasks are live, refuses bad inputs, stacks and solves (eq. 26/27 with
-//! joint-limit locking and velocity limits), blends between task sets, integrates q_v and
+//! joint-limit locking, or the continuous handling of `limits = Smooth`, and velocity
+//! limits), blends between task sets, integrates q_v and
 //! returns the Command. The node around it only moves bytes and keeps time; two runs fed
 //! the same inputs in the same per-cycle grouping give bit-identical commands.
 //!
@@ -56,7 +57,7 @@
 use crate::refusals::RefusalCounts;
 use nalgebra::DVector;
 use std::collections::BTreeMap;
-use strata_core::hierarchy::{integrate, projected_ranks, LimitState, StackError, MAX_MAGNITUDE};
+use strata_core::hierarchy::{integrate, projected_ranks, LimitHandling, LimitState, StackError, MAX_MAGNITUDE};
 use strata_core::{solve, stack_levels, HierarchyOptions, JointLimits, Method, TaskRows};
 use strata_schemas::{Command, Contribution, Invalid, State, Status, TaskStatus};
 
@@ -75,8 +76,12 @@ pub struct Config {
     pub blend_s: f64,
     /// Damping of every pseudo-inverse (0: none).
     pub damping: f64,
-    /// A joint this close to a position limit (rad) counts as at it (section V-C).
+    /// A joint this close to a position limit (rad) counts as at it (section V-C; `Lock`
+    /// only).
     pub limit_margin: f64,
+    /// Lock a joint at its limit (section V-C, the default) or take it out of the
+    /// hierarchy smoothly inside a band ([`strata_core::joint_limits`]).
+    pub limits: LimitHandling,
     /// Most rows one task may contribute; 0 = 2n.
     pub max_rows: usize,
 }
@@ -107,6 +112,8 @@ pub const DEFAULT_MAX_STALL: u64 = 50;
 pub const DEFAULT_BLEND_S: f64 = 0.3;
 /// Default `damping`.
 pub const DEFAULT_DAMPING: f64 = 0.0;
+/// Default band of `limits = "smooth"` (rad): see docs/PAPER.md, V-C.
+pub const DEFAULT_LIMIT_BAND_RAD: f64 = 0.1;
 
 impl Default for Config {
     fn default() -> Self {
@@ -117,6 +124,7 @@ impl Default for Config {
             blend_s: DEFAULT_BLEND_S,
             damping: DEFAULT_DAMPING,
             limit_margin: 1e-3,
+            limits: LimitHandling::Lock,
             max_rows: 0,
         }
     }
@@ -501,7 +509,7 @@ impl Combiner {
         let levels =
             stack_levels(n, &rows).map_err(|e: StackError| format!("task {}: {} (a contribution passed the checks on arrival)", ids[e.task()], e.reason()))?;
         let options = HierarchyOptions { method: self.config.method, damping: self.config.damping, ..Default::default() };
-        let limits = LimitState { q_v, limits: &self.limits, margin: self.config.limit_margin };
+        let limits = LimitState { q_v, limits: &self.limits, margin: self.config.limit_margin, handling: self.config.limits };
         Ok(solve(&levels, n, &[], Some(limits), Some(&self.velocity), &options).qdot_v)
     }
 

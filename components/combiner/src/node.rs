@@ -24,13 +24,13 @@
 use crate::machine::{Combiner, Config};
 use std::time::{Duration, Instant};
 use strata_bus::{Liveliness, Publisher, Role};
-use strata_core::{Method, RobotModel};
+use strata_core::{LimitHandling, Method, RobotModel};
 use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older, Problem, RateLimitedLog};
 use strata_schemas::{Command, Contribution, State, Status};
 
 /// The defaults of the options a deploy file's `[combiner]` may set (the machine's
 /// [`Config::default`] is made of the same constants).
-pub use crate::machine::{DEFAULT_BLEND_S, DEFAULT_DAMPING, DEFAULT_MAX_AGE, DEFAULT_MAX_STALL};
+pub use crate::machine::{DEFAULT_BLEND_S, DEFAULT_DAMPING, DEFAULT_LIMIT_BAND_RAD, DEFAULT_MAX_AGE, DEFAULT_MAX_STALL};
 /// Status messages per second unless told otherwise.
 pub const DEFAULT_STATUS_HZ: f64 = 20.0;
 
@@ -77,6 +77,13 @@ pub struct Args {
     /// Damping of every pseudo-inverse (0: none).
     #[arg(long, default_value_t = DEFAULT_DAMPING)]
     pub damping: f64,
+    /// Joint limits: "lock" locks a joint at its limit (section V-C, the paper's; q̇_v
+    /// jumps), "smooth" takes it out of the hierarchy continuously inside a band.
+    #[arg(long, default_value = "lock", value_name = "HOW")]
+    pub limits: String,
+    /// Band of `--limits smooth` (rad) [default: 0.1]; refused with `--limits lock`.
+    #[arg(long, value_name = "RAD")]
+    pub limit_band_rad: Option<f64>,
     /// Status messages per second.
     #[arg(long, default_value_t = DEFAULT_STATUS_HZ)]
     pub status_hz: f64,
@@ -94,8 +101,16 @@ fn ns(d: Duration) -> u64 {
 
 /// What `strata combiner` refuses in its settings before it starts, keyed as a deploy
 /// file's `[combiner]` writes them (`blend_s` = `--blend-s`): the launcher checks a deploy
-/// file with it. Gives the method.
-pub fn check_settings(method: &str, blend_s: f64, damping: f64, status_hz: f64) -> Result<Method, Problem> {
+/// file with it. Gives the method and the joint-limit handling (`limits` "lock" or
+/// "smooth"; `limit_band_rad`, for "smooth" only, default [`DEFAULT_LIMIT_BAND_RAD`]).
+pub fn check_settings(
+    method: &str,
+    blend_s: f64,
+    damping: f64,
+    status_hz: f64,
+    limits: &str,
+    limit_band_rad: Option<f64>,
+) -> Result<(Method, LimitHandling), Problem> {
     let method: Method = method.parse().map_err(|e| Problem::new("method", e))?;
     if !(blend_s >= 0.0 && blend_s.is_finite()) {
         return Err(Problem::new("blend_s", format!("{blend_s} is not a non-negative number of seconds")));
@@ -106,12 +121,26 @@ pub fn check_settings(method: &str, blend_s: f64, damping: f64, status_hz: f64) 
     if !(status_hz >= 10.0 && status_hz.is_finite()) {
         return Err(Problem::new("status_hz", format!("{status_hz} is below 10 (Status at 10 Hz at least: docs/ARCHITECTURE.md §4)")));
     }
-    Ok(method)
+    let limits = match (limits, limit_band_rad) {
+        ("lock", None) => LimitHandling::Lock,
+        ("lock", Some(band)) => {
+            return Err(Problem::new("limit_band_rad", format!("{band}: a band applies to limits = \"smooth\" only (limits is \"lock\")")));
+        }
+        ("smooth", band) => {
+            let band = band.unwrap_or(DEFAULT_LIMIT_BAND_RAD);
+            if !(band > 0.0 && band.is_finite()) {
+                return Err(Problem::new("limit_band_rad", format!("{band} is not a positive number of radians")));
+            }
+            LimitHandling::Smooth { band }
+        }
+        (other, _) => return Err(Problem::new("limits", format!("unknown handling '{other}' (expected \"lock\" or \"smooth\")"))),
+    };
+    Ok((method, limits))
 }
 
 /// Runs the node until SIGINT/SIGTERM.
 pub fn run(args: Args) -> Result<(), Exit> {
-    let method = check_settings(&args.method, args.blend_s, args.damping, args.status_hz)
+    let (method, limits) = check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
         .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
@@ -129,6 +158,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         max_stall: args.max_stall,
         blend_s: args.blend_s,
         damping: args.damping,
+        limits,
         max_rows: args.max_rows,
         ..Config::default()
     };
@@ -182,11 +212,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
     })?;
     let statuses = shell.bus().publisher_for::<Status>(&shell.keys().status(), args.lockstep)?;
     eprintln!(
-        "strata combiner {}: {} joints at {} Hz, {:?}, max_age {}, max_stall {}, at most {} rows per task, blend {} s, {}",
+        "strata combiner {}: {} joints at {} Hz, {:?}, limits {:?}, max_age {}, max_stall {}, at most {} rows per task, blend {} s, {}",
         args.id,
         model.dof(),
         model_msg.rate_hz,
         method,
+        limits,
         args.max_age,
         args.max_stall,
         config.rows_limit(n),

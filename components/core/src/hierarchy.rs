@@ -1,5 +1,6 @@
 //! The strict task hierarchy of section V-B: recursive nullspace projection (eq. 26, the
-//! default, or eq. 27), joint-limit locking (section V-C) and velocity-limit scaling.
+//! default, or eq. 27), joint-limit locking (section V-C) or its continuous counterpart
+//! ([`crate::joint_limits`]), and velocity-limit scaling.
 //!
 //! The projector N([A_0 … A_{i−1}]ᵀ) of eq. 25 is never formed. Instead the solver keeps
 //! an orthonormal basis W of the row space of all higher levels, so that
@@ -7,6 +8,7 @@
 //! span. For eq. 27 that projected part is exactly (A_i N)ᵀ, whose decomposition gives
 //! both the pseudo-inverse and the new basis vectors.
 
+pub use crate::joint_limits::LimitHandling;
 use crate::linalg::{PseudoInverse, RankTolerance};
 use crate::model::JointLimits;
 use nalgebra::{DMatrix, DVector};
@@ -229,6 +231,10 @@ pub struct Solution {
     pub velocity_scale: f64,
     /// Joints held still (given, or locked at a limit), as a mask.
     pub locked: Vec<bool>,
+    /// How far each joint is taken out of the hierarchy: 1 for a joint in `locked`, 0 for a
+    /// free one, the activation h_j in between for a joint inside the band of
+    /// [`LimitHandling::Smooth`] ([`crate::joint_limits`]).
+    pub activation: Vec<f64>,
 }
 
 /// Eq. 26/27 over the free joints only: locked joints are removed from every A, which is
@@ -290,19 +296,24 @@ pub fn combine(levels: &[Level], locked: &[bool], options: &HierarchyOptions) ->
     (full, ranks)
 }
 
-/// Where the joints are, for joint-limit locking (section V-C).
+/// Where the joints are, for joint-limit handling (section V-C).
 #[derive(Debug, Clone, Copy)]
 pub struct LimitState<'a> {
     /// The virtual configuration q_v.
     pub q_v: &'a [f64],
     /// Position limits of each joint.
     pub limits: &'a [JointLimits],
-    /// A joint within this distance of a limit counts as at it (rad or m).
+    /// [`LimitHandling::Lock`]: a joint within this distance of a limit counts as at it
+    /// (rad or m). Not used by [`LimitHandling::Smooth`].
     pub margin: f64,
+    /// Lock (section V-C, the default) or the continuous handling.
+    pub handling: LimitHandling,
 }
 
-/// The full pipeline: combine (eq. 26/27), lock every joint that sits at a position limit
-/// and would move further out and combine again until none does (section V-C), then scale
+/// The full pipeline: combine (eq. 26/27); then, with [`LimitHandling::Lock`], lock every
+/// joint that sits at a position limit and would move further out and combine again until
+/// none does (section V-C), or, with [`LimitHandling::Smooth`], take the joints inside the
+/// band out of the hierarchy continuously ([`crate::joint_limits::smooth`]); then scale
 /// q̇_v down as a whole so that no joint exceeds its velocity limit.
 ///
 /// `locked` holds joints the caller wants still; `velocity_limits` (|q̇_v,j| ≤ v_j) is
@@ -320,26 +331,36 @@ pub fn solve(
         mask[j] = true;
     }
     let (mut qdot_v, mut ranks) = combine(levels, &mask, options);
-    if let Some(state) = joint_limits {
-        // Each pass locks at least one more joint, so this ends within n passes.
-        loop {
-            let mut changed = false;
-            for j in 0..n {
-                if mask[j] {
-                    continue;
-                }
-                let lim = state.limits[j];
-                let outward = (state.q_v[j] >= lim.upper - state.margin && qdot_v[j] > 0.0) || (state.q_v[j] <= lim.lower + state.margin && qdot_v[j] < 0.0);
-                if outward {
-                    mask[j] = true;
-                    changed = true;
-                }
-            }
-            if !changed {
-                break;
-            }
-            (qdot_v, ranks) = combine(levels, &mask, options);
+    let mut activation: Vec<f64> = mask.iter().map(|&l| if l { 1.0 } else { 0.0 }).collect();
+    match joint_limits {
+        Some(state @ LimitState { handling: LimitHandling::Smooth { band }, .. }) => {
+            let smoothed = crate::joint_limits::smooth(levels, &mask, (qdot_v, ranks), &state, band, options);
+            (qdot_v, ranks, activation, mask) = (smoothed.qdot_v, smoothed.ranks, smoothed.activation, smoothed.locked);
         }
+        Some(state) => {
+            // Each pass locks at least one more joint, so this ends within n passes.
+            loop {
+                let mut changed = false;
+                for j in 0..n {
+                    if mask[j] {
+                        continue;
+                    }
+                    let lim = state.limits[j];
+                    let outward =
+                        (state.q_v[j] >= lim.upper - state.margin && qdot_v[j] > 0.0) || (state.q_v[j] <= lim.lower + state.margin && qdot_v[j] < 0.0);
+                    if outward {
+                        mask[j] = true;
+                        activation[j] = 1.0;
+                        changed = true;
+                    }
+                }
+                if !changed {
+                    break;
+                }
+                (qdot_v, ranks) = combine(levels, &mask, options);
+            }
+        }
+        None => {}
     }
     let mut velocity_scale = 1.0_f64;
     if let Some(limits) = velocity_limits {
@@ -355,7 +376,7 @@ pub fn solve(
         .zip(ranks)
         .map(|(level, rank)| LevelReport { priority: level.priority, rows: level.a.nrows(), rank, residual: (&level.a * &qdot_v - &level.lambda).norm() })
         .collect();
-    Solution { qdot_v, levels, velocity_scale, locked: mask }
+    Solution { qdot_v, levels, velocity_scale, locked: mask, activation }
 }
 
 /// One Euler step q_v(k+1) = q_v(k) + Δt q̇_v(k), clamped to the position limits.

@@ -6,7 +6,7 @@ use common::{lwr, Rng};
 use nalgebra::{DMatrix, DVector};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
-use strata_core::hierarchy::{combine, projected_ranks, solve, stack_levels, LimitState, StackError};
+use strata_core::hierarchy::{combine, projected_ranks, solve, stack_levels, LimitHandling, LimitState, StackError};
 use strata_core::kinematics::{forward_kinematics, jacobian};
 use strata_core::linalg::{pinv, RankTolerance};
 use strata_core::{HierarchyOptions, Level, Method, TaskRows};
@@ -190,7 +190,7 @@ fn a_joint_at_its_limit_moving_outward_is_locked_and_the_others_take_over() {
     q_v[3] = limits[3].lower; // joint 4 at its lower limit
                               // A joint-position task pulling every joint down: joint 4 would go further out.
     let level = Level { priority: 1, a: DMatrix::identity(7, 7), lambda: DVector::from_element(7, -0.5) };
-    let state = LimitState { q_v: &q_v, limits: &limits, margin: 1e-6 };
+    let state = LimitState { q_v: &q_v, limits: &limits, margin: 1e-6, handling: LimitHandling::Lock };
     let solution = solve(std::slice::from_ref(&level), 7, &[], Some(state), None, &HierarchyOptions::default());
     assert!(solution.locked[3] && solution.locked.iter().filter(|&&l| l).count() == 1);
     assert_eq!(solution.qdot_v[3], 0.0);

@@ -13,6 +13,11 @@
 //! min_radius_m = 0.05                    # radii accepted for a revolute estimate
 //! max_radius_m = 3.0
 //! confidence_travel_m = 0.02             # confidence grows as 1 − exp(−travel/0.02 m)
+//! end_min_travel_m = 0.03                # end stops: no end before 3 cm of travel,
+//! end_stall_m = 0.002                    # then standing still within 2 mm
+//! end_stall_s = 0.5                      # for 0.5 s
+//! end_pull_n = 1.0                       # under a pull along d of ≥ 1 N that did not fall
+//! end_clear_m = 0.01                     # left when the handle moves on along d by 1 cm
 //! ```
 
 use crate::estimate::EstimatorConfig;
@@ -46,6 +51,11 @@ struct Raw {
     min_radius_m: V,
     max_radius_m: V,
     confidence_travel_m: V,
+    end_min_travel_m: V,
+    end_stall_m: V,
+    end_stall_s: V,
+    end_pull_n: V,
+    end_clear_m: V,
 }
 
 use strata_runtime::line_of;
@@ -85,7 +95,7 @@ impl Config {
             }
             spans.push(("initial_direction", v.span()));
         }
-        let fields: [(&'static str, &V, &mut f64); 8] = [
+        let fields: [(&'static str, &V, &mut f64); 13] = [
             ("initial_confidence", &raw.initial_confidence, &mut cfg.initial_confidence),
             ("sample_step_m", &raw.sample_step_m, &mut cfg.sample_step_m),
             ("window_m", &raw.window_m, &mut cfg.window_m),
@@ -94,6 +104,11 @@ impl Config {
             ("min_radius_m", &raw.min_radius_m, &mut cfg.min_radius_m),
             ("max_radius_m", &raw.max_radius_m, &mut cfg.max_radius_m),
             ("confidence_travel_m", &raw.confidence_travel_m, &mut cfg.confidence_travel_m),
+            ("end_min_travel_m", &raw.end_min_travel_m, &mut cfg.end_min_travel_m),
+            ("end_stall_m", &raw.end_stall_m, &mut cfg.end_stall_m),
+            ("end_stall_s", &raw.end_stall_s, &mut cfg.end_stall_s),
+            ("end_pull_n", &raw.end_pull_n, &mut cfg.end_pull_n),
+            ("end_clear_m", &raw.end_clear_m, &mut cfg.end_clear_m),
         ];
         for (key, v, slot) in fields {
             if let Some(v) = v {

@@ -172,6 +172,8 @@ pub struct Estimate {
     pub axis_point: Vector3<f64>,
     pub axis_direction: Vector3<f64>,
     pub radius: f64,
+    /// The mechanism stopped under a rising pull: the end of its travel ([`EndStop`]).
+    pub at_end: bool,
 }
 
 /// Tuning of the [`Estimator`]; lengths in m.
@@ -197,6 +199,18 @@ pub struct EstimatorConfig {
     pub max_radius_m: f64,
     /// Confidence grows as 1 − exp(−travelled/confidence_travel_m).
     pub confidence_travel_m: f64,
+    /// End stops ([`EndStop`]): path travelled before an end can be detected (the closed
+    /// position the mechanism starts from is not an end).
+    pub end_min_travel_m: f64,
+    /// The handle counts as standing still while it stays within this distance.
+    pub end_stall_m: f64,
+    /// How long it must stand still.
+    pub end_stall_s: f64,
+    /// The least pull along d (N) under which standing still counts; the pull must not
+    /// have fallen meanwhile.
+    pub end_pull_n: f64,
+    /// An end is left when the handle moves on along d by this much.
+    pub end_clear_m: f64,
 }
 
 impl Default for EstimatorConfig {
@@ -211,6 +225,11 @@ impl Default for EstimatorConfig {
             min_radius_m: 0.05,
             max_radius_m: 3.0,
             confidence_travel_m: 0.02,
+            end_min_travel_m: 0.03,
+            end_stall_m: 0.002,
+            end_stall_s: 0.5,
+            end_pull_n: 1.0,
+            end_clear_m: 0.01,
         }
     }
 }
@@ -233,6 +252,15 @@ impl EstimatorConfig {
         pos("min_radius_m", self.min_radius_m)?;
         pos("max_radius_m", self.max_radius_m)?;
         pos("confidence_travel_m", self.confidence_travel_m)?;
+        pos("end_min_travel_m", self.end_min_travel_m)?;
+        pos("end_stall_m", self.end_stall_m)?;
+        pos("end_clear_m", self.end_clear_m)?;
+        if !(self.end_stall_s.is_finite() && self.end_stall_s > 0.0) {
+            return Err(("end_stall_s", format!("{} is not a positive number of seconds", self.end_stall_s)));
+        }
+        if !(self.end_pull_n.is_finite() && self.end_pull_n > 0.0) {
+            return Err(("end_pull_n", format!("{} is not a positive force (N)", self.end_pull_n)));
+        }
         if self.window_m < 3.0 * self.sample_step_m {
             return Err(("window_m", format!("{} m holds fewer than 3 samples of sample_step_m = {} m", self.window_m, self.sample_step_m)));
         }
@@ -253,6 +281,7 @@ pub struct Estimator {
     /// Path length accepted since the start.
     travelled_m: f64,
     last: Estimate,
+    end: EndStop,
 }
 
 impl Estimator {
@@ -266,8 +295,9 @@ impl Estimator {
             axis_point: Vector3::zeros(),
             axis_direction: Vector3::zeros(),
             radius: 0.0,
+            at_end: false,
         };
-        Estimator { cfg, points: VecDeque::new(), path_m: 0.0, travelled_m: 0.0, last }
+        Estimator { cfg, points: VecDeque::new(), path_m: 0.0, travelled_m: 0.0, last, end: EndStop::default() }
     }
 
     /// The newest estimate.
@@ -278,6 +308,19 @@ impl Estimator {
     /// Path length accepted so far (m).
     pub fn travelled(&self) -> f64 {
         self.travelled_m
+    }
+
+    /// [`Estimator::update`], then the end-stop check ([`EndStop`]) with the time `t` (s)
+    /// and the pull `pull` the robot exerts on the handle (N, world; the model wrench
+    /// J^{T+} K (q_v − q) of identity (15)): the estimate with `at_end` set while the
+    /// mechanism is at the end of its travel.
+    pub fn observe(&mut self, t: f64, p: Vector3<f64>, pull: Vector3<f64>) -> &Estimate {
+        self.update(p);
+        if t.is_finite() && p.iter().all(|x| x.is_finite()) && pull.iter().all(|x| x.is_finite()) {
+            let along = pull.dot(&self.last.direction);
+            self.last.at_end = self.end.update(&self.cfg, t, p, along, self.last.direction, self.travelled_m);
+        }
+        &self.last
     }
 
     /// Takes the tool position `p` of one cycle and returns the estimate. A position
@@ -322,6 +365,7 @@ impl Estimator {
             axis_point: Vector3::zeros(),
             axis_direction: Vector3::zeros(),
             radius: 0.0,
+            at_end: false,
         };
         let mut rms = line.rms;
         if pts.len() >= 5 && line.rms > 3.0 * self.cfg.noise_m {
@@ -345,8 +389,51 @@ impl Estimator {
         let travel = 1.0 - (-self.travelled_m / self.cfg.confidence_travel_m).exp();
         let quality = 1.0 / (1.0 + (rms / (3.0 * self.cfg.noise_m)).powi(2));
         next.confidence = (travel * quality).clamp(0.0, 1.0);
+        next.at_end = self.last.at_end;
         self.last = next;
         &self.last
+    }
+}
+
+/// End-stop detection (beyond the paper, which pulls on at the end of the travel): the
+/// mechanism is at its end when, after `end_min_travel_m` of travel, the handle has
+/// stood still (within `end_stall_m` of where it stopped) for `end_stall_s` under a pull
+/// along d of at least `end_pull_n` that has not fallen since it stopped. A task that
+/// raises its pull while the handle is slow (a governed pull) moves a mechanism that
+/// yields (a spring, a stiff slide) on; one that does not yield to it, or to the most
+/// the task pulls with, is at its end. The end is left when the handle moves on along d
+/// by `end_clear_m`: the stop was stiction, not the end.
+#[derive(Debug, Clone, Default)]
+pub struct EndStop {
+    /// Where and when the handle last stopped, and the pull along d then.
+    stopped: Option<(f64, Vector3<f64>, f64)>,
+    /// Where the end was detected.
+    end: Option<Vector3<f64>>,
+}
+
+impl EndStop {
+    /// One cycle: time `t`, handle position `p`, pull `along` d (N), travel so far.
+    /// Returns whether the mechanism is at its end.
+    pub fn update(&mut self, cfg: &EstimatorConfig, t: f64, p: Vector3<f64>, along: f64, d: Vector3<f64>, travelled: f64) -> bool {
+        if let Some(end) = self.end {
+            if (p - end).dot(&d) > cfg.end_clear_m {
+                self.end = None;
+                self.stopped = Some((t, p, along));
+            }
+            return self.end.is_some();
+        }
+        match self.stopped {
+            Some((t0, p0, pull0)) if (p - p0).norm() <= cfg.end_stall_m => {
+                if along < pull0 - 0.5 * cfg.end_pull_n {
+                    // The pull fell: standing still under it proves nothing.
+                    self.stopped = Some((t, p, along));
+                } else if travelled >= cfg.end_min_travel_m && t - t0 >= cfg.end_stall_s && along >= cfg.end_pull_n {
+                    self.end = Some(p);
+                }
+            }
+            _ => self.stopped = Some((t, p, along)),
+        }
+        self.end.is_some()
     }
 }
 
@@ -536,5 +623,98 @@ mod tests {
         let bad = EstimatorConfig { window_m: 0.004, ..Default::default() };
         assert_eq!(bad.check().unwrap_err().0, "window_m");
         EstimatorConfig::default().check().unwrap();
+    }
+
+    /// A drawer along −x pulled open at 3 cm/s by a pull that rises while it is held: `stop_at`
+    /// m of travel, then held by its stop while the pull rises at 10 N/s to 25 N. One
+    /// position and pull per 2 ms cycle.
+    fn drawer_to_its_stop(stop_at: f64, cycles: usize) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
+        let d = Vector3::new(-1.0, 0.0, 0.0);
+        let p0 = Vector3::new(0.8, 0.0, 0.4);
+        let mut out = Vec::new();
+        let (mut x, mut pull) = (0.0_f64, 6.0_f64);
+        for k in 0..cycles {
+            let t = k as f64 * 0.002;
+            if x < stop_at {
+                x = (x + 0.03 * 0.002).min(stop_at);
+            } else {
+                pull = (pull + 10.0 * 0.002).min(25.0);
+            }
+            out.push((t, p0 + d * x, d * pull));
+        }
+        out
+    }
+
+    #[test]
+    fn a_mechanism_held_by_its_stop_under_a_pull_is_at_its_end() {
+        let mut e = Estimator::new(EstimatorConfig::default());
+        let path = drawer_to_its_stop(0.1, 5000);
+        let mut first_end = None;
+        for (k, (t, p, pull)) in path.iter().enumerate() {
+            if e.observe(*t, *p, *pull).at_end && first_end.is_none() {
+                first_end = Some(k);
+            }
+        }
+        // Moving at 3 cm/s, the stop is reached after 0.1 / 0.03 s = 1667 cycles; it takes
+        // end_stall_s = 0.5 s (250 cycles) within end_stall_m = 2 mm to say so, counted from
+        // the last point 2 mm before (at most 34 cycles of 0.06 mm before the stop).
+        let k = first_end.expect("the end is detected");
+        let stop = (0.1_f64 / (0.03 * 0.002)).ceil() as usize;
+        assert!(k + 34 >= stop + 250 && k <= stop + 251, "at the end from cycle {k}, the stop at {stop}");
+        assert!(e.estimate().at_end, "and stays");
+        // Moving on along d by end_clear_m leaves the end; moving back does not.
+        let (t, p, pull) = *path.last().unwrap();
+        let d = Vector3::new(-1.0, 0.0, 0.0);
+        assert!(e.observe(t + 0.1, p - d * 0.008, pull).at_end, "pushed back 8 mm: still at the end");
+        assert!(e.observe(t + 0.2, p + d * 0.009, pull).at_end, "9 mm on: still within end_clear_m");
+        assert!(!e.observe(t + 0.3, p + d * 0.011, pull).at_end, "11 mm on: it was not the end");
+    }
+
+    #[test]
+    fn no_end_before_the_travel_or_under_a_falling_or_no_pull() {
+        let cfg = EstimatorConfig::default();
+        // Stuck from the start (stiction, a locked door): never an end.
+        let mut e = Estimator::new(cfg.clone());
+        let p = Vector3::new(0.8, 0.0, 0.4);
+        for k in 0..3000 {
+            assert!(!e.observe(k as f64 * 0.002, p, Vector3::new(-(k as f64) * 0.02, 0.0, 0.0)).at_end);
+        }
+        // A stop after 1 cm (< end_min_travel_m = 3 cm): no end either.
+        let mut e = Estimator::new(cfg.clone());
+        assert!(drawer_to_its_stop(0.01, 3000).iter().all(|(t, p, f)| !e.observe(*t, *p, *f).at_end));
+        // Standing still after 10 cm under a pull that falls, or under none: no end.
+        for falling in [true, false] {
+            let mut e = Estimator::new(cfg.clone());
+            for (t, p, pull) in drawer_to_its_stop(0.1, 5000) {
+                // The stop is reached at t = 3.33 s; then the 6 N falling by 2.5 N/s, or 3 % of
+                // the pull (at most 0.75 N, below end_pull_n).
+                let f = if !falling {
+                    pull * 0.03
+                } else if t > 3.4 {
+                    pull.normalize() * (6.0 - 2.5 * (t - 3.4))
+                } else {
+                    pull
+                };
+                assert!(!e.observe(t, p, f).at_end, "t = {t}, falling = {falling}");
+            }
+        }
+        // A bad input changes nothing.
+        let mut e = Estimator::new(cfg);
+        let before = *e.estimate();
+        assert_eq!(*e.observe(f64::NAN, p, Vector3::zeros()), before);
+        assert_eq!(*e.observe(0.0, p, Vector3::new(f64::INFINITY, 0.0, 0.0)), Estimate { ..before });
+    }
+
+    #[test]
+    fn the_end_stop_settings_are_checked() {
+        for (bad, key) in [
+            (EstimatorConfig { end_stall_s: 0.0, ..Default::default() }, "end_stall_s"),
+            (EstimatorConfig { end_pull_n: -1.0, ..Default::default() }, "end_pull_n"),
+            (EstimatorConfig { end_stall_m: f64::NAN, ..Default::default() }, "end_stall_m"),
+            (EstimatorConfig { end_min_travel_m: 0.0, ..Default::default() }, "end_min_travel_m"),
+            (EstimatorConfig { end_clear_m: -0.01, ..Default::default() }, "end_clear_m"),
+        ] {
+            assert_eq!(bad.check().unwrap_err().0, key);
+        }
     }
 }

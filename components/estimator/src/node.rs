@@ -68,7 +68,23 @@ pub fn constraint(seq: u64, id: &str, e: &Estimate) -> Constraint {
         axis_point: a(e.axis_point),
         axis_direction: a(e.axis_direction),
         radius: e.radius,
+        flags: if e.at_end { Constraint::AT_END } else { 0 },
     }
+}
+
+/// The force the robot exerts at the tool by the IFC's deflection, world frame: the
+/// translational part of J^{T+} K (q_v − q) (identity 15), from the State's Jacobian (base
+/// frame). Zero when the State's sizes do not fit (the hardware checks them; this only
+/// keeps a malformed State from panicking).
+pub fn model_pull(s: &State, stiffness: &[f64], base: &nalgebra::Isometry3<f64>) -> Vector3<f64> {
+    let n = stiffness.len();
+    let j = &s.jacobian;
+    if s.q.len() != n || s.q_v.len() != n || j.rows != 6 || j.cols as usize != n || j.data.len() != 6 * n {
+        return Vector3::zeros();
+    }
+    let j = nalgebra::DMatrix::from_row_slice(6, n, &j.data);
+    let h = strata_core::tasks::model_wrench(&j, stiffness, &s.q_v, &s.q);
+    base.rotation * Vector3::new(h[0], h[1], h[2])
 }
 
 /// The estimator's side of the cycle: the state of its [`NodeShell`].
@@ -76,6 +92,9 @@ struct Responder {
     id: String,
     /// Robot base in the world.
     base: nalgebra::Isometry3<f64>,
+    /// The joint stiffness K of the hardware's impedance controller (its Model): the pull
+    /// on the handle is the model wrench J^{T+} K (q_v − q) (identity 15).
+    stiffness: Vec<f64>,
     estimator: Estimator,
     publisher: Publisher<Constraint>,
     /// The kind of the last estimate (its changes are logged).
@@ -98,9 +117,14 @@ impl Responder {
             return Ok(());
         }
         let (id, base, estimator, last_kind) = (&self.id, &self.base, &mut self.estimator, &mut self.last_kind);
+        let pull = model_pull(s, &self.stiffness, base);
         let answer = self.answered.answer(s.seq, || {
             let p = base * nalgebra::Point3::from(s.tool_pose.position);
-            let e = *estimator.update(p.coords);
+            let at_end = estimator.estimate().at_end;
+            let e = *estimator.observe(s.time, p.coords, pull);
+            if e.at_end != at_end {
+                eprintln!("strata estimator {id}: State {}: {}", s.seq, if e.at_end { "at the end of the travel" } else { "moving on from the end" });
+            }
             if e.kind != *last_kind {
                 eprintln!(
                     "strata estimator {id}: State {}: now {:?} (d = [{:.3}, {:.3}, {:.3}], confidence {:.2}{})",
@@ -142,6 +166,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let responder = Responder {
         id: id.clone(),
         base,
+        stiffness: model.stiffness.clone(),
         estimator: Estimator::new(cfg),
         publisher: bus.publisher_for::<Constraint>(&key, args.lockstep)?,
         last_kind: Kind::Unknown,
@@ -202,10 +227,13 @@ mod tests {
             axis_point: Vector3::new(1.0, 2.0, 3.0),
             axis_direction: Vector3::new(0.0, 0.0, 1.0),
             radius: 0.4,
+            at_end: true,
         };
         let c = constraint(17, "door", &e);
         assert_eq!((c.seq, c.estimator_id.as_str(), c.kind), (17, "door", ConstraintKind::Revolute));
         assert_eq!((c.direction, c.axis_point, c.axis_direction), ([0.0, 1.0, 0.0], [1.0, 2.0, 3.0], [0.0, 0.0, 1.0]));
         assert_eq!((c.confidence, c.radius), (0.75, 0.4));
+        assert_eq!(c.flags, Constraint::AT_END);
+        assert!(!constraint(18, "door", &Estimate { at_end: false, ..e }).at_end());
     }
 }

@@ -6,7 +6,9 @@
 //!
 //! - [`HardwareRules`] decides, tick by tick, which Command is applied, which are refused,
 //!   when the watchdog holds, and which flags the next State carries
-//!   (docs/ARCHITECTURE.md §2 and §7);
+//!   (docs/ARCHITECTURE.md §2 and §7), and, if the adapter sets one
+//!   ([`SpringEnergyBound`]), bounds the energy ½ (q_v − q)ᵀ K (q_v − q) of its
+//!   controller's spring;
 //! - [`TickSchedule`] keeps a realtime adapter's deadlines and restarts them from now after
 //!   a stall (docs/ARCHITECTURE.md §8).
 //!
@@ -30,6 +32,7 @@ mod rules;
 mod schedule;
 
 pub use rules::{
-    check_command, Applied, FollowEvent, HardwareRules, Refusal, RulesConfig, StateHeader, Verdict, WatchdogEvent, DEFAULT_MAX_LAG, DEFAULT_WATCHDOG,
+    check_command, check_max_spring_energy, spring_energy, Applied, FollowEvent, HardwareRules, Refusal, RulesConfig, SpringEnergyBound, StateHeader, Verdict,
+    WatchdogEvent, DEFAULT_MAX_LAG, DEFAULT_WATCHDOG,
 };
 pub use schedule::{LateStart, TickSchedule};

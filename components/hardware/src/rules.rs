@@ -44,6 +44,24 @@
 //! velocity (the combiner integrates q_v over the same time, so the next Command goes on
 //! from there): missed cycles under load leave the set point continuous.
 //!
+//! ## The spring's energy bound (optional)
+//!
+//! The joint impedance controller the set point feeds, τ = K (q_v − q) − D q̇ + g, stores
+//! E = ½ (q_v − q)ᵀ K (q_v − q) in its spring (K diagonal, the adapter's stiffness). An
+//! adapter may bound it ([`HardwareRules::with_energy_bound`], [`SpringEnergyBound`]):
+//! after every tick the q_v handed to the controller has E ≤ E_max against the q of the
+//! State published last (the q the controller samples for that tick). A set point with
+//! E > E_max is pulled towards q along (q_v − q), q_v' = q + √(E_max/E)·(q_v − q), so
+//! E(q_v') = E_max: the direction of the spring's pull is kept, its size is cut. The cap
+//! is applied to the tick's target before the velocity and acceleration bounds (so the
+//! set point approaches the capped target within them and stays continuous), and once
+//! more to what they give (so E ≤ E_max holds even when they could not reach it, or q
+//! moved away from a set point at rest: then the pull towards q may exceed the
+//! acceleration bound for that tick). A tick in which the bound changed the set point
+//! flags the next State ENERGY_LIMITED and SETPOINT_LIMITED (the combiner continues from
+//! State.q_v, so its q_v cannot wind up against the bound). Without a bound (the default)
+//! nothing of this runs.
+//!
 //! ## Watchdog
 //!
 //! Every tick that ends without a valid Command counts; after `watchdog` + 1 such ticks in
@@ -58,6 +76,65 @@ use strata_schemas::{Command, DecodeError, State};
 pub const DEFAULT_WATCHDOG: u32 = 5;
 /// How many ticks older than the newest State a Command may answer by default.
 pub const DEFAULT_MAX_LAG: u64 = 2;
+
+/// The energy ½ (q_v − q)ᵀ K (q_v − q) of the controller's spring, J, for a diagonal
+/// stiffness K (`stiffness`, N·m/rad, one per joint).
+pub fn spring_energy(stiffness: &[f64], q_v: &[f64], q: &[f64]) -> f64 {
+    0.5 * stiffness.iter().zip(q_v).zip(q).map(|((k, v), q)| k * (v - q) * (v - q)).sum::<f64>()
+}
+
+/// What an adapter's config refuses as a bound on the spring's energy, J: anything but a
+/// positive finite number (the message names the value; the caller adds its key).
+pub fn check_max_spring_energy(max_energy_j: f64) -> Result<(), String> {
+    if max_energy_j.is_finite() && max_energy_j > 0.0 {
+        Ok(())
+    } else {
+        Err(format!("{max_energy_j} is not a positive finite number of J (leave the key out for no bound)"))
+    }
+}
+
+/// A bound on the energy stored in the joint impedance controller's spring (see the
+/// module's docs, "The spring's energy bound").
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpringEnergyBound {
+    /// The controller's stiffness K per joint, N·m/rad (diagonal).
+    pub stiffness: Vec<f64>,
+    /// E_max, J: the largest ½ (q_v − q)ᵀ K (q_v − q) a tick applies.
+    pub max_energy_j: f64,
+}
+
+impl SpringEnergyBound {
+    /// The bound `max_energy_j` on the spring of stiffness `stiffness`; refused unless
+    /// E_max is a positive finite number and every K_i a finite number ≥ 0.
+    pub fn new(stiffness: Vec<f64>, max_energy_j: f64) -> Result<Self, String> {
+        check_max_spring_energy(max_energy_j)?;
+        if let Some((j, k)) = stiffness.iter().enumerate().find(|(_, k)| !(k.is_finite() && **k >= 0.0)) {
+            return Err(format!("stiffness entry {j}: {k} is not a finite number ≥ 0"));
+        }
+        Ok(SpringEnergyBound { stiffness, max_energy_j })
+    }
+
+    /// E of the spring between `q_v` and `q`, J.
+    pub fn energy(&self, q_v: &[f64], q: &[f64]) -> f64 {
+        spring_energy(&self.stiffness, q_v, q)
+    }
+
+    /// Pulls `q_v` towards `q` along (q_v − q) until E = E_max if E > E_max: q_v ← q +
+    /// √(E_max/E)·(q_v − q). Whether it did.
+    pub fn cap(&self, q_v: &mut [f64], q: &[f64]) -> bool {
+        let Some(s) = self.scale(q_v, q) else { return false };
+        for (v, q) in q_v.iter_mut().zip(q) {
+            *v = q + s * (*v - q);
+        }
+        true
+    }
+
+    /// The factor √(E_max/E) < 1 by which (q_v − q) must shrink, if E > E_max.
+    fn scale(&self, q_v: &[f64], q: &[f64]) -> Option<f64> {
+        let e = self.energy(q_v, q);
+        (e > self.max_energy_j).then(|| (self.max_energy_j / e).sqrt())
+    }
+}
 
 /// What the rules need to know of the robot and the adapter's config.
 #[derive(Debug, Clone, PartialEq)]
@@ -180,8 +257,8 @@ pub struct StateHeader {
     pub seq: u64,
     /// The seq of the Command whose q_v was applied last (`u64::MAX`: none yet).
     pub command_seq: u64,
-    /// HOLD, COMMAND_REJECTED, TORQUE_SATURATED, AT_JOINT_LIMIT, SETPOINT_LIMITED
-    /// ([`State`]'s bits).
+    /// HOLD, COMMAND_REJECTED, TORQUE_SATURATED, AT_JOINT_LIMIT, SETPOINT_LIMITED,
+    /// ENERGY_LIMITED ([`State`]'s bits).
     pub flags: u32,
 }
 
@@ -257,6 +334,14 @@ pub struct HardwareRules {
     refused_total: u64,
     /// A Command was refused since the last State.
     refused_since_state: bool,
+    /// The bound on the spring's energy, if any.
+    energy: Option<SpringEnergyBound>,
+    /// The joint positions of the State published last (q0 before the first).
+    q: Vec<f64>,
+    /// The energy bound changed the set point since the last State.
+    energy_limited_since_state: bool,
+    /// Ticks whose set point the energy bound changed so far.
+    energy_limited_total: u64,
 }
 
 impl HardwareRules {
@@ -275,7 +360,38 @@ impl HardwareRules {
             since_command: 0,
             refused_total: 0,
             refused_since_state: false,
+            energy: None,
+            q: q0.to_vec(),
+            energy_limited_since_state: false,
+            energy_limited_total: 0,
         }
+    }
+
+    /// These rules with a bound on the energy of the controller's spring (see the module's
+    /// docs); its stiffness must have one entry per joint.
+    ///
+    /// # Panics
+    /// If the bound's stiffness has another length than the robot's joints.
+    pub fn with_energy_bound(mut self, bound: SpringEnergyBound) -> Self {
+        self.set_energy_bound(Some(bound));
+        self
+    }
+
+    /// Sets (`Some`) or removes (`None`) the bound on the spring's energy from the next
+    /// end of a tick on.
+    ///
+    /// # Panics
+    /// If the bound's stiffness has another length than the robot's joints.
+    pub fn set_energy_bound(&mut self, bound: Option<SpringEnergyBound>) {
+        if let Some(b) = &bound {
+            assert_eq!(b.stiffness.len(), self.applied.len(), "the energy bound's stiffness needs one entry per joint");
+        }
+        self.energy = bound;
+    }
+
+    /// The bound on the spring's energy, if any.
+    pub fn energy_bound(&self) -> Option<&SpringEnergyBound> {
+        self.energy.as_ref()
     }
 
     /// The header of State(seq), about to be published for the tick whose joint positions
@@ -298,8 +414,15 @@ impl HardwareRules {
         if self.limited_since_state {
             flags |= State::SETPOINT_LIMITED;
         }
+        if self.energy_limited_since_state {
+            flags |= State::SETPOINT_LIMITED | State::ENERGY_LIMITED;
+        }
+        if q.len() == self.q.len() {
+            self.q.copy_from_slice(q);
+        }
         self.refused_since_state = false;
         self.limited_since_state = false;
+        self.energy_limited_since_state = false;
         StateHeader { seq: self.seq, command_seq: self.command_seq, flags }
     }
 
@@ -392,21 +515,50 @@ impl HardwareRules {
                 let resumed = self.holding().then_some(WatchdogEvent::Resumed { silent_ticks: self.since_command });
                 self.since_command = 0;
                 let late = (self.seq - cmd.seq) as f64 * self.config.period;
-                let target: Vec<f64> = if late > 0.0 { cmd.q_v.iter().zip(&cmd.qdot_v).map(|(q, v)| q + v * late).collect() } else { cmd.q_v };
-                if self.bounded_step(&target, &cmd.qdot_v) {
+                let mut target: Vec<f64> = if late > 0.0 { cmd.q_v.iter().zip(&cmd.qdot_v).map(|(q, v)| q + v * late).collect() } else { cmd.q_v };
+                let capped = self.energy.as_ref().is_some_and(|b| b.cap(&mut target, &self.q));
+                let bounded = self.bounded_step(&target, &cmd.qdot_v);
+                let capped = self.cap_applied() || capped;
+                if bounded || capped {
                     self.limited_since_state = true;
                     self.limited_total += 1;
+                }
+                if capped {
+                    self.energy_limited_since_state = true;
+                    self.energy_limited_total += 1;
                 }
                 resumed
             }
             None => {
                 self.since_command += 1;
                 self.coast();
+                if self.cap_applied() {
+                    self.limited_since_state = true;
+                    self.limited_total += 1;
+                    self.energy_limited_since_state = true;
+                    self.energy_limited_total += 1;
+                }
                 (self.since_command == self.config.watchdog + 1).then_some(WatchdogEvent::HoldStarted { watchdog: self.config.watchdog })
             }
         };
         self.seq += 1;
         Applied { q_v: &self.applied, watchdog }
+    }
+
+    /// The energy bound on the set point this tick applies: pulled towards the State's q
+    /// if its E is above E_max, and its velocity (the step over the tick) changed by as
+    /// much. Whether it was.
+    fn cap_applied(&mut self) -> bool {
+        let Some(s) = self.energy.as_ref().and_then(|b| b.scale(&self.applied, &self.q)) else { return false };
+        let dt = self.config.period;
+        for ((a, v), q) in self.applied.iter_mut().zip(self.velocity.iter_mut()).zip(&self.q) {
+            let capped = q + s * (*a - q);
+            if dt > 0.0 {
+                *v += (capped - *a) / dt;
+            }
+            *a = capped;
+        }
+        true
     }
 
     /// A tick without a Command: the set point goes on at its velocity while the watchdog
@@ -470,14 +622,29 @@ impl HardwareRules {
     /// State's q_v. The seq, the followed combiner, the counters and the watchdog go on.
     pub fn restart_at(&mut self, q: &[f64]) {
         self.applied.copy_from_slice(q);
+        self.q.copy_from_slice(q);
         self.velocity.iter_mut().for_each(|v| *v = 0.0);
         self.next = None;
         self.limited_since_state = true;
     }
 
-    /// Ticks whose set point was limited by the velocity or acceleration bounds so far.
+    /// Ticks whose set point was limited so far (flag SETPOINT_LIMITED): by the velocity
+    /// or acceleration bounds, or by the energy bound.
     pub fn limited_total(&self) -> u64 {
         self.limited_total
+    }
+
+    /// Ticks whose set point the energy bound changed so far (flag ENERGY_LIMITED; they
+    /// count in [`HardwareRules::limited_total`] too).
+    pub fn energy_limited_total(&self) -> u64 {
+        self.energy_limited_total
+    }
+
+    /// The energy of the controller's spring between the q_v applied in the current tick
+    /// and the q of the State published last, J; `None` without an energy bound (the
+    /// rules know no K then).
+    pub fn spring_energy(&self) -> Option<f64> {
+        self.energy.as_ref().map(|b| b.energy(&self.applied, &self.q))
     }
 
     /// Whether the adapter holds its q_v (more than `watchdog` ticks without a command).

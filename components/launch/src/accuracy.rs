@@ -22,6 +22,17 @@
 //!   positive contact force along base x (sum over objects, as `force_*`), and the share
 //!   of Truths with a positive force from then on.
 //! * `object_force_max_n`: per scene object, the largest ‖f‖ the robot exerted on it.
+//!   `object_force_max_20ms_n`: the largest mean of ‖f‖ over 20 ms of Truths (the
+//!   quasi-static force: a contact impulse of one tick, an impact or a stick-slip release,
+//!   counts with its share of the 20 ms).
+//! * `spring_energy_max_j`, `spring_energy_max_at_s`: the largest energy ½ (q_v − q)ᵀ K
+//!   (q_v − q) of the controller's spring over the run and the State's time, K the
+//!   stiffness of the set's hardware config (`[hardware.controller] stiffness`, a Franka
+//!   set's `stiffness`), q_v of State k against q of State k − 1 (the q the controller
+//!   sampled for the tick that applied that q_v; the State's own q for the first one).
+//!   `spring_energy_bound_j`: the hardware's `max_spring_energy_j` (null: no bound);
+//!   `energy_limited_ticks`: the States flagged ENERGY_LIMITED (one per tick the bound
+//!   changed the set point, in lockstep). Over the whole run.
 //!
 //! Position, orientation and q̇_v metrics start at the deploy file's `settle_s`.
 
@@ -87,6 +98,18 @@ pub struct Accuracy {
     after_contact_positive: u64,
     /// Largest force norm on each scene object, N.
     object_force_max: std::collections::BTreeMap<String, f64>,
+    /// Per scene object, the force norms of the last 20 ms and the largest mean over 20 ms.
+    object_force_20ms: std::collections::BTreeMap<String, WindowMean>,
+    /// The controller's stiffness K (from the set's hardware config), N·m/rad.
+    stiffness: Option<Vec<f64>>,
+    /// The hardware's `max_spring_energy_j`, J.
+    energy_bound: Option<f64>,
+    /// (seq, q) of the State seen last.
+    previous_q: Option<(u64, Vec<f64>)>,
+    /// The largest spring energy seen and the time of its State.
+    spring_energy_max: Option<(f64, f64)>,
+    /// States flagged ENERGY_LIMITED.
+    energy_limited: u64,
 }
 
 impl Accuracy {
@@ -94,11 +117,16 @@ impl Accuracy {
     /// `[hardware]` and the first (highest-priority) pose task, if any.
     pub fn new(set: &Deploy, duration_s: f64) -> Accuracy {
         let model = set.model.clone();
-        let base_inv = strata_lwr_sim::node::NodeConfig::parse(&set.hardware_text)
-            .ok()
+        let node = strata_lwr_sim::node::NodeConfig::parse(&set.hardware_text).ok();
+        let base_inv = node
+            .as_ref()
             .and_then(|c| c.sim_config().ok())
             .map(|c| c.base_pose.isometry().inverse())
             .unwrap_or_else(Isometry3::identity);
+        let (stiffness, energy_bound) = match &set.hardware {
+            crate::deploy::Hardware::Franka(c) => (Some(c.stiffness.clone()), None),
+            crate::deploy::Hardware::LwrSim => (node.as_ref().map(|c| c.controller.stiffness.clone()), node.as_ref().and_then(|c| c.max_spring_energy_j)),
+        };
         let mut reference: Option<(u32, PoseReference)> = None;
         for t in &set.tasks {
             // The deploy file was checked at load; a task that does not resolve has no σ_d.
@@ -138,6 +166,12 @@ impl Accuracy {
             after_contact_n: 0,
             after_contact_positive: 0,
             object_force_max: Default::default(),
+            object_force_20ms: Default::default(),
+            stiffness: stiffness.filter(|k| k.len() == set.model.dof()),
+            energy_bound,
+            previous_q: None,
+            spring_energy_max: None,
+            energy_limited: 0,
         }
     }
 
@@ -170,6 +204,7 @@ impl Accuracy {
             self.end_seq.get_or_insert(st.seq);
             return;
         }
+        self.spring_energy(st);
         for (q, l) in st.q.iter().zip(&self.limits) {
             let margin = (q - l.lower).min(l.upper - q);
             self.limit_margin = self.limit_margin.min(margin);
@@ -178,6 +213,33 @@ impl Accuracy {
         if self.pose_from_state && st.time >= self.settle_s - 1e-9 {
             // A real arm has no ground truth: its measured q through the URDF's kinematics.
             self.track_pose(st.time, &st.tool_pose.isometry());
+        }
+    }
+
+    /// The spring's energy of a State in the run: its q_v against the previous State's q
+    /// (its own for the first, or after a gap), and its ENERGY_LIMITED flag.
+    fn spring_energy(&mut self, st: &State) {
+        if st.flags & State::ENERGY_LIMITED != 0 {
+            self.energy_limited += 1;
+        }
+        let Some(k) = &self.stiffness else { return };
+        if st.q_v.len() != k.len() {
+            return;
+        }
+        let q = match &self.previous_q {
+            Some((seq, q)) if *seq + 1 == st.seq => q.as_slice(),
+            _ => st.q.as_slice(),
+        };
+        let e = 0.5 * k.iter().zip(&st.q_v).zip(q).map(|((k, v), q)| k * (v - q) * (v - q)).sum::<f64>();
+        if e.is_finite() && self.spring_energy_max.is_none_or(|(max, _)| e > max) {
+            self.spring_energy_max = Some((e, st.time));
+        }
+        match &mut self.previous_q {
+            Some((seq, q)) => {
+                *seq = st.seq;
+                q.clone_from(&st.q);
+            }
+            None => self.previous_q = Some((st.seq, st.q.clone())),
         }
     }
 
@@ -237,6 +299,10 @@ impl Accuracy {
             let n = c.force.iter().map(|v| v * v).sum::<f64>().sqrt();
             let e = self.object_force_max.entry(c.object.clone()).or_insert(0.0);
             *e = e.max(n);
+            self.object_force_20ms
+                .entry(c.object.clone())
+                .or_insert_with(|| WindowMean::new(0.02))
+                .add(t.time, n);
         }
         if settled {
             self.track_pose(t.time, &pose);
@@ -305,7 +371,40 @@ impl Accuracy {
             "first_contact_s": self.first_contact_s,
             "contact_fraction_after_first_contact": (self.after_contact_n > 0).then(|| self.after_contact_positive as f64 / self.after_contact_n as f64),
             "object_force_max_n": self.object_force_max,
+            "object_force_max_20ms_n": self.object_force_20ms.iter().filter_map(|(o, w)| Some((o.clone(), w.max?))).collect::<std::collections::BTreeMap<_, _>>(),
+            "spring_energy_max_j": self.spring_energy_max.map(|(e, _)| e),
+            "spring_energy_max_at_s": self.spring_energy_max.map(|(_, t)| t),
+            "spring_energy_bound_j": self.energy_bound,
+            "energy_limited_ticks": self.last_state_seq.map(|_| self.energy_limited),
         })
+    }
+}
+
+/// The largest mean of a sampled signal over a sliding window of `span` seconds: the
+/// samples of the last `span` s (those later than t − span), counted once the signal has
+/// been sampled for a whole span.
+struct WindowMean {
+    span: f64,
+    first: Option<f64>,
+    samples: std::collections::VecDeque<(f64, f64)>,
+    max: Option<f64>,
+}
+
+impl WindowMean {
+    fn new(span: f64) -> WindowMean {
+        WindowMean { span, first: None, samples: Default::default(), max: None }
+    }
+
+    fn add(&mut self, t: f64, x: f64) {
+        let first = *self.first.get_or_insert(t);
+        self.samples.push_back((t, x));
+        while self.samples.front().is_some_and(|(s, _)| *s <= t - self.span + 1e-9) {
+            self.samples.pop_front();
+        }
+        if t - first >= self.span - 1e-9 {
+            let mean = self.samples.iter().map(|(_, x)| x).sum::<f64>() / self.samples.len() as f64;
+            self.max = Some(self.max.map_or(mean, |m| m.max(mean)));
+        }
     }
 }
 
@@ -468,6 +567,75 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         assert!((m["qdot_v_max_jump"].as_f64().unwrap() - 0.05).abs() < 1e-12, "{m}");
         assert!((m["max_joint_limit_violation_rad"].as_f64().unwrap() - 0.01).abs() < 1e-9, "{m}");
         assert!((m["min_joint_limit_margin_rad"].as_f64().unwrap() + 0.01).abs() < 1e-9, "{m}");
+    }
+
+    /// The spring's energy: q_v of State k against q of State k − 1 (its own q after a
+    /// gap), with the stiffness of the set's `[hardware.controller]`; the bound as
+    /// configured; the States flagged ENERGY_LIMITED.
+    #[test]
+    fn the_spring_energy_and_the_energy_limited_states() {
+        let text = SET
+            .replace("[hardware.scene]", "max_spring_energy_j = 0.5\n[hardware.controller]\nstiffness = [100, 200, 300, 400, 500, 600, 700]\n[hardware.scene]");
+        let set = Deploy::parse("t.toml", &text).unwrap();
+        let mut a = Accuracy::new(&set, 4.0);
+        let mut s = state(0, 0.002, Q0);
+        a.on_state(&s);
+        // Joint 0's q_v 0.1 rad from the previous q (½·100·0.1² = 0.5 J), 0.05 from its own.
+        s = state(1, 0.004, Q0);
+        s.q_v[0] += 0.1;
+        s.q[0] += 0.05;
+        a.on_state(&s);
+        s = state(2, 0.006, Q0);
+        s.q_v[1] += 0.05; // ½·200·0.05² = 0.25 J
+        s.flags = State::SETPOINT_LIMITED | State::ENERGY_LIMITED;
+        a.on_state(&s);
+        s = state(3, 0.008, Q0);
+        s.flags = State::SETPOINT_LIMITED; // the velocity bounds: not counted
+        a.on_state(&s);
+        // After a gap its own q: ½·700·(0.1 − 0.05)² = 0.875 J, not 700·0.1²/2.
+        s = state(9, 0.020, Q0);
+        s.q_v[6] += 0.1;
+        s.q[6] += 0.05;
+        a.on_state(&s);
+        let m = a.json();
+        assert!((m["spring_energy_max_j"].as_f64().unwrap() - 0.875).abs() < 1e-12, "{m}");
+        assert_eq!(m["spring_energy_max_at_s"], 0.020);
+        assert_eq!(m["spring_energy_bound_j"], 0.5);
+        assert_eq!(m["energy_limited_ticks"], 1);
+        // No bound configured: null, and the default stiffness.
+        let mut b = Accuracy::new(&Deploy::parse("t.toml", SET).unwrap(), 4.0);
+        b.on_state(&state(0, 0.002, Q0));
+        let mut s = state(1, 0.004, Q0);
+        s.q_v[0] += 0.1;
+        b.on_state(&s);
+        let m = b.json();
+        assert!(m["spring_energy_bound_j"].is_null(), "{m}");
+        assert!((m["spring_energy_max_j"].as_f64().unwrap() - 2.0).abs() < 1e-12, "½·400·0.1²: {m}");
+    }
+
+    /// The 20 ms force: a one-tick impulse counts a tenth at 500 Hz, a held force fully.
+    #[test]
+    fn the_force_over_20_ms_leaves_out_one_tick_impulses() {
+        let mut a = Accuracy::new(&Deploy::parse("t.toml", SET).unwrap(), 4.0);
+        for k in 1..=400u64 {
+            let t = k as f64 * 0.002;
+            let f = match k {
+                50 => 100.0,       // an impact: one tick
+                250..=274 => 30.0, // held for 50 ms
+                _ => 0.0,
+            };
+            let p = Pose::from_isometry(&Isometry3::identity());
+            a.on_truth(&Truth {
+                seq: k,
+                time: t,
+                tool_pose: p,
+                contacts: vec![ContactTruth { object: "box".into(), force: [0.0, 0.0, -f], torque: [0.0; 3] }],
+                objects: vec![],
+            });
+        }
+        let m = a.json();
+        assert_eq!(m["object_force_max_n"]["box"], 100.0);
+        assert!((m["object_force_max_20ms_n"]["box"].as_f64().unwrap() - 30.0).abs() < 1e-12, "{m}");
     }
 
     /// Commands answering States past the duration (sent while the set is being stopped)

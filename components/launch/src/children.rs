@@ -180,6 +180,8 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
         ("--max-stall", set.max_stall.map(|v| v.to_string())),
         ("--damping", set.damping.map(|v| format!("{v:?}"))),
         ("--status-hz", set.status_hz.map(|v| format!("{v:?}"))),
+        ("--limits", set.limits.clone()),
+        ("--limit-band-rad", set.limit_band_rad.map(|v| format!("{v:?}"))),
     ];
     for (option, value) in given {
         if let Some(v) = value {

@@ -16,7 +16,8 @@
 //! method = "eq26"
 //! max_age = 2
 //! blend_s = 0.3
-//! # max_stall, damping, status_hz: as `strata combiner --max-stall` etc.
+//! limits = "lock"                # or "smooth" (with limit_band_rad = 0.1): joint limits
+//! # max_stall, damping, status_hz, limit_band_rad: as `strata combiner --max-stall` etc.
 //!
 //! [estimator]                    # optional; exactly a `strata estimator --config` file
 //! id = "door"
@@ -78,6 +79,10 @@ pub struct Deploy {
     pub max_stall: Option<u64>,
     pub damping: Option<f64>,
     pub status_hz: Option<f64>,
+    /// `limits` and `limit_band_rad` of `[combiner]`, when the file gives them (the
+    /// combiner's default "lock" otherwise).
+    pub limits: Option<String>,
+    pub limit_band_rad: Option<f64>,
     pub tasks: Vec<DeployTask>,
     /// σ_d along base x of the first wrench task acting on x (N), if any.
     pub force_target_n: Option<f64>,
@@ -230,6 +235,10 @@ struct RawCombiner {
     damping: Option<f64>,
     #[serde(default)]
     status_hz: Option<f64>,
+    #[serde(default)]
+    limits: Option<String>,
+    #[serde(default)]
+    limit_band_rad: Option<f64>,
 }
 
 use strata_runtime::line_of;
@@ -355,8 +364,15 @@ impl Deploy {
         let max_stall = cycles("max_stall", c.max_stall)?;
         let method = c.method.unwrap_or_else(|| "eq26".into());
         let blend_s = c.blend_s.unwrap_or(DEFAULT_BLEND_S);
-        check_settings(&method, blend_s, c.damping.unwrap_or(DEFAULT_DAMPING), c.status_hz.unwrap_or(DEFAULT_STATUS_HZ))
-            .map_err(|p| in_file(p.under("combiner")))?;
+        check_settings(
+            &method,
+            blend_s,
+            c.damping.unwrap_or(DEFAULT_DAMPING),
+            c.status_hz.unwrap_or(DEFAULT_STATUS_HZ),
+            c.limits.as_deref().unwrap_or("lock"),
+            c.limit_band_rad,
+        )
+        .map_err(|p| in_file(p.under("combiner")))?;
         let (hw, est, task_sections) = sections(text);
         let (hw_padded, mut hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
         let (robot, model, contact_scene, hardware) = if raw.hardware.get("kind").and_then(|k| k.as_str()) == Some("franka") {
@@ -443,6 +459,8 @@ impl Deploy {
             max_stall,
             damping: c.damping,
             status_hz: c.status_hz,
+            limits: c.limits,
+            limit_band_rad: c.limit_band_rad,
             tasks,
             force_target_n,
             contact_scene,
@@ -535,6 +553,9 @@ mod tests {
     fn every_value_a_component_refuses_is_refused_with_its_line_and_key() {
         let d = Deploy::parse("t.toml", FULL).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!((d.max_stall, d.damping, d.status_hz), (Some(25), Some(0.0), Some(20.0)));
+        assert_eq!((d.limits.as_deref(), d.limit_band_rad), (None, None), "the combiner's default: not passed on");
+        let smooth = Deploy::parse("t.toml", &FULL.replace("status_hz = 20", "status_hz = 20\nlimits = \"smooth\"\nlimit_band_rad = 0.15")).unwrap();
+        assert_eq!((smooth.limits.as_deref(), smooth.limit_band_rad), (Some("smooth"), Some(0.15)));
         let q0 = "q0 = [0.0, 0.1, 0.0, 1.0, 0.0, 0.2, 0.0]";
         let stiffness = "stiffness = [400, 400, 400, 400, 400, 400, 400]";
         let scene = "kind = \"flexible_surface\"\nstiffness_n_per_m = 2000";
@@ -587,6 +608,10 @@ mod tests {
             ("blend_s = 0.3", "blend_s = -0.1", "blend_s", "combiner.blend_s", "not a non-negative number"),
             ("damping = 0.0", "damping = -1.0", "damping = -1", "combiner.damping", "not a non-negative number"),
             ("status_hz = 20", "status_hz = 5", "status_hz", "combiner.status_hz", "below 10"),
+            ("status_hz = 20", "status_hz = 20\nlimits = \"sideways\"", "limits", "combiner.limits", "unknown handling 'sideways' (expected \"lock\" or \"smooth\")"),
+            ("status_hz = 20", "status_hz = 20\nlimits = \"smooth\"\nlimit_band_rad = 0", "limit_band_rad", "combiner.limit_band_rad", "0 is not a positive number of radians"),
+            ("status_hz = 20", "status_hz = 20\nlimits = \"smooth\"\nlimit_band_rad = nan", "limit_band_rad", "combiner.limit_band_rad", "NaN is not a positive number of radians"),
+            ("status_hz = 20", "status_hz = 20\nlimit_band_rad = 0.1", "limit_band_rad", "combiner.limit_band_rad", "applies to limits = \"smooth\" only"),
             // The tasks: a missing key is placed at the task's [[task]] header.
             ("type = \"wrench\"\n", "", "[[task]]", "task.w.type", "missing (required)"),
             ("id = \"w\"\n", "", "[[task]]", "task[0].id", "missing (required)"),

@@ -9,7 +9,10 @@
 //! - fig4 (Fig. 4): surface tracking with the circle at 0.05–0.4 Hz
 //!   (`task.circle.desired.terms`): the same errors against execution speed.
 //! - fig5 (Fig. 5): ‖q̇_v‖ over time for circle drawing with the joint-limit-violating
-//!   constrained stack against the relaxed one.
+//!   constrained stack against the relaxed one, and the constrained stack once more with
+//!   the continuous joint-limit handling (`combiner.limits=smooth`, "smooth").
+//! - mechanisms (beyond the paper): the door and drawer sets on a grid of mechanisms
+//!   they do not ship ([`crate::mechanism_grid`]).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -21,8 +24,8 @@ use crate::plot::{write_png, Chart, Line, SIZE};
 /// Options of `strata experiment`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Which figure: fig3 (stiffness sweep), fig4 (speed sweep), fig5 (‖q̇_v‖, constrained vs relaxed circle drawing).
-    #[arg(value_name = "FIG", value_parser = ["fig3", "fig4", "fig5"])]
+    /// Which figure: fig3 (stiffness sweep), fig4 (speed sweep), fig5 (‖q̇_v‖, constrained vs relaxed circle drawing, and constrained with smooth joint limits), mechanisms (the door and drawer sets on 30 mechanisms they do not ship).
+    #[arg(value_name = "FIG", value_parser = ["fig3", "fig4", "fig5", "mechanisms"])]
     pub fig: String,
     /// Output directory [default: out/experiments]; every run in DIR/<fig>/<point>/.
     #[arg(long, value_name = "DIR")]
@@ -44,15 +47,15 @@ pub const FIG3_K: [f64; 5] = [100.0, 200.0, 400.0, 800.0, 1600.0];
 pub const FIG4_HZ: [f64; 5] = [0.05, 0.1, 0.2, 0.3, 0.4];
 
 /// One point of a sweep: a `strata run` of `file` with `sets`.
-struct Point {
-    label: String,
-    x: f64,
-    file: PathBuf,
-    sets: Vec<String>,
-    out: PathBuf,
+pub(crate) struct Point {
+    pub(crate) label: String,
+    pub(crate) x: f64,
+    pub(crate) file: PathBuf,
+    pub(crate) sets: Vec<String>,
+    pub(crate) out: PathBuf,
 }
 
-fn repo_file(p: &str) -> PathBuf {
+pub(crate) fn repo_file(p: &str) -> PathBuf {
     // The deploy files live in the checkout; run from its root (README) or anywhere in
     // it: look upwards for deploy/.
     let mut dir = std::env::current_dir().unwrap_or_default();
@@ -68,7 +71,7 @@ fn repo_file(p: &str) -> PathBuf {
 }
 
 /// Runs every point, at most `jobs` at once; returns each point's metrics.json (or why not).
-fn run_points(points: &[Point], duration: Option<f64>, jobs: usize, fig: &str) -> Vec<Result<serde_json::Value, String>> {
+pub(crate) fn run_points(points: &[Point], duration: Option<f64>, jobs: usize, fig: &str) -> Vec<Result<serde_json::Value, String>> {
     let exe = std::env::current_exe().expect("the strata binary");
     let mut results: Vec<Option<Result<serde_json::Value, String>>> = (0..points.len()).map(|_| None).collect();
     let mut running: Vec<(usize, std::process::Child)> = Vec::new();
@@ -181,6 +184,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
         }
     }
     let fig = args.fig.as_str();
+    if fig == "mechanisms" {
+        if !args.values.is_empty() {
+            return Err(Exit::Input("mechanisms: --values does not apply (the grid is fixed; see docs/ARCHITECTURE.md)".into()));
+        }
+        return crate::mechanism_grid::run(&out, args.duration, jobs);
+    }
     let dir = out.join(fig);
     let surface = repo_file("deploy/surface_tracking.toml");
     let points: Vec<Point> = match fig {
@@ -209,14 +218,17 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 .collect()
         }
         _ => {
-            let files = [("constrained", "deploy/circle_drawing_constrained.toml"), ("relaxed", "deploy/circle_drawing.toml")];
+            // "smooth": the constrained set with the continuous joint-limit handling.
+            let constrained = "deploy/circle_drawing_constrained.toml";
+            let files: [(&str, &str, &[&str]); 3] =
+                [("constrained", constrained, &[]), ("relaxed", "deploy/circle_drawing.toml", &[]), ("smooth", constrained, &["combiner.limits=smooth"])];
             let mut v = Vec::new();
-            for (i, (label, f)) in files.iter().enumerate() {
+            for (i, (label, f, sets)) in files.iter().enumerate() {
                 let file = repo_file(f);
                 if !file.exists() {
                     return Err(Exit::Input(format!("fig5: {f} not found (run from the checkout)")));
                 }
-                v.push(Point { label: (*label).into(), x: i as f64, file, sets: vec![], out: dir.join(label) });
+                v.push(Point { label: (*label).into(), x: i as f64, file, sets: sets.iter().map(|s| s.to_string()).collect(), out: dir.join(label) });
             }
             v
         }
@@ -243,7 +255,13 @@ pub fn run(args: Args) -> Result<(), Exit> {
             row["set"] = serde_json::json!(p.label);
         }
     }
-    let csv = if fig == "fig5" { csv.replacen("\n0,", "\nconstrained,", 1).replacen("\n1,", "\nrelaxed,", 1) } else { csv };
+    let csv = if fig == "fig5" {
+        csv.replacen("\n0,", "\nconstrained,", 1)
+            .replacen("\n1,", "\nrelaxed,", 1)
+            .replacen("\n2,", "\nsmooth,", 1)
+    } else {
+        csv
+    };
     let charts = match fig {
         "fig3" => vec![
             sweep_chart(&points, &results, "force_rms_error_n", 1.0, ["Fig. 3: force RMS error vs joint stiffness", "K (Nm/rad)", "force RMS error (N)"], true),
@@ -276,7 +294,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         ],
         _ => {
             let lines = points.iter().map(|p| Line::new(&p.label, read_series(&p.out.join("qdot_v.csv")))).collect();
-            vec![Chart::new("Fig. 5: ‖q̇_v‖, constrained vs relaxed circle drawing", "time (s)", "‖q̇_v‖ (rad/s)", lines)]
+            vec![Chart::new("Fig. 5: ‖q̇_v‖, constrained (lock, smooth limits) vs relaxed circle drawing", "time (s)", "‖q̇_v‖ (rad/s)", lines)]
         }
     };
     let png = out.join(format!("{fig}.png"));

@@ -30,6 +30,7 @@ pub mod deploy;
 pub mod experiment;
 pub mod franka;
 pub mod mechanism;
+pub mod mechanism_grid;
 pub mod metrics;
 pub mod monitor;
 pub mod overrides;

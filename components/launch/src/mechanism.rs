@@ -38,6 +38,8 @@ pub struct Tracker {
     duration: f64,
     truth: BTreeMap<u64, Sample>,
     estimates: BTreeMap<u64, [f64; 3]>,
+    /// The first State seq whose Constraint said the mechanism is at its end.
+    at_end: Option<u64>,
     limit_states: BTreeMap<u64, bool>,
 }
 
@@ -84,6 +86,7 @@ impl Tracker {
             duration,
             truth: BTreeMap::new(),
             estimates: BTreeMap::new(),
+            at_end: None,
             limit_states: BTreeMap::new(),
         }))
     }
@@ -97,6 +100,9 @@ impl Tracker {
     fn on_constraint(&mut self, c: &Constraint) {
         if Some(&c.estimator_id) == self.estimator.as_ref() {
             self.estimates.insert(c.seq, c.direction);
+            if c.at_end() && self.at_end.is_none_or(|s| c.seq < s) {
+                self.at_end = Some(c.seq);
+            }
         }
     }
 
@@ -160,6 +166,9 @@ impl Tracker {
         put("internal_force_rms_n".into(), serde_json::json!(rms(&internal)));
         put("internal_force_max_n".into(), serde_json::json!(max(&internal)));
         put("grasp_force_max_n".into(), serde_json::json!(max(&grasp)));
+        // When the estimator first said "at the end of the travel" (Constraint::AT_END).
+        let at_end_s = self.at_end.and_then(|seq| self.truth.get(&seq)).map(|s| s.time);
+        put("at_end_s".into(), serde_json::json!(at_end_s));
         put("at_joint_limit_cycles".into(), serde_json::json!(self.limit_states.values().filter(|b| **b).count()));
         m
     }

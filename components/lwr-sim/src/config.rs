@@ -48,6 +48,12 @@ pub struct NodeConfig {
     /// joint (default 100).
     #[serde(default = "default_max_qddot_v")]
     pub max_qddot_v: PerJoint,
+    /// Bound on the energy E = ½ (q_v − q)ᵀ K (q_v − q) stored in the controller's spring,
+    /// J (K = `[controller] stiffness`): a set point with more is pulled towards q along
+    /// (q_v − q) until E = this, and flagged ENERGY_LIMITED and SETPOINT_LIMITED
+    /// (strata-hardware's `SpringEnergyBound`). Default: none.
+    #[serde(default)]
+    pub max_spring_energy_j: Option<f64>,
     /// The built-in controller and the plant ([`SimConfig`]; its scene comes from
     /// `[scene]`).
     #[serde(default)]
@@ -81,6 +87,7 @@ impl Default for NodeConfig {
             max_lag: default_max_lag(),
             max_qdot_v: None,
             max_qddot_v: default_max_qddot_v(),
+            max_spring_energy_j: None,
             controller: SimConfig::default(),
             scene: crate::SceneConfig::default(),
         }
@@ -136,6 +143,9 @@ impl NodeConfig {
                 return Err(Problem::new(key, format!("{which}{v} is not a positive finite bound")));
             }
         }
+        if let Some(e) = self.max_spring_energy_j {
+            strata_hardware::check_max_spring_energy(e).map_err(|reason| Problem::new("max_spring_energy_j", reason))?;
+        }
         let mount = sim.base_pose.isometry();
         let tool = mount * strata_core::kinematics::pose(model, &q0, model.tip);
         sim.scene.check_start(&mount, &tool).map_err(|p| p.under("scene"))
@@ -178,6 +188,16 @@ impl NodeConfig {
                 Ok(RobotDescription { urdf, source: path.display().to_string(), tool_link: self.tool_link.clone() })
             }
         }
+    }
+
+    /// The rules' bound on the spring's energy (`max_spring_energy_j` with the
+    /// controller's stiffness), if one is set; the error names the key.
+    pub fn energy_bound(&self) -> Result<Option<strata_hardware::SpringEnergyBound>, Problem> {
+        self.max_spring_energy_j
+            .map(|e| {
+                strata_hardware::SpringEnergyBound::new(self.controller.stiffness.clone(), e).map_err(|reason| Problem::new("max_spring_energy_j", reason))
+            })
+            .transpose()
     }
 
     /// The simulator configuration: `[controller]` with `[scene]` as its scene. Parsing
@@ -242,6 +262,26 @@ mod tests {
         assert_eq!(check("[controller]\nstiffness = [1.0]\n").key, "controller.stiffness");
         assert_eq!(check("[scene]\nkind = \"table\"\nthickness = 0\n").key, "scene.thickness");
         assert_eq!(check("[controller.scene]\nkind = \"table\"\n").key, "controller.scene");
+    }
+
+    /// The spring-energy bound: off by default, a positive finite number of J, refused
+    /// otherwise with the key and the value.
+    #[test]
+    fn the_spring_energy_bound_is_checked_and_takes_the_controllers_stiffness() {
+        assert_eq!(NodeConfig::default().energy_bound().unwrap(), None);
+        let check = |text: &str| NodeConfig::parse(text).unwrap().check(&lwr());
+        for bad in ["-1.0", "0.0", "nan", "inf"] {
+            let p = check(&format!("max_spring_energy_j = {bad}\n")).unwrap_err();
+            assert_eq!(p.key, "max_spring_energy_j", "{bad}: {p}");
+            let shown = bad.parse::<f64>().unwrap().to_string();
+            assert!(p.reason.contains(&shown), "{bad}: the value is named: {p}");
+        }
+        let e = NodeConfig::parse("max_spring_energy_j = \"a lot\"\n").unwrap_err();
+        assert_eq!(e.key, "max_spring_energy_j", "{e}");
+        let config = NodeConfig::parse("max_spring_energy_j = 0.5\n[controller]\nstiffness = [100, 200, 300, 400, 500, 600, 700]\n").unwrap();
+        config.check(&lwr()).unwrap();
+        let bound = config.energy_bound().unwrap().unwrap();
+        assert_eq!((bound.max_energy_j, bound.stiffness), (0.5, vec![100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0]));
     }
 
     /// deploy/scripts/ start the hardware with these.

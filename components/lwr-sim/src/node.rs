@@ -196,6 +196,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
         period,
     };
     let mut rules = HardwareRules::new(rules_config, &q0);
+    if let Some(bound) = config.energy_bound().map_err(|e| Exit::Input(format!("{source}: {e}")))? {
+        eprintln!("strata lwr-sim: the spring's energy ½ (q_v − q)ᵀ K (q_v − q) is bounded to {} J", bound.max_energy_j);
+        rules.set_energy_bound(Some(bound));
+    }
     let ticks_total = args.duration.map(|d| (d / period).round() as u64);
     let mut schedule = TickSchedule::new(Instant::now(), Duration::from_secs_f64(period));
     // Each kind of refusal is logged once, then summed up once a second at most.
@@ -270,11 +274,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
         last = sim.step(applied.q_v);
     }
     eprintln!(
-        "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; {} ticks with the set point limited; the schedule restarted {} times",
+        "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; {} ticks with the set point limited{}; the schedule restarted {} times",
         rules.seq(),
         last.time,
         rules.refused_total(),
         rules.limited_total(),
+        match rules.energy_bound() {
+            Some(_) => format!(" ({} of them by the spring's energy bound)", rules.energy_limited_total()),
+            None => String::new(),
+        },
         schedule.restarts()
     );
     Ok(())

@@ -26,12 +26,17 @@
 //! A wrench task may instead take its σ_d from a constraint estimator (Table VI):
 //! `from_constraint = { estimator = "door", magnitude = 10.0 }` gives σ_d = magnitude·d
 //! in the force rows of the full wrench (moments 0), projected by Sᵀ; σ_d = 0 until the
-//! first Constraint arrives.
+//! first Constraint arrives. With `speed_m_per_s` the pull is governed instead
+//! ([`crate::pull`]): `from_constraint = { estimator = "door", magnitude = 25.0,
+//! speed_m_per_s = 0.03, holding_n = 2.0, rate_n_per_s = 10.0 }` opens at 3 cm/s with at
+//! most 25 N, starting from and holding with at least 2 N, the pull changing by at most
+//! 10 N/s (`holding_n` and `rate_n_per_s` have these defaults).
 //!
 //! Parsing has two steps: [`RawConfig::parse`] needs only the text (syntax, types, names),
 //! [`RawConfig::resolve`] needs the robot model (frame names, dimensions, and
 //! [`TaskSpec::check`]). Every error names the file, the line and the key.
 
+use crate::pull::PullSettings;
 use nalgebra::{DMatrix, DVector};
 use serde::Deserialize;
 use std::ops::Range;
@@ -45,15 +50,22 @@ pub use strata_runtime::ConfigError;
 pub struct FromConstraint {
     /// The estimator id: the task listens on strata/{robot}/constraint/{estimator}.
     pub estimator: String,
-    /// σ_d = magnitude · d (N).
+    /// σ_d = magnitude · d (N): the constant pull of Table VI, or, governed, the largest.
     pub magnitude: f64,
+    /// With `speed_m_per_s`: the pull is governed to open at that speed
+    /// ([`crate::pull::PullGovernor`]); without, it is the constant `magnitude`.
+    pub pull: Option<PullSettings>,
 }
 
+/// Default `holding_n` of a governed pull (N).
+pub const DEFAULT_HOLDING_N: f64 = 2.0;
+/// Default `rate_n_per_s` of a governed pull (N/s).
+pub const DEFAULT_RATE_N_PER_S: f64 = 10.0;
+
 impl FromConstraint {
-    /// The full-space σ_d [magnitude·d; 0, 0, 0] for a direction d.
-    pub fn desired(&self, direction: [f64; 3]) -> DVector<f64> {
-        let m = self.magnitude;
-        DVector::from_column_slice(&[m * direction[0], m * direction[1], m * direction[2], 0.0, 0.0, 0.0])
+    /// The full-space σ_d [f·d; 0, 0, 0] for a direction d and a pull f (N).
+    pub fn desired(&self, direction: [f64; 3], pull: f64) -> DVector<f64> {
+        DVector::from_column_slice(&[pull * direction[0], pull * direction[1], pull * direction[2], 0.0, 0.0, 0.0])
     }
 }
 
@@ -108,6 +120,9 @@ struct RawDesired {
 struct RawFromConstraint {
     estimator: V,
     magnitude: V,
+    speed_m_per_s: V,
+    holding_n: V,
+    rate_n_per_s: V,
 }
 
 /// The task types of Table I.
@@ -149,6 +164,43 @@ fn type_name(v: &Value) -> &'static str {
 }
 
 impl RawConfig {
+    /// The governed pull of `from_constraint`, if `speed_m_per_s` asks for it.
+    fn pull_settings(&self, fc: &RawFromConstraint, magnitude: f64) -> Result<Option<PullSettings>, ConfigError> {
+        let value = |v: &V, key: &str| -> Result<Option<(f64, Range<usize>)>, ConfigError> {
+            match v {
+                None => Ok(None),
+                Some(v) => match number(v.get_ref()) {
+                    Some(x) if x.is_finite() => Ok(Some((x, v.span()))),
+                    _ => Err(self.error(Some(v.span()), &format!("from_constraint.{key}"), format!("{} is not a finite number", show(v.get_ref())))),
+                },
+            }
+        };
+        let speed = value(&fc.speed_m_per_s, "speed_m_per_s")?;
+        let holding = value(&fc.holding_n, "holding_n")?;
+        let rate = value(&fc.rate_n_per_s, "rate_n_per_s")?;
+        let Some((speed, speed_span)) = speed else {
+            if let Some((key, span)) = [("holding_n", &holding), ("rate_n_per_s", &rate)]
+                .iter()
+                .find_map(|(k, v)| v.as_ref().map(|(_, s)| (*k, s.clone())))
+            {
+                return Err(self.error(Some(span), &format!("from_constraint.{key}"), "only with speed_m_per_s (a governed pull)"));
+            }
+            return Ok(None);
+        };
+        if speed <= 0.0 {
+            return Err(self.error(Some(speed_span), "from_constraint.speed_m_per_s", format!("{speed} is not a positive speed (m/s)")));
+        }
+        let (holding_n, holding_span) = holding.unwrap_or((DEFAULT_HOLDING_N, speed_span.clone()));
+        if !(0.0..magnitude).contains(&holding_n) {
+            return Err(self.error(Some(holding_span), "from_constraint.holding_n", format!("{holding_n} N is not in [0, magnitude = {magnitude} N)")));
+        }
+        let (rate_n_per_s, rate_span) = rate.unwrap_or((DEFAULT_RATE_N_PER_S, speed_span));
+        if rate_n_per_s <= 0.0 {
+            return Err(self.error(Some(rate_span), "from_constraint.rate_n_per_s", format!("{rate_n_per_s} is not a positive rate (N/s)")));
+        }
+        Ok(Some(PullSettings { max_n: magnitude, speed_m_per_s: speed, holding_n, rate_n_per_s }))
+    }
+
     fn error(&self, span: Option<Range<usize>>, key: &str, message: impl Into<String>) -> ConfigError {
         ConfigError { file: self.file.clone(), line: span.map(|s| line_of(&self.text, s.start)), key: key.into(), message: message.into() }
     }
@@ -306,7 +358,8 @@ impl RawConfig {
                     },
                     None => return Err(self.error(Some(fc.span()), "from_constraint.magnitude", "missing (required)")),
                 };
-                let from = FromConstraint { estimator, magnitude };
+                let pull = self.pull_settings(fc_ref, magnitude)?;
+                let from = FromConstraint { estimator, magnitude, pull };
                 // Until the first Constraint: σ_d = 0 (no force).
                 (Trajectory::constant(DVector::zeros(6)), DesiredIn::Full, Some(from))
             }

@@ -6,5 +6,6 @@
 
 pub mod config;
 pub mod node;
+pub mod pull;
 
 pub use config::{ConfigError, FromConstraint, RawConfig, TaskConfig};

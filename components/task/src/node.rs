@@ -91,6 +91,8 @@ struct Constraints {
     max_age: u64,
     /// World to robot base.
     to_base: nalgebra::UnitQuaternion<f64>,
+    /// The governed pull, when the task file asks for one.
+    governor: Option<crate::pull::PullGovernor>,
 }
 
 impl Constraints {
@@ -112,21 +114,56 @@ impl Constraints {
         self.received.back().is_some_and(|c| c.seq >= seq)
     }
 
-    /// σ_d (full space) for State `seq`, and where it came from.
-    fn desired(&self, seq: u64) -> (nalgebra::DVector<f64>, Source) {
-        let zero = nalgebra::DVector::zeros(6);
+    /// The direction d (robot base frame) and the at-end flag of the Constraint for State
+    /// `seq`, and where they came from (`None`: σ_d = 0).
+    fn direction(&self, seq: u64) -> (Option<(nalgebra::Vector3<f64>, bool)>, Source) {
         if self.alive == Some(false) {
-            return (zero, Source::Fallback("the estimator is gone"));
+            return (None, Source::Fallback("the estimator is gone"));
         }
         let Some(c) = self.received.iter().rev().find(|c| c.seq <= seq).or(self.received.front()) else {
-            return (zero, Source::Fallback("no Constraint yet"));
+            return (None, Source::Fallback("no Constraint yet"));
         };
         if seq > c.seq + self.max_age {
-            return (zero, Source::Fallback("the newest Constraint is stale"));
+            return (None, Source::Fallback("the newest Constraint is stale"));
         }
-        let d = self.to_base * nalgebra::Vector3::from(c.direction);
-        (self.from.desired([d.x, d.y, d.z]), Source::Estimate(c.seq))
+        (Some((self.to_base * nalgebra::Vector3::from(c.direction), c.at_end())), Source::Estimate(c.seq))
     }
+
+    /// σ_d (full space) for State `seq` with the constant pull `magnitude` (Table VI), and
+    /// where it came from.
+    fn desired(&self, seq: u64) -> (nalgebra::DVector<f64>, Source) {
+        let (d, source) = self.direction(seq);
+        (d.map_or_else(|| nalgebra::DVector::zeros(6), |(d, _)| self.from.desired([d.x, d.y, d.z], self.from.magnitude)), source)
+    }
+
+    /// σ_d for `state`: with a governed pull ([`crate::pull::PullGovernor`]) its pull for
+    /// this State, from the handle's speed along d and the Constraint's at-end flag;
+    /// otherwise [`Constraints::desired`].
+    fn desired_for(&mut self, state: &State) -> (nalgebra::DVector<f64>, Source) {
+        if self.governor.is_none() {
+            return self.desired(state.seq);
+        }
+        let (d, source) = self.direction(state.seq);
+        let Some((d, at_end)) = d else {
+            // No estimate to pull along: when one comes back the pull starts gently again.
+            let settings = *self.governor.as_ref().expect("checked above").settings();
+            self.governor = Some(crate::pull::PullGovernor::new(settings));
+            return (nalgebra::DVector::zeros(6), source);
+        };
+        let governor = self.governor.as_mut().expect("checked above");
+        let pull = governor.pull(state.seq, state.time, [d.x, d.y, d.z], tool_speed_along(state, &d), at_end);
+        (self.from.desired([d.x, d.y, d.z], pull), source)
+    }
+}
+
+/// The tool's speed along `d` (m/s, both in the robot base frame): the translational rows
+/// of J q̇. 0 when the State's Jacobian does not fit its q̇.
+fn tool_speed_along(state: &State, d: &nalgebra::Vector3<f64>) -> f64 {
+    let (j, n) = (&state.jacobian, state.qdot.len());
+    if j.rows != 6 || j.cols as usize != n || j.data.len() != 6 * n {
+        return 0.0;
+    }
+    (0..3).map(|r| d[r] * (0..n).map(|c| j.data[r * n + c] * state.qdot[c]).sum::<f64>()).sum()
 }
 
 /// The robot model of a Model message: the chain from its base link to its tool link.
@@ -307,8 +344,8 @@ impl Responder {
         }
         self.waiting_since = None;
         let state = self.pending.take().expect("checked above");
-        if let Some(cs) = &self.constraints {
-            let (desired, now) = cs.desired(state.seq);
+        if let Some(cs) = &mut self.constraints {
+            let (desired, now) = cs.desired_for(&state);
             let changed = match (&self.source, &now) {
                 (Some(Source::Estimate(_)), Source::Estimate(_)) => false,
                 (old, new) => old.as_ref() != Some(new),
@@ -364,6 +401,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let ifc = Impedance::of(&model_msg, &spec)?;
     let to_base = model_msg.base_pose.rotation().inverse();
     let constraints = from_constraint.clone().map(|from| Constraints {
+        governor: from.pull.map(crate::pull::PullGovernor::new),
         from,
         received: Default::default(),
         alive: None,
@@ -440,17 +478,19 @@ mod tests {
             axis_point: [0.0; 3],
             axis_direction: [0.0; 3],
             radius: 0.0,
+            flags: 0,
         }
     }
 
     fn inputs() -> Constraints {
         Constraints {
-            from: config::FromConstraint { estimator: "door".into(), magnitude: 10.0 },
+            from: config::FromConstraint { estimator: "door".into(), magnitude: 10.0, pull: None },
             received: Default::default(),
             alive: None,
             hung: false,
             max_age: 5,
             to_base: nalgebra::UnitQuaternion::identity(),
+            governor: None,
         }
     }
 

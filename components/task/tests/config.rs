@@ -66,9 +66,47 @@ fn table6_files_parse() {
     assert_eq!(door.id, "door2");
     let from = door.from_constraint.unwrap();
     assert_eq!((from.estimator.as_str(), from.magnitude), ("door", 10.0));
-    assert_eq!(from.desired([0.0, 1.0, 0.0]).as_slice(), &[0.0, 10.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(from.desired([0.0, 1.0, 0.0], from.magnitude).as_slice(), &[0.0, 10.0, 0.0, 0.0, 0.0, 0.0]);
+    assert_eq!(from.pull, None, "Table VI's task pulls a constant 10 N");
     assert_eq!(door.spec.subspace, Subspace::axes(6, &[0, 1, 2]));
     assert!(matches!(door.spec.kind, TaskKind::Wrench { .. }));
+}
+
+#[test]
+fn a_governed_pull_takes_its_settings_and_defaults() {
+    let model = model();
+    let file = |fc: &str| format!("id = \"pull\"\npriority = 1\ntype = \"wrench\"\ngain = 10\nfrom_constraint = {fc}\n[subspace]\naxes = [0, 1, 2]\n");
+    let resolve = |fc: &str| {
+        RawConfig::parse("x.toml", &file(fc))
+            .unwrap()
+            .resolve(&model, None, None)
+            .unwrap()
+            .from_constraint
+            .unwrap()
+    };
+    let g = resolve(r#"{ estimator = "door", magnitude = 25.0, speed_m_per_s = 0.03 }"#);
+    assert_eq!(
+        g.pull,
+        Some(strata_task::pull::PullSettings { max_n: 25.0, speed_m_per_s: 0.03, holding_n: 2.0, rate_n_per_s: 10.0 }),
+        "defaults: holding 2 N, 10 N/s"
+    );
+    let g = resolve(r#"{ estimator = "door", magnitude = 20, speed_m_per_s = 0.05, holding_n = 1, rate_n_per_s = 4 }"#);
+    assert_eq!(g.pull, Some(strata_task::pull::PullSettings { max_n: 20.0, speed_m_per_s: 0.05, holding_n: 1.0, rate_n_per_s: 4.0 }));
+    for (fc, message) in [
+        (r#"{ estimator = "door", magnitude = 25.0, speed_m_per_s = 0.0 }"#, "x.toml:5: from_constraint.speed_m_per_s: 0 is not a positive speed (m/s)"),
+        (
+            r#"{ estimator = "door", magnitude = 25.0, speed_m_per_s = 0.03, holding_n = 30 }"#,
+            "x.toml:5: from_constraint.holding_n: 30 N is not in [0, magnitude = 25 N)",
+        ),
+        (
+            r#"{ estimator = "door", magnitude = 25.0, speed_m_per_s = 0.03, rate_n_per_s = -1 }"#,
+            "x.toml:5: from_constraint.rate_n_per_s: -1 is not a positive rate (N/s)",
+        ),
+        (r#"{ estimator = "door", magnitude = 25.0, holding_n = 3 }"#, "x.toml:5: from_constraint.holding_n: only with speed_m_per_s (a governed pull)"),
+        (r#"{ estimator = "door", magnitude = 25.0, speed_m_per_s = "fast" }"#, "x.toml:5: from_constraint.speed_m_per_s: \"fast\" is not a finite number"),
+    ] {
+        assert_eq!(error_of(&file(fc)), message, "{fc}");
+    }
 }
 
 fn error_of(text: &str) -> String {

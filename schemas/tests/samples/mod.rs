@@ -164,6 +164,7 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 axis_point: [0.0; 3],
                 axis_direction: [0.0; 3],
                 radius: 0.0,
+                flags: 0,
             }),
         ),
         (
@@ -177,6 +178,7 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 axis_point: [1.2, -0.4, 0.0],
                 axis_direction: [0.0, 0.0, 1.0],
                 radius: 0.75,
+                flags: Constraint::AT_END,
             }),
         ),
         (
@@ -190,6 +192,7 @@ pub fn all() -> Vec<(&'static str, Sample)> {
                 axis_point: [0.0; 3],
                 axis_direction: [0.0; 3],
                 radius: 0.0,
+                flags: 0,
             }),
         ),
         (
