@@ -116,9 +116,10 @@ impl Responder {
             self.skips.log(Instant::now(), "", "", || strata_runtime::backlog::skip_line(s.seq, late_ns));
             return Ok(());
         }
-        let (id, base, estimator, last_kind) = (&self.id, &self.base, &mut self.estimator, &mut self.last_kind);
-        let pull = model_pull(s, &self.stiffness, base);
+        let (id, base, stiffness, estimator, last_kind) = (&self.id, &self.base, &self.stiffness, &mut self.estimator, &mut self.last_kind);
         let answer = self.answered.answer(s.seq, || {
+            // Only for a State not answered yet: a repeat gets the stored Constraint.
+            let pull = model_pull(s, stiffness, base);
             let p = base * nalgebra::Point3::from(s.tool_pose.position);
             let at_end = estimator.estimate().at_end;
             let e = *estimator.observe(s.time, p.coords, pull);
