@@ -187,7 +187,7 @@ impl Problem {
             tasks,
             locked: input.locked_joints,
             velocity_limits: input.velocity_limits,
-            options: HierarchyOptions { method, tolerance, damping: input.damping },
+            options: HierarchyOptions { method, tolerance, damping: input.damping, ..HierarchyOptions::default() },
         })
     }
 

@@ -46,6 +46,13 @@ pub struct HierarchyOptions {
     /// Damping μ of every pseudo-inverse (σ/(σ² + μ²)); 0 for none. The nullspaces stay
     /// exact, so damping never lets a lower level disturb a higher one.
     pub damping: f64,
+    /// A floor on the singular values each level is inverted with, relative to the level's
+    /// size: below ε_i = `singular_floor` · ‖A_i‖_F (over the free joints) a direction is
+    /// inverted as σ/ε_i² instead of 1/σ ([`PseudoInverse::filtered_of_transpose`]), so no
+    /// gain exceeds 1/ε_i; directions with σ ≥ ε_i are inverted exactly. No units, so one
+    /// value suits levels of any scale; the nullspaces stay exact, as with `damping`.
+    /// 0 (the default) for none.
+    pub singular_floor: f64,
 }
 
 /// One task's rows: λ = A q̇_v (eq. 24) at a priority (1 = highest).
@@ -255,7 +262,9 @@ pub fn combine(levels: &[Level], locked: &[bool], options: &HierarchyOptions) ->
             ranks.push(0);
             continue;
         }
-        let threshold = options.tolerance.threshold(a_free.norm());
+        let size = a_free.norm();
+        let threshold = options.tolerance.threshold(size);
+        let floor = options.singular_floor * size;
         let residual = &level.lambda - &a_free * &qdot;
         let a_t = a_free.transpose();
         let k = basis.ncols();
@@ -264,7 +273,7 @@ pub fn combine(levels: &[Level], locked: &[bool], options: &HierarchyOptions) ->
         let last = index + 1 == levels.len();
         let (rank, directions) = match options.method {
             Method::Eq26 => {
-                let pinv = PseudoInverse::of_transpose(a_t.clone(), threshold, options.damping);
+                let pinv = PseudoInverse::filtered_of_transpose(a_t.clone(), threshold, options.damping, floor);
                 let step = pinv.apply(&residual);
                 qdot += if k == 0 { step } else { &step - &basis * basis.tr_mul(&step) };
                 if k == 0 {
@@ -279,7 +288,7 @@ pub fn combine(levels: &[Level], locked: &[bool], options: &HierarchyOptions) ->
                 }
             }
             Method::Eq27 => {
-                let pinv = PseudoInverse::of_transpose(project(&a_t), threshold, options.damping);
+                let pinv = PseudoInverse::filtered_of_transpose(project(&a_t), threshold, options.damping, floor);
                 qdot += pinv.apply(&residual);
                 (pinv.rank(), Some(pinv.row_space()))
             }

@@ -47,7 +47,9 @@
 //!   direction ramp lies on the inward side, so that any outward motion (σ_j ≥ 0) gives the
 //!   full band factor: at the limit it is h_j = 1.
 //! - **Lock at the limit.** A joint at its limit (d_j ≤ 0) that would move outward gets
-//!   h_j = 1: exactly zero velocity and the same solution as [`LimitHandling::Lock`].
+//!   h_j = 1: exactly zero velocity and [`LimitHandling::Lock`]'s solution, computed with
+//!   the locked terms' floor on the singular values (next section), which changes only
+//!   directions weaker than 1 % of their level.
 //! - **Never beyond the limit.** Inside the band an outward-moving joint keeps the share
 //!   1 − h_j = s(d_j/b_j) ≤ 3 (d_j/b_j)² of its free velocity σ_j (one joint in the band),
 //!   so an Euler step of Δt leaves it inside whenever 3 σ_j Δt < b_j (σ_j < 16 rad/s for
@@ -65,6 +67,21 @@
 //!   activation itself depends on where the whole solution moves the joints, as Lock's
 //!   locking does: the limits rank above every level, as the column zeroing of every
 //!   A_0…k does in section V-C.
+//!
+//! ## Filtered locked terms
+//!
+//! Locking a joint can leave a level nearly singular where the free solution is not: on
+//! the LWR, with the elbow (joint 4) locked and q3 ≈ q5 ≈ 0, a 5-row pose task over the
+//! other six joints keeps a singular value of 10⁻⁵ of its largest, and its locked solution
+//! asks for 10⁵ rad/s. Weighted by an h_j of 0.002 as the elbow enters the band, that
+//! term alone is tens of rad/s, and the velocity scaling that follows stalls every task
+//! (`deploy/drawer_opening.toml` with a 0.2 rad band: the handle's internal force wound up
+//! to 268 N). So every term that locks a joint for the limits is combined with a floor on
+//! the singular values, [`LOCKED_SINGULAR_FLOOR`] ([`locked_options`]): a direction of
+//! level i with σ < ε_i = 10⁻² ‖A_i‖_F is inverted as σ/ε_i² instead of 1/σ, so no gain
+//! exceeds 1/ε_i, and every direction with σ ≥ ε_i exactly as before. The nullspaces stay
+//! exact, so the terms stay strict. The term with no joint locked for the limits is the
+//! caller's, so the handling stays exact outside the bands.
 //!
 //! Cost: 2^m combinations for m joints with 0 < h_j < 1 (typically none or one), plus one
 //! per joint locked in every term.
@@ -92,6 +109,17 @@ pub enum LimitHandling {
 /// slower inward motion is slowed partly, any outward motion fully. The ramp makes the
 /// activation continuous where the direction of a joint in the band reverses.
 pub const REVERSAL_RAMP: f64 = 0.05;
+
+/// The floor on the singular values (`HierarchyOptions::singular_floor`, relative to each
+/// level's size) of every term that locks a joint for the limits (the module docs,
+/// "Filtered locked terms").
+pub const LOCKED_SINGULAR_FLOOR: f64 = 1e-2;
+
+/// The options a term with joints locked for the limits is combined with: `options` with a
+/// singular floor of at least [`LOCKED_SINGULAR_FLOOR`].
+pub fn locked_options(options: &HierarchyOptions) -> HierarchyOptions {
+    HierarchyOptions { singular_floor: options.singular_floor.max(LOCKED_SINGULAR_FLOOR), ..*options }
+}
 
 /// s(x) = 3x² − 2x³ on [0, 1], 0 below, 1 above (and 0 for NaN).
 pub fn smoothstep(x: f64) -> f64 {
@@ -162,10 +190,11 @@ impl Mixture {
     /// Activates joint j with h ∈ (0, 1]: every term splits into (1 − h) of itself and h of
     /// itself with j locked (j free in every term); at h = 1 j is locked in every term.
     fn activate(&mut self, j: usize, h: f64, levels: &[Level], options: &HierarchyOptions) {
+        let filtered = locked_options(options);
         let lock = |t: &Term| {
             let mut locked = t.locked.clone();
             locked[j] = true;
-            let (qdot, ranks) = combine(levels, &locked, options);
+            let (qdot, ranks) = combine(levels, &locked, &filtered);
             (locked, qdot, ranks)
         };
         if h >= 1.0 {
@@ -214,7 +243,8 @@ impl Mixture {
 }
 
 /// q̇_v for a given activation: Σ_L β_L q̇_v(L) over the joints with 0 < h_j < 1, every
-/// joint with h_j ≥ 1 and every joint of `locked` locked in every term (h_j ≤ 0: free).
+/// joint with h_j ≥ 1 and every joint of `locked` locked in every term (h_j ≤ 0: free);
+/// a term that locks a joint beyond `locked` is combined with [`locked_options`].
 /// Returns q̇_v and the ranks of the heaviest term. For a given activation this is strict:
 /// every term is an eq. 26/27 solution, so levels below level i never change A_i q̇_v.
 pub fn combine_activated(levels: &[Level], locked: &[bool], activation: &[f64], options: &HierarchyOptions) -> (DVector<f64>, Vec<usize>) {
@@ -224,7 +254,8 @@ pub fn combine_activated(levels: &[Level], locked: &[bool], activation: &[f64], 
             base[j] = true;
         }
     }
-    let (qdot, ranks) = combine(levels, &base, options);
+    let base_options = if base == locked { *options } else { locked_options(options) };
+    let (qdot, ranks) = combine(levels, &base, &base_options);
     let mut mixture = Mixture::new(base.clone(), qdot, ranks);
     for (j, &h) in activation.iter().enumerate() {
         if !base[j] && h > 0.0 {

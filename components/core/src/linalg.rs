@@ -119,7 +119,8 @@ fn rotate_columns(data: &mut [f64], rows: usize, p: usize, q: usize, cos: f64, s
 }
 
 /// The pseudo-inverse of a matrix A (m × n) from its SVD A = R Σ Lᵀ, held as
-/// A⁺ = L Σ⁺ Rᵀ (n × m) with Σ⁺ = σ/(σ² + μ²) above the rank threshold and 0 below.
+/// A⁺ = L Σ⁺ Rᵀ (n × m) with Σ⁺ = σ/(σ² + μ²) above the rank threshold and 0 below
+/// (or, with a floor ε, σ/(max(σ, ε)² + μ²): [`PseudoInverse::filtered_of_transpose`]).
 ///
 /// The Jacobi SVD runs on whichever of A and Aᵀ is tall, so that it converges in few
 /// sweeps.
@@ -142,6 +143,16 @@ impl PseudoInverse {
 
     /// As [`PseudoInverse::new`] for A, given Aᵀ (n × m).
     pub fn of_transpose(a_transpose: DMatrix<f64>, threshold: f64, damping: f64) -> Self {
+        Self::filtered_of_transpose(a_transpose, threshold, damping, 0.0)
+    }
+
+    /// As [`PseudoInverse::of_transpose`], with the singular values below `floor` ε
+    /// inverted as if they were ε: Σ⁺ = σ/(max(σ, ε)² + μ²). Without damping that is 1/σ
+    /// down to ε and σ/ε² below, continuous and at most 1/ε (numerical filtering of small
+    /// singular values, Maciejewski and Klein, "Numerical filtering for the operation of
+    /// robotic manipulators through kinematically singular configurations", 1988). The
+    /// directions with σ ≥ ε are inverted exactly.
+    pub fn filtered_of_transpose(a_transpose: DMatrix<f64>, threshold: f64, damping: f64, floor: f64) -> Self {
         let (left, right, sigma) = if a_transpose.nrows() >= a_transpose.ncols() {
             // Aᵀ = U Σ Vᵀ, so A = V Σ Uᵀ: L = U, R = V.
             let svd = column_svd(a_transpose);
@@ -155,7 +166,8 @@ impl PseudoInverse {
         let inverse_sigma = sigma.map(|s| {
             if s > threshold {
                 rank += 1;
-                s / (s * s + damping * damping)
+                let f = s.max(floor);
+                s / (f * f + damping * damping)
             } else {
                 0.0
             }

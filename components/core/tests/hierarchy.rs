@@ -69,15 +69,17 @@ proptest! {
     }
 
     #[test]
-    fn a_lower_level_never_changes_what_the_higher_levels_get(seed in any::<u64>(), n in 2usize..9, count in 2usize..6, eq27 in any::<bool>()) {
+    fn a_lower_level_never_changes_what_the_higher_levels_get(seed in any::<u64>(), n in 2usize..9, count in 2usize..6, eq27 in any::<bool>(), floored in any::<bool>()) {
         let mut rng = Rng::new(seed);
         let rows: Vec<usize> = (0..count).map(|_| 1 + rng.next_u64() as usize % n).collect();
         let levels = random_levels(&mut rng, n, &rows);
         let method = if eq27 { Method::Eq27 } else { Method::Eq26 };
+        // A singular floor (a strong one, so that it acts) keeps the nullspaces exact too.
+        let options = HierarchyOptions { singular_floor: if floored { 0.3 } else { 0.0 }, ..options(method) };
         let free = vec![false; n];
-        let (all, _) = combine(&levels, &free, &options(method));
+        let (all, _) = combine(&levels, &free, &options);
         for k in 1..count {
-            let (fewer, _) = combine(&levels[..k], &free, &options(method));
+            let (fewer, _) = combine(&levels[..k], &free, &options);
             for level in &levels[..k] {
                 let change = (&level.a * (&all - &fewer)).norm();
                 prop_assert!(change < 1e-9, "levels below {k} moved A_j q̇_v by {change:e}");

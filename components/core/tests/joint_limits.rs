@@ -10,7 +10,7 @@ use nalgebra::{DMatrix, DVector};
 use proptest::prelude::*;
 use proptest::test_runner::{Config, RngSeed};
 use strata_core::hierarchy::{combine, integrate, solve, LimitHandling, LimitState};
-use strata_core::joint_limits::{combine_activated, smoothstep, REVERSAL_RAMP};
+use strata_core::joint_limits::{combine_activated, locked_options, smoothstep, REVERSAL_RAMP};
 use strata_core::kinematics::{forward_kinematics, jacobian};
 use strata_core::{HierarchyOptions, JointLimits, Level, Method};
 
@@ -85,7 +85,9 @@ fn mixture_by_enumeration(levels: &[Level], activation: &[f64], options: &Hierar
                 beta *= 1.0 - activation[j];
             }
         }
-        sum += combine(levels, &locked, options).0 * beta;
+        // A term that locks joints is combined with the locked terms' floor.
+        let term_options = if locked.contains(&true) { locked_options(options) } else { *options };
+        sum += combine(levels, &locked, &term_options).0 * beta;
     }
     sum
 }
@@ -121,7 +123,7 @@ proptest! {
     }
 
     /// A joint at its limit that the solution would move further out gets exactly zero
-    /// velocity, and the whole solution is Lock's, bit for bit.
+    /// velocity, and the whole solution is Lock's with the locked terms' floor, bit for bit.
     #[test]
     fn at_the_limit_moving_outward_smooth_is_exactly_lock(seed in any::<u64>(), n in 2usize..9, count in 1usize..5, eq27 in any::<bool>()) {
         let mut rng = Rng::new(seed);
@@ -135,13 +137,13 @@ proptest! {
         let mut q_v: Vec<f64> = (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect();
         q_v[j] = if free[j] > 0.0 { 1.5 } else { -1.5 };
         let smoothed = solve(&levels, n, &[], Some(smooth(&q_v, &limits, 0.2)), None, &options(method));
-        let locked = solve(&levels, n, &[], Some(lock(&q_v, &limits, 0.0)), None, &options(method));
+        let locked = solve(&levels, n, &[], Some(lock(&q_v, &limits, 0.0)), None, &locked_options(&options(method)));
         prop_assert_eq!(smoothed.qdot_v[j], 0.0);
         prop_assert_eq!(smoothed.activation[j], 1.0);
         prop_assert_eq!(&smoothed.qdot_v, &locked.qdot_v);
         prop_assert_eq!(&smoothed.locked, &locked.locked);
         // Lock's solution: eq. 26/27 with joint j's column removed.
-        prop_assert_eq!(&smoothed.qdot_v, &combine(&levels, &locked_at(n, &[j]), &options(method)).0);
+        prop_assert_eq!(&smoothed.qdot_v, &combine(&levels, &locked_at(n, &[j]), &locked_options(&options(method))).0);
     }
 
     /// For a given activation the mixture of locked solutions is strict: the levels below
@@ -237,8 +239,10 @@ fn a_sweep_through_the_band_is_continuous_with_the_stated_lipschitz_constant() {
             let levels = random_levels(&mut rng, n, &[1 + trial % 3, 2, 7]);
             let free = combine(&levels, &[false; 7], &options(method)).0;
             let j = trial % n;
-            let locked = combine(&levels, &locked_at(n, &[j]), &options(method)).0;
+            let locked = combine(&levels, &locked_at(n, &[j]), &locked_options(&options(method))).0;
             let gap = (&locked - &free).norm();
+            // Lock's own locked solution is undamped.
+            let lock_gap = (combine(&levels, &locked_at(n, &[j]), &options(method)).0 - &free).norm();
             // Joint j approaches the limit its free velocity points to; the others at 0.
             let (limit, side) = if free[j] > 0.0 { (limits[j].upper, 1.0) } else { (limits[j].lower, -1.0) };
             let band = [0.05, 0.1, 0.2][trial % 3];
@@ -276,7 +280,7 @@ fn a_sweep_through_the_band_is_continuous_with_the_stated_lipschitz_constant() {
             assert!(largest <= bound * (1.0 + 1e-6), "{method:?} trial {trial}: slope {largest} above the bound {bound}");
             assert!(largest >= bound * 0.99, "{method:?} trial {trial}: slope {largest}, the bound {bound} is not attained");
             // Lock jumps by the whole gap in one step of 0.4 mrad or less.
-            assert!((lock_largest - gap).abs() < 1e-9 * (1.0 + gap), "{method:?} trial {trial}: Lock jumps {lock_largest}, gap {gap}");
+            assert!((lock_largest - lock_gap).abs() < 1e-9 * (1.0 + lock_gap), "{method:?} trial {trial}: Lock jumps {lock_largest}, gap {lock_gap}");
         }
     }
 }
@@ -311,7 +315,7 @@ fn on_the_lwr_a_joint_driven_into_its_limit_slows_smoothly_while_the_pose_task_h
         let s = solve(&levels, 7, &[], Some(smooth(&q, &limits, band)), None, &options);
         let l = solve(&levels, 7, &[], Some(lock(&q, &limits, 1e-3)), None, &options).qdot_v;
         let free = combine(&levels, &[false; 7], &options).0;
-        let locked = combine(&levels, &locked_at(7, &[6]), &options).0;
+        let locked = combine(&levels, &locked_at(7, &[6]), &locked_options(&options)).0;
         assert!(free[6] > REVERSAL_RAMP, "joint 7 must be driven outward: {}", free[6]);
         let expected = &free + (&locked - &free) * (1.0 - smoothstep(d / band));
         assert!((&s.qdot_v - &expected).norm() < 1e-12, "d = {d}: off the formula");
@@ -361,7 +365,7 @@ fn a_joint_driven_into_its_limit_never_crosses_it() {
             let state = LimitState { handling, ..lock(&q, &limits, 1e-3) };
             let s = solve(&levels, 3, &[], Some(state), None, &options).qdot_v;
             let free = combine(&levels, &[false; 3], &options).0;
-            let locked = combine(&levels, &locked_at(3, &[0]), &options).0;
+            let locked = combine(&levels, &locked_at(3, &[0]), &locked_options(&options)).0;
             let d = 1.5 - q[0];
             if let Some((ps, pf, pl, pd)) = &previous {
                 let step = (&s - ps).norm();
@@ -435,7 +439,7 @@ fn a_reversal_at_the_limit_is_continuous() {
         let s = solve(&lv, 3, &[], Some(smooth(&q, &limits, 0.1)), None, &options).qdot_v;
         let l = solve(&lv, 3, &[], Some(lock(&q, &limits, 1e-3)), None, &options).qdot_v;
         let free = combine(&lv, &[false; 3], &options).0;
-        let locked = combine(&lv, &locked_at(3, &[0]), &options).0;
+        let locked = combine(&lv, &locked_at(3, &[0]), &locked_options(&options)).0;
         assert!(s[0] <= 0.0, "v = {v}: joint 0 at its upper limit moves outward at {}", s[0]);
         if let Some((ps, pl, pf, plk)) = &previous {
             let step = (&s - ps).norm();
@@ -467,7 +471,7 @@ fn a_joint_pushed_outward_by_another_ones_locking_is_locked_too() {
     assert!((free[0] + 5.0 / 9.0).abs() < 1e-12 && (free[1] - 19.0 / 9.0).abs() < 1e-12, "{free}");
     assert!(combine(&levels, &locked_at(3, &[1]), &options).0[0] > 0.0);
     let s = solve(&levels, 3, &[], Some(smooth(&q, &limits, 0.1)), None, &options);
-    let l = solve(&levels, 3, &[], Some(lock(&q, &limits, 0.0)), None, &options);
+    let l = solve(&levels, 3, &[], Some(lock(&q, &limits, 0.0)), None, &locked_options(&options));
     assert_eq!(s.locked, vec![true, true, false]);
     assert_eq!(s.qdot_v, l.qdot_v);
     assert_eq!(s.qdot_v[0], 0.0);
@@ -484,4 +488,60 @@ fn lock_is_the_default_and_reports_its_locks_as_activation_one() {
     assert_eq!((s.locked, s.activation), (vec![true, false], vec![1.0, 0.0]));
     // integrate still clamps whatever comes in.
     assert_eq!(integrate(&[1.5, 0.0], &DVector::from_column_slice(&[1.0, 1.0]), 0.1, &limits), vec![1.5, 0.1]);
+}
+
+/// The drawer set's stack on the LWR where the elbow (joint 4) enters a 0.2 rad band with
+/// q3 ≈ q5 ≈ 0 (the configuration of a run of deploy/drawer_opening.toml; module docs,
+/// "Filtered locked terms"): with the elbow locked, the 5-row pose task is nearly singular
+/// over the other six joints, and the undamped locked solution asks for 10⁵ rad/s, so that
+/// the velocity scaling would stall every task. With the locked terms' floor on the
+/// singular values, q̇_v stays within the LWR's velocity limits all through the band (no
+/// scaling), level 1 is met exactly, and at the limit the elbow is still.
+#[test]
+fn a_locked_elbow_that_leaves_the_pose_task_singular_stalls_no_task() {
+    let model = lwr();
+    let limits = model.limits();
+    let velocity: Vec<f64> = limits.iter().map(|l| l.velocity).collect();
+    let options = HierarchyOptions::default();
+    let levels_at = |q: &[f64]| {
+        let placements = forward_kinematics(&model, q);
+        let j = jacobian(&model, &placements, model.tip);
+        let r = strata_core::kinematics::pose(&model, q, model.tip).rotation.to_rotation_matrix().into_inner();
+        // The pose task's rows in tool coordinates, without the rotation about tool y.
+        let mut tool = DMatrix::zeros(6, 7);
+        tool.view_mut((0, 0), (3, 7)).copy_from(&(r.transpose() * j.rows(0, 3)));
+        tool.view_mut((3, 0), (3, 7)).copy_from(&(r.transpose() * j.rows(3, 3)));
+        let pose_rows = DMatrix::from_fn(5, 7, |i, c| tool[([0, 1, 2, 3, 5][i], c)]);
+        vec![
+            // Level 1: the pull, translational rows.
+            Level { priority: 1, a: j.rows(0, 3).into_owned(), lambda: DVector::from_column_slice(&[-0.03, 0.0, 0.0]) },
+            // Level 2: the weak joint 6 (stiffness row).
+            Level { priority: 2, a: DMatrix::from_fn(1, 7, |_, c| if c == 5 { 400.0 } else { 0.0 }), lambda: DVector::from_element(1, 0.0) },
+            // Level 3: hold the pose the drawer has pulled the tool 0.27 m from.
+            Level { priority: 3, a: pose_rows, lambda: DVector::from_column_slice(&[0.0, 0.0, 2.7, 0.01, -0.01]) },
+            // Level 4: torque minimisation.
+            Level { priority: 4, a: DMatrix::identity(7, 7) * 400.0, lambda: DVector::from_element(7, 0.5) },
+        ]
+    };
+    let band = 0.2;
+    let upper = limits[3].upper;
+    let mut q = [-0.0004, -0.4443, 0.0002, 1.8968, 0.0, 0.7695, 1.5717];
+    let levels = levels_at(&q);
+    let free = combine(&levels, &[false; 7], &options).0;
+    assert!(free[3] > REVERSAL_RAMP, "the elbow must be driven towards its limit: {}", free[3]);
+    let undamped = combine(&levels, &locked_at(7, &[3]), &options).0;
+    assert!(undamped.norm() > 1e4, "the locked problem should be singular here: ‖L‖ = {}", undamped.norm());
+    for k in 0..=200 {
+        q[3] = upper - band * (1.0 - k as f64 / 200.0);
+        let levels = levels_at(&q);
+        let s = solve(&levels, 7, &[], Some(smooth(&q, &limits, band)), Some(&velocity), &options);
+        assert_eq!(s.velocity_scale, 1.0, "q4 = {}, h = {}: q̇_v {} beyond the velocity limits", q[3], s.activation[3], s.qdot_v);
+        assert!((&levels[0].a * &s.qdot_v - &levels[0].lambda).norm() < 1e-9, "q4 = {}: level 1 disturbed", q[3]);
+        if k == 200 {
+            assert_eq!(s.qdot_v[3], 0.0, "at the limit the elbow is still");
+            // Lock's undamped solution there would be scaled down to nothing.
+            let lock = solve(&levels, 7, &[], Some(lock(&q, &limits, 1e-3)), Some(&velocity), &options);
+            assert!(lock.velocity_scale < 1e-4, "Lock's scale {}: the test would not tell", lock.velocity_scale);
+        }
+    }
 }

@@ -386,3 +386,41 @@ fn rank_tolerance_decides_which_singular_values_count() {
         assert_eq!(kernel(&a, t.threshold(a.norm())).ncols(), 3 - expected, "σ_min = {s:e}");
     }
 }
+
+/// The filtered inverse against its closed form on a matrix built from chosen singular
+/// values: 1/σ for σ ≥ ε (those directions exactly as the Moore–Penrose inverse), σ/ε²
+/// below, never above 1/ε, and continuous at σ = ε.
+#[test]
+fn the_filtered_inverse_is_exact_above_the_floor_and_at_most_one_over_the_floor_below() {
+    let mut rng = Rng::new(0xf1_0042);
+    let (m, n) = (4, 6);
+    let u = rng.matrix(m, m, -1.0, 1.0).qr().q();
+    let v = rng.matrix(n, n, -1.0, 1.0).qr().q();
+    let floor = 0.05;
+    for sigma_small in [1e-7, 1e-3, 0.02, 0.049_999, 0.05, 0.050_001, 0.2] {
+        let sigmas = [3.0, 1.0, 0.4, sigma_small];
+        let mut s = DMatrix::zeros(m, n);
+        for (i, &x) in sigmas.iter().enumerate() {
+            s[(i, i)] = x;
+        }
+        let a = &u * &s * v.transpose();
+        let filtered = PseudoInverse::filtered_of_transpose(a.transpose(), 1e-12, 0.0, floor).matrix();
+        // Closed form: V diag(σ/max(σ, ε)²) Uᵀ.
+        let mut inverse = DMatrix::zeros(n, m);
+        for (i, &x) in sigmas.iter().enumerate() {
+            inverse[(i, i)] = x / x.max(floor).powi(2);
+        }
+        let expected = &v * inverse * u.transpose();
+        assert!(max_abs(&(&filtered - &expected)) < 1e-9, "σ = {sigma_small}: off the closed form");
+        // No gain above 1/ε: ‖A⁺‖₂ = max Σ⁺.
+        let gain = filtered.clone().svd(false, false).singular_values.max();
+        assert!(gain <= 1.0 / floor * (1.0 + 1e-9), "σ = {sigma_small}: gain {gain}");
+        if sigma_small >= floor {
+            assert!(max_abs(&(&filtered - pinv(&a))) < 1e-9, "σ = {sigma_small} ≥ ε: not the Moore–Penrose inverse");
+        }
+    }
+    // Without a floor it is the plain inverse.
+    let a = rng.matrix(3, 5, -1.0, 1.0);
+    let plain = PseudoInverse::of_transpose(a.transpose(), 1e-12, 0.0).matrix();
+    assert_eq!(PseudoInverse::filtered_of_transpose(a.transpose(), 1e-12, 0.0, 0.0).matrix(), plain);
+}
