@@ -158,7 +158,6 @@ fn a_first_guess_45_degrees_off_costs_little_internal_force() {
 /// 30 s with at most 5 N internal force RMS and 30 N grasp force over the whole run, end
 /// stop included — checked here from each run's own metrics.json, not only from the table.
 #[test]
-#[ignore = "issue 16 is open: 4 of the 30 points (the right-hinged 0.5 m doors) still miss the goals; run with --ignored"]
 fn the_sets_open_every_mechanism_of_the_grid_gently() {
     let _one = one_at_a_time();
     let d = dir("grid");

@@ -1,8 +1,10 @@
-//! The hardware's bound on the energy of the controller's spring, E = ½ (q_v − q)ᵀ K
-//! (q_v − q) (`[hardware] max_spring_energy_j`, strata-hardware's `SpringEnergyBound`),
-//! end to end: `strata run deploy/surface_tracking_obstacle.toml --lockstep` as a real
-//! process tree, with the bound the deploy file sets and with one so high it never binds
-//! (the same as none), compared on their metrics.json (ground truth from the simulator's
+//! The bounds on the energy of the controller's spring, E = ½ (q_v − q)ᵀ K (q_v − q): the
+//! combiner's, which keeps level 1's A₁ (q_v − q) (`[combiner] max_spring_energy_j`,
+//! strata-core's `hierarchy_energy_cap`), and the hardware's radial backstop (`[hardware]
+//! max_spring_energy_j`, strata-hardware's `SpringEnergyBound`), end to end: `strata run
+//! deploy/surface_tracking_obstacle.toml --lockstep` as a real process tree, with the
+//! bounds the deploy file sets, with none (bounds so high they never bind) and with the
+//! radial cap alone, compared on their metrics.json (ground truth from the simulator's
 //! Truth).
 
 use std::path::PathBuf;
@@ -61,36 +63,50 @@ fn within_10_percent(bounded: f64, free: f64) -> bool {
     (bounded / free - 1.0).abs() <= 0.10
 }
 
-/// The obstacle set (15 s) with its bound (0.5 J) and without. Measured (lockstep,
-/// deterministic): the force on the box held over 20 ms falls from 51.4 N to 31.0 N, its
-/// one-tick peak from 89.8 N (a stick-slip release at 1.5 J) to 66.3 N (the first touch at
-/// 4.95 s, 0.017 J: the tool's momentum, the same in both runs); the spring never holds
-/// more than the bound (1.63 J without); the bound binds 1041 ticks, all against the box.
-/// Tracking: the in-plane position RMS error 25.7 → 26.4 mm (+2.8 %), over the last
-/// quarter 6.55 → 6.55 mm; the force RMS error over the run 1.91 → 2.84 N (+49 %): the
-/// cap shrinks the whole (q_v − q), the x part that holds the 8 N too (the model wrench
-/// h_x falls from 8 to 2 N while bound), and the force task (priority 1, Λ = 2.5) takes
-/// about a second to rebuild it once the tool is free (8.5-11.25 s: 1.43 → 2.90 N RMS).
+/// The combiner's bound off too.
+const NEVER_COMBINER: &str = "combiner.max_spring_energy_j=1e6";
+
+/// The obstacle set (15 s) as shipped (the combiner's hierarchy-respecting bound, 0.3 J,
+/// and the hardware's backstop above it), without any bound, and with the hardware's
+/// radial cap alone at the combiner's 0.3 J. Measured (lockstep, deterministic):
+///
+/// | | none | radial (hardware) | hierarchy (combiner) |
+/// |---|---|---|---|
+/// | force on the box, 20 ms | 51.4 N | 24.2 N | 24.7 N |
+/// | one tick | 89.8 N (slip) | 66.3 N (first touch) | 66.3 N (first touch) |
+/// | force RMS error, whole run | 1.91 N | ≈ 3 N | 1.70 N |
+/// | before the box: force, position | 0.997 N, 6.2 mm | same | same |
+/// | 1 s after release to the end: force, position | 1.21 N, 7.2 mm | — | 1.20 N, 7.1 mm |
+///
+/// The radial cap shrinks the whole (q_v − q), the x part that holds the 8 N too, and the
+/// force task has to rebuild it; the hierarchy's keeps task 1's A₁ (q_v − q).
 #[test]
-fn the_energy_bound_cuts_the_force_on_the_obstacle_and_keeps_the_position_tracking() {
-    // Lockstep results do not depend on the load: both runs at once.
-    let free = std::thread::spawn(|| metrics("surface_tracking_obstacle", None, &[NEVER]));
+fn the_energy_bound_cuts_the_force_on_the_obstacle_and_keeps_the_tracking_before_and_after() {
+    // Lockstep results do not depend on the load: all three runs at once.
+    let free = std::thread::spawn(|| metrics("surface_tracking_obstacle", None, &[NEVER, NEVER_COMBINER]));
+    let radial = std::thread::spawn(|| metrics("surface_tracking_obstacle", None, &["hardware.max_spring_energy_j=0.3", NEVER_COMBINER]));
     let bounded = metrics("surface_tracking_obstacle", None, &[]);
-    let free = free.join().unwrap();
-    let bound = num(&bounded, "spring_energy_bound_j");
-    assert_eq!(free["spring_energy_bound_j"], 1e6, "{free}");
+    let (free, radial) = (free.join().unwrap(), radial.join().unwrap());
+    let bound = num(&bounded, "combiner_energy_bound_j");
+    assert!(num(&bounded, "spring_energy_bound_j") > bound, "the hardware's backstop sits above the combiner's bound: {bounded}");
     let on_box = |m: &serde_json::Value, key: &str| num(&m[key], "obstacle");
     let (held_free, held_bounded) = (on_box(&free, "object_force_max_20ms_n"), on_box(&bounded, "object_force_max_20ms_n"));
     let (peak_free, peak_bounded) = (on_box(&free, "object_force_max_n"), on_box(&bounded, "object_force_max_n"));
     let (e_free, e_bounded) = (num(&free, "spring_energy_max_j"), num(&bounded, "spring_energy_max_j"));
-    let ticks = num(&bounded, "energy_limited_ticks");
     println!(
         "force on the box over 20 ms {held_free:.1} N → {held_bounded:.1} N, in one tick {peak_free:.1} N → {peak_bounded:.1} N; \
-         spring energy max {e_free:.3} J → {e_bounded:.3} J (bound {bound} J, {ticks} ticks bound)"
+         spring energy max {e_free:.3} J → {e_bounded:.3} J (bound {bound} J)"
     );
-    let tracking = ["force_rms_error_n", "position_rms_error_m", "position_rms_error_last_quarter_m"];
+    let tracking = [
+        "force_rms_error_n",
+        "position_rms_error_m",
+        "force_rms_error_before_obstacle_n",
+        "position_rms_error_before_obstacle_m",
+        "force_rms_error_after_obstacle_n",
+        "position_rms_error_after_obstacle_m",
+    ];
     for key in tracking {
-        println!("{key}: {:.5} → {:.5}", num(&free, key), num(&bounded, key));
+        println!("{key}: none {:.5}, radial {:.5}, hierarchy {:.5}", num(&free, key), num(&radial, key), num(&bounded, key));
     }
     // The force the spring holds on the box: tens of N without the bound, at most 40 N with it.
     assert!(held_free > 45.0, "without the bound the box holds {held_free:.1} N");
@@ -98,25 +114,30 @@ fn the_energy_bound_cuts_the_force_on_the_obstacle_and_keeps_the_position_tracki
     assert!(held_bounded > 5.0, "the box was still hit: {bounded}");
     // The one-tick peak falls to the first touch's impact, which the spring does not drive.
     assert!(peak_bounded < peak_free && peak_bounded <= 70.0, "one-tick peak {peak_bounded:.1} N (without the bound {peak_free:.1} N)");
-    // The bound binds: the free run's spring holds more, the bounded one never does (E of
-    // State k's q_v against State k − 1's q is what the rules bound).
-    assert!(e_free > 1.5 * bound, "the free run stays below the bound: {e_free} J");
+    // The combiner's bound binds and holds: the free run's spring holds more, the bounded
+    // one never more than the bound, and the hardware's backstop never has to act.
+    assert!(e_free > 3.0 * bound, "the free run stays below the bound: {e_free} J");
     assert!(e_bounded <= bound * (1.0 + 1e-9), "E = {e_bounded} J above the bound {bound} J");
-    assert_eq!(num(&free, "energy_limited_ticks"), 0.0, "{free}");
-    // Only against the box (touched from 4.95 s, free again by ≈ 8 s: at most 1600 of the
-    // 7500 ticks).
-    assert!(ticks > 50.0 && ticks < 1600.0, "{ticks} ticks bound: {bounded}");
-    // The position tracking is unchanged within 10 %, over the run and past the box.
-    for key in ["position_rms_error_m", "position_rms_error_last_quarter_m"] {
+    assert_eq!(num(&bounded, "energy_limited_ticks"), 0.0, "the hardware's backstop acted: {bounded}");
+    assert!(num(&radial, "energy_limited_ticks") > 50.0, "the radial cap did not bind: {radial}");
+    // The tool met the box once, from ≈ 4.95 s, and was free again before the last quarter.
+    let contact = |m: &serde_json::Value| (m["obstacle_contact_s"][0].as_f64().unwrap(), m["obstacle_contact_s"][1].as_f64().unwrap());
+    let (first, released) = contact(&bounded);
+    assert!((4.0..6.0).contains(&first) && (first + 1.0..11.0).contains(&released), "contact {first}–{released} s: {bounded}");
+    // Before the box: the same run, bit for bit. After it (from 1 s after the release):
+    // within 10 %.
+    for key in ["force_rms_error_before_obstacle_n", "position_rms_error_before_obstacle_m"] {
+        assert_eq!(bounded[key], free[key], "{key}: the bound acted before the box");
+    }
+    for key in ["force_rms_error_after_obstacle_n", "position_rms_error_after_obstacle_m"] {
         let (a, b) = (num(&bounded, key), num(&free, key));
         assert!(within_10_percent(a, b), "{key}: {a:.5} with the bound, {b:.5} without: more than 10 % apart");
     }
-    // The force tracking is not (see above): the bound costs about half again the force
-    // RMS error; more would mean the force task lost its contact for longer.
-    let (a, b) = (num(&bounded, "force_rms_error_n"), num(&free, "force_rms_error_n"));
-    assert!(a <= 1.6 * b, "force RMS error {a:.3} N with the bound, {b:.3} N without");
-    // Past the box it tracks like the free surface set.
-    assert!(num(&bounded, "position_rms_error_last_quarter_m") <= 0.010, "{bounded}");
+    // Over the whole run the hierarchy's cap keeps the force task's push (no worse than
+    // without a bound, within 10 %), where the radial cap loses it for a while.
+    let (h, f, r) = (num(&bounded, "force_rms_error_n"), num(&free, "force_rms_error_n"), num(&radial, "force_rms_error_n"));
+    assert!(h <= 1.1 * f, "force RMS error {h:.3} N with the combiner's bound, {f:.3} N without");
+    assert!(r > 1.3 * h, "the radial cap should cost force tracking ({r:.3} N vs {h:.3} N): the test would not tell");
     assert!(num(&bounded, "position_max_error_m") > 0.02, "the box still blocked the path: {bounded}");
 }
 
@@ -127,29 +148,35 @@ fn the_energy_bound_cuts_the_force_on_the_obstacle_and_keeps_the_position_tracki
 fn normal_contact_never_reaches_the_bound() {
     let obstacle = std::fs::read_to_string(repo("deploy/surface_tracking_obstacle.toml")).unwrap();
     let table: toml::Table = obstacle.parse().unwrap();
-    let bound = table["hardware"]["max_spring_energy_j"]
+    let bound = table["combiner"]["max_spring_energy_j"]
         .as_float()
-        .expect("the obstacle set sets max_spring_energy_j");
-    let set = format!("hardware.max_spring_energy_j={bound}");
-    let with = std::thread::spawn(move || metrics("surface_tracking_torque", Some(12.0), &[&set]));
+        .expect("the obstacle set sets [combiner] max_spring_energy_j");
+    let backstop = table["hardware"]["max_spring_energy_j"]
+        .as_float()
+        .expect("the obstacle set sets [hardware] max_spring_energy_j");
+    let (set, hw) = (format!("combiner.max_spring_energy_j={bound}"), format!("hardware.max_spring_energy_j={backstop}"));
+    let with = std::thread::spawn(move || metrics("surface_tracking_torque", Some(12.0), &[&set, &hw]));
     let without = metrics("surface_tracking_torque", Some(12.0), &[]);
     let with = with.join().unwrap();
     assert_eq!(num(&with, "energy_limited_ticks"), 0.0, "the bound bound in normal contact: {with}");
     assert!(num(&with, "spring_energy_max_j") < bound, "{with}");
-    assert!(without["spring_energy_bound_j"].is_null(), "no bound by default: {without}");
+    assert!(without["spring_energy_bound_j"].is_null() && without["combiner_energy_bound_j"].is_null(), "no bound by default: {without}");
     for key in ["force_rms_error_n", "force_max_n", "position_rms_error_m", "position_max_error_m", "spring_energy_max_j", "qdot_v_max_jump", "cycles"] {
         assert_eq!(with[key], without[key], "{key}: a bound that never binds changes nothing");
     }
 }
 
-/// A bad bound is refused before anything starts, naming the deploy file's key and value.
+/// A bad bound is refused before anything starts, naming the deploy file's key and value,
+/// the hardware's and the combiner's alike.
 #[test]
 fn a_bad_bound_is_refused_before_anything_starts() {
-    for bad in ["-1.0", "0.0", "nan", "inf"] {
-        let set = format!("hardware.max_spring_energy_j={bad}");
-        let (code, _, stderr) = run("surface_tracking", None, &[&set]);
-        assert_eq!(code, Some(2), "{bad}: {stderr}");
-        assert!(stderr.contains("hardware.max_spring_energy_j"), "{bad}: the key is named: {stderr}");
-        assert!(stderr.contains(&bad.parse::<f64>().unwrap().to_string()), "{bad}: the value is named: {stderr}");
+    for section in ["hardware", "combiner"] {
+        for bad in ["-1.0", "0.0", "nan", "inf"] {
+            let set = format!("{section}.max_spring_energy_j={bad}");
+            let (code, _, stderr) = run("surface_tracking", None, &[&set]);
+            assert_eq!(code, Some(2), "{set}: {stderr}");
+            assert!(stderr.contains(&format!("{section}.max_spring_energy_j")), "{set}: the key is named: {stderr}");
+            assert!(stderr.contains(&bad.parse::<f64>().unwrap().to_string()), "{set}: the value is named: {stderr}");
+        }
     }
 }

@@ -84,6 +84,11 @@ pub struct Config {
     pub limits: LimitHandling,
     /// Most rows one task may contribute; 0 = 2n.
     pub max_rows: usize,
+    /// A bound on the energy ½ (q_v − q)ᵀ K (q_v − q) of the controller's spring, J (None:
+    /// no bound). A q_v beyond it is brought back to it keeping level 1's A₁ (q_v − q)
+    /// ([`strata_core::energy::hierarchy_energy_cap`]); K is the Model's
+    /// ([`Combiner::with_stiffness`]).
+    pub max_spring_energy_j: Option<f64>,
 }
 
 impl Config {
@@ -126,6 +131,7 @@ impl Default for Config {
             limit_margin: 1e-3,
             limits: LimitHandling::Lock,
             max_rows: 0,
+            max_spring_energy_j: None,
         }
     }
 }
@@ -222,6 +228,11 @@ pub struct Combiner {
     /// Every refusal, bounded however many ids a peer makes up.
     refusals: RefusalCounts,
     deadline_misses: u64,
+    /// The controller's stiffness K (the Model's), for the energy bound.
+    stiffness: Vec<f64>,
+    /// Cycles whose q_v the energy bound changed, and of those how many kept level 1.
+    energy_capped: u64,
+    energy_capped_kept: u64,
 }
 
 /// The most ticks one Command integrates q_v over, when States were skipped (the hardware
@@ -265,7 +276,23 @@ impl Combiner {
             report_rows: Vec::new(),
             refusals: RefusalCounts::new(),
             deadline_misses: 0,
+            stiffness: Vec::new(),
+            energy_capped: 0,
+            energy_capped_kept: 0,
         }
+    }
+
+    /// The controller's joint stiffness K (N·m/rad, one per joint; the Model's), which the
+    /// energy bound (`Config::max_spring_energy_j`) needs: without it there is no bound.
+    pub fn with_stiffness(mut self, stiffness: &[f64]) -> Self {
+        self.stiffness = stiffness.to_vec();
+        self
+    }
+
+    /// Cycles whose q_v the energy bound changed so far, and how many of them kept level
+    /// 1's A₁ (q_v − q) (the rest were scaled whole: level 1 alone needed more).
+    pub fn energy_capped(&self) -> (u64, u64) {
+        (self.energy_capped, self.energy_capped_kept)
     }
 
     /// The same combiner under another id (default "main"): the id of its liveliness token,
@@ -513,6 +540,27 @@ impl Combiner {
         Ok(solve(&levels, n, &[], Some(limits), Some(&self.velocity), &options).qdot_v)
     }
 
+    /// The energy bound on `q_v` against the State's `q`: the bounded q_v if it binds
+    /// (`Config::max_spring_energy_j`), keeping the A₁ (q_v − q) of the highest level of
+    /// `set`. Capping the command itself, not only what the hardware applies, keeps q_v
+    /// from winding up while the robot is held.
+    fn energy_bound(&mut self, set: &SetKey, q_v: &[f64], q: &[f64]) -> Option<Vec<f64>> {
+        let max_energy = self.config.max_spring_energy_j?;
+        if self.stiffness.len() != q.len() {
+            return None;
+        }
+        if strata_core::energy::spring_energy(&self.stiffness, q_v, q) <= max_energy {
+            return None;
+        }
+        let (_, rows) = self.rows(set);
+        let level_1 = stack_levels(q.len(), &rows).ok().and_then(|levels| levels.into_iter().next()).map(|l| l.a);
+        let level_1 = level_1.unwrap_or_else(|| nalgebra::DMatrix::zeros(0, q.len()));
+        let cap = strata_core::energy::hierarchy_energy_cap(&self.stiffness, q_v, q, max_energy, &level_1)?;
+        self.energy_capped += 1;
+        self.energy_capped_kept += cap.kept_level_1 as u64;
+        Some(cap.q_v.iter().zip(&self.limits).map(|(v, l)| v.clamp(l.lower, l.upper)).collect())
+    }
+
     /// One cycle for `state`: the Command answering it. A State with the wrong number of
     /// joints or a non-finite q is refused (no command), and so is a cycle whose task stack
     /// cannot be combined (which the checks on arrival rule out).
@@ -637,7 +685,10 @@ impl Combiner {
             *v = v.clamp(-limit, *limit);
         }
         let dt = self.dt * ticks as f64;
-        let next = integrate(&q_v, &qdot, dt, &self.limits);
+        let mut next = integrate(&q_v, &qdot, dt, &self.limits);
+        if let Some(bounded) = self.energy_bound(&set, &next, &state.q) {
+            next = bounded;
+        }
         let qdot_v: Vec<f64> = if dt > 0.0 { next.iter().zip(&q_v).map(|(a, b)| (a - b) / dt).collect() } else { vec![0.0; n] };
 
         // Diagnostics for the newest set, with the final q̇_v.

@@ -84,6 +84,11 @@ pub struct Args {
     /// Band of `--limits smooth` (rad) [default: 0.1]; refused with `--limits lock`.
     #[arg(long, value_name = "RAD")]
     pub limit_band_rad: Option<f64>,
+    /// Bound the energy ½ (q_v − q)ᵀ K (q_v − q) of the controller's spring (J; K from the
+    /// hardware's Model): a q_v beyond it is brought back to it, keeping what the highest
+    /// level holds through the spring (docs/ARCHITECTURE.md). Default: no bound.
+    #[arg(long, value_name = "J")]
+    pub max_spring_energy_j: Option<f64>,
     /// Status messages per second.
     #[arg(long, default_value_t = DEFAULT_STATUS_HZ)]
     pub status_hz: f64,
@@ -142,6 +147,9 @@ pub fn check_settings(
 pub fn run(args: Args) -> Result<(), Exit> {
     let (method, limits) = check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
         .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
+    if let Some(e) = args.max_spring_energy_j {
+        strata_core::energy::check_max_spring_energy(e).map_err(|r| Exit::Input(format!("--max-spring-energy-j: {r}")))?;
+    }
     strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
     let stop = stop_flag()?;
     let bus = args.bus.open_as(&strata_security::Identity::Combiner)?;
@@ -160,9 +168,17 @@ pub fn run(args: Args) -> Result<(), Exit> {
         damping: args.damping,
         limits,
         max_rows: args.max_rows,
+        max_spring_energy_j: args.max_spring_energy_j,
         ..Config::default()
     };
-    let machine = Combiner::new(model.limits(), dt, config).with_id(&args.id);
+    if args.max_spring_energy_j.is_some() && model_msg.stiffness.len() != model.dof() {
+        return Err(Exit::Failure(format!(
+            "--max-spring-energy-j needs the controller's stiffness, and the hardware's Model gives {} entries for {} joints",
+            model_msg.stiffness.len(),
+            model.dof()
+        )));
+    }
+    let machine = Combiner::new(model.limits(), dt, config).with_id(&args.id).with_stiffness(&model_msg.stiffness);
     let wait = if args.lockstep {
         Duration::from_secs_f64(args.lockstep_timeout_ms.max(0.0) / 1e3)
     } else {
@@ -212,7 +228,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
     })?;
     let statuses = shell.bus().publisher_for::<Status>(&shell.keys().status(), args.lockstep)?;
     eprintln!(
-        "strata combiner {}: {} joints at {} Hz, {:?}, limits {:?}, max_age {}, max_stall {}, at most {} rows per task, blend {} s, {}",
+        "strata combiner {}: {} joints at {} Hz, {:?}, limits {:?}, max_age {}, max_stall {}, at most {} rows per task, blend {} s, energy bound {}, {}",
         args.id,
         model.dof(),
         model_msg.rate_hz,
@@ -222,6 +238,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         args.max_stall,
         config.rows_limit(n),
         args.blend_s,
+        args.max_spring_energy_j.map_or("none".to_owned(), |e| format!("{e} J")),
         if args.lockstep { "lockstep" } else { "realtime" }
     );
 
@@ -262,6 +279,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
     combiner.refusals.finish(Instant::now());
     let cycles = combiner.machine.status(0).cycles;
     eprintln!("strata combiner {}: stopped after {cycles} cycles", args.id);
+    if let Some(e) = args.max_spring_energy_j {
+        let (capped, kept) = combiner.machine.energy_capped();
+        eprintln!("strata combiner {}: the {e} J energy bound changed q_v in {capped} cycles ({kept} keeping level 1)", args.id);
+    }
     Ok(())
 }
 

@@ -2,36 +2,17 @@
 //! `Smooth { band }` (strata_core::joint_limits), on a kinematic robot (q = q_v), and the
 //! refusals of `check_settings` that the launcher and `strata combiner` share.
 
+mod common;
+
+use common::{state, DT};
 use strata_combiner::node::{check_settings, DEFAULT_LIMIT_BAND_RAD};
 use strata_combiner::{Combiner, Config};
 use strata_core::{JointLimits, LimitHandling, Method, RobotModel};
 use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
-use strata_schemas::{Command, Contribution, Matrix, Pose, State};
-
-const DT: f64 = 0.002;
+use strata_schemas::{Command, Contribution, Matrix};
 
 fn limits() -> Vec<JointLimits> {
     RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap().limits()
-}
-
-fn state(seq: u64, q: &[f64]) -> State {
-    let n = q.len();
-    State {
-        seq,
-        time: seq as f64 * DT,
-        command_seq: State::NO_COMMAND,
-        q: q.to_vec(),
-        qdot: vec![0.0; n],
-        q_v: q.to_vec(),
-        tau_measured: vec![0.0; n],
-        wrench: [0.0; 6],
-        tool_pose: Pose::IDENTITY,
-        tool_pose_virtual: Pose::IDENTITY,
-        jacobian: Matrix::zeros(6, n as u32),
-        jacobian_virtual: Matrix::zeros(6, n as u32),
-        flags: 0,
-        sent_ns: 0,
-    }
 }
 
 /// Rows `a` (each n long) with λ = gain·(target − a·q_v) per row.

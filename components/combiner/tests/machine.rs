@@ -1,34 +1,15 @@
 //! The combiner state machine, driven by synthetic tasks on a kinematic robot (q = q_v).
 
+mod common;
+
+use common::{state, DT};
 use strata_combiner::{Combiner, Config};
 use strata_core::{JointLimits, Method, RobotModel};
 use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
-use strata_schemas::{Contribution, Matrix, Pose, State};
-
-const DT: f64 = 0.002;
+use strata_schemas::{Contribution, Matrix, State};
 
 fn limits() -> Vec<JointLimits> {
     RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap().limits()
-}
-
-fn state(seq: u64, q: &[f64]) -> State {
-    let n = q.len();
-    State {
-        seq,
-        time: seq as f64 * DT,
-        command_seq: State::NO_COMMAND,
-        q: q.to_vec(),
-        qdot: vec![0.0; n],
-        q_v: q.to_vec(),
-        tau_measured: vec![0.0; n],
-        wrench: [0.0; 6],
-        tool_pose: Pose::IDENTITY,
-        tool_pose_virtual: Pose::IDENTITY,
-        jacobian: Matrix::zeros(6, n as u32),
-        jacobian_virtual: Matrix::zeros(6, n as u32),
-        flags: 0,
-        sent_ns: 0,
-    }
 }
 
 /// A joint-position task on `joints`: A = S^T, λ = gain·S^T(target − q_v).

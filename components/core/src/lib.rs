@@ -10,6 +10,7 @@
 //! Pure functions over plain data: no network, no threads, no clocks. Time enters as an
 //! argument.
 
+pub mod energy;
 pub mod hierarchy;
 pub mod joint_limits;
 pub mod kinematics;

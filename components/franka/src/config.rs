@@ -71,6 +71,11 @@ pub struct FrankaConfig {
     /// of the last 100 set points that arrived in time) falls below this (default 0.9).
     #[serde(default = "default_link_degraded_below")]
     pub link_degraded_below: f64,
+    /// The rules' bound on the energy ½ (q_v − q)ᵀ K (q_v − q) of the joint impedance
+    /// controller's spring, J (strata-hardware's `SpringEnergyBound`; the same key as
+    /// lwr-sim's). A set point beyond it is pulled towards q; none by default.
+    #[serde(default)]
+    pub max_spring_energy_j: Option<f64>,
 }
 
 fn default_kind() -> String {
@@ -188,7 +193,18 @@ impl FrankaConfig {
         if !(0.0..=1.0).contains(&self.link_degraded_below) {
             return Err(Problem::new("link_degraded_below", format!("{} must be a share in [0, 1]", self.link_degraded_below)));
         }
+        if let Some(e) = self.max_spring_energy_j {
+            strata_hardware::check_max_spring_energy(e).map_err(|reason| Problem::new("max_spring_energy_j", reason))?;
+        }
         Ok(())
+    }
+
+    /// The rules' bound on the spring's energy (`max_spring_energy_j` with `stiffness`), if
+    /// the config sets one.
+    pub fn energy_bound(&self) -> Result<Option<strata_hardware::SpringEnergyBound>, Problem> {
+        self.max_spring_energy_j
+            .map(|e| strata_hardware::SpringEnergyBound::new(self.stiffness.clone(), e).map_err(|reason| Problem::new("max_spring_energy_j", reason)))
+            .transpose()
     }
 
     /// [`FrankaConfig::check`] for the config read from `path`; the error names the file,
@@ -238,10 +254,24 @@ mod tests {
         assert_eq!(key("damping = [1, 2, 3, 4, 5, 6, -7]"), "damping");
         assert_eq!(key("collision_torque = [40, 20]"), "collision_torque");
         assert_eq!(key("link_degraded_below = 2"), "link_degraded_below");
+        assert_eq!(key("max_spring_energy_j = 0"), "max_spring_energy_j");
+        assert_eq!(key("max_spring_energy_j = -1.0"), "max_spring_energy_j");
+        assert_eq!(key("max_spring_energy_j = inf"), "max_spring_energy_j");
         let e = FrankaConfig::parse("watchdog = -1\n").unwrap_err();
         assert_eq!(e.to_string(), ":1: watchdog: expected a whole number ≥ 0, found -1");
         let e = FrankaConfig::parse("\nq0 = [0.0]\n").unwrap_err();
         assert_eq!(e.line, Some(2), "{e}");
+    }
+
+    /// `max_spring_energy_j` gives the rules a bound over the config's own stiffness; none
+    /// without the key.
+    #[test]
+    fn the_energy_bound_uses_the_configured_stiffness() {
+        assert_eq!(FrankaConfig::default().energy_bound().unwrap(), None);
+        let c = FrankaConfig::parse("max_spring_energy_j = 0.8\nstiffness = [600, 600, 600, 600, 250, 150, 50]").unwrap();
+        c.check().unwrap();
+        let b = c.energy_bound().unwrap().expect("a bound");
+        assert_eq!((b.max_energy_j, b.stiffness), (0.8, vec![600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0]));
     }
 
     #[test]

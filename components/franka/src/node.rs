@@ -558,6 +558,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
         period,
     };
     let mut motion = MotionLoop::new(rules, limits, &start.q);
+    if let Some(bound) = config.energy_bound().map_err(|p| Exit::Input(format!("the adapter's config: {p}")))? {
+        eprintln!("strata franka: the spring's energy ½ (q_v − q)ᵀ K (q_v − q) is bounded to {} J", bound.max_energy_j);
+        motion.rules_mut().set_energy_bound(Some(bound));
+    }
     let mut control = Control {
         robot: &robot,
         config: &config,

@@ -69,6 +69,7 @@
 //! every State says HOLD, and the start of the hold is logged once. The next valid Command ends the hold (logged, with the
 //! number of silent ticks) and is applied as any other.
 
+use strata_core::energy::radial_energy_cap;
 use strata_core::JointLimits;
 use strata_schemas::{Command, DecodeError, State};
 
@@ -77,21 +78,7 @@ pub const DEFAULT_WATCHDOG: u32 = 5;
 /// How many ticks older than the newest State a Command may answer by default.
 pub const DEFAULT_MAX_LAG: u64 = 2;
 
-/// The energy ½ (q_v − q)ᵀ K (q_v − q) of the controller's spring, J, for a diagonal
-/// stiffness K (`stiffness`, N·m/rad, one per joint).
-pub fn spring_energy(stiffness: &[f64], q_v: &[f64], q: &[f64]) -> f64 {
-    0.5 * stiffness.iter().zip(q_v).zip(q).map(|((k, v), q)| k * (v - q) * (v - q)).sum::<f64>()
-}
-
-/// What an adapter's config refuses as a bound on the spring's energy, J: anything but a
-/// positive finite number (the message names the value; the caller adds its key).
-pub fn check_max_spring_energy(max_energy_j: f64) -> Result<(), String> {
-    if max_energy_j.is_finite() && max_energy_j > 0.0 {
-        Ok(())
-    } else {
-        Err(format!("{max_energy_j} is not a positive finite number of J (leave the key out for no bound)"))
-    }
-}
+pub use strata_core::energy::{check_max_spring_energy, spring_energy};
 
 /// A bound on the energy stored in the joint impedance controller's spring (see the
 /// module's docs, "The spring's energy bound").
@@ -122,17 +109,9 @@ impl SpringEnergyBound {
     /// Pulls `q_v` towards `q` along (q_v − q) until E = E_max if E > E_max: q_v ← q +
     /// √(E_max/E)·(q_v − q). Whether it did.
     pub fn cap(&self, q_v: &mut [f64], q: &[f64]) -> bool {
-        let Some(s) = self.scale(q_v, q) else { return false };
-        for (v, q) in q_v.iter_mut().zip(q) {
-            *v = q + s * (*v - q);
-        }
+        let Some(capped) = radial_energy_cap(&self.stiffness, q_v, q, self.max_energy_j) else { return false };
+        q_v.copy_from_slice(&capped);
         true
-    }
-
-    /// The factor √(E_max/E) < 1 by which (q_v − q) must shrink, if E > E_max.
-    fn scale(&self, q_v: &[f64], q: &[f64]) -> Option<f64> {
-        let e = self.energy(q_v, q);
-        (e > self.max_energy_j).then(|| (self.max_energy_j / e).sqrt())
     }
 }
 
@@ -549,14 +528,19 @@ impl HardwareRules {
     /// if its E is above E_max, and its velocity (the step over the tick) changed by as
     /// much. Whether it was.
     fn cap_applied(&mut self) -> bool {
-        let Some(s) = self.energy.as_ref().and_then(|b| b.scale(&self.applied, &self.q)) else { return false };
+        let Some(capped) = self
+            .energy
+            .as_ref()
+            .and_then(|b| radial_energy_cap(&b.stiffness, &self.applied, &self.q, b.max_energy_j))
+        else {
+            return false;
+        };
         let dt = self.config.period;
-        for ((a, v), q) in self.applied.iter_mut().zip(self.velocity.iter_mut()).zip(&self.q) {
-            let capped = q + s * (*a - q);
+        for ((a, v), c) in self.applied.iter_mut().zip(self.velocity.iter_mut()).zip(capped) {
             if dt > 0.0 {
-                *v += (capped - *a) / dt;
+                *v += (c - *a) / dt;
             }
-            *a = capped;
+            *a = c;
         }
         true
     }

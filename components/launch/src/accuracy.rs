@@ -31,8 +31,18 @@
 //!   set's `stiffness`), q_v of State k against q of State k − 1 (the q the controller
 //!   sampled for the tick that applied that q_v; the State's own q for the first one).
 //!   `spring_energy_bound_j`: the hardware's `max_spring_energy_j` (null: no bound);
+//!   `combiner_energy_bound_j`: the combiner's (`[combiner] max_spring_energy_j`);
 //!   `energy_limited_ticks`: the States flagged ENERGY_LIMITED (one per tick the bound
 //!   changed the set point, in lockstep). Over the whole run.
+//!
+//! * In a scene with an obstacle (`kind = "obstacle"`): `obstacle_contact_s`, the time of
+//!   the tool's first contact with it (more than [`TOUCH_N`]) and of its release (no contact for
+//!   [`RELEASE_S`]); `force_rms_error_before_obstacle_n` and
+//!   `position_rms_error_before_obstacle_m` from `settle_s` to the first contact, and
+//!   `force_rms_error_after_obstacle_n`, `position_rms_error_after_obstacle_m` from
+//!   [`RECOVERY_S`] after the release to the next contact or the end of the run: the
+//!   tracking before and after the block, without the block itself. The force error is
+//!   the contact force along base x against the set's force target, as `force_rms_error_n`.
 //!
 //! Position, orientation and q̇_v metrics start at the deploy file's `settle_s`.
 
@@ -45,6 +55,82 @@ use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec};
 use strata_schemas::{Command, Contribution, State, Truth};
 
 use crate::deploy::Deploy;
+
+/// The tool touches an obstacle when it exerts more than this on it, N.
+pub const TOUCH_N: f64 = 0.1;
+/// An obstacle has released the tool once it has had no contact with it for this long, s.
+pub const RELEASE_S: f64 = 0.1;
+/// The tracking after an obstacle is measured from this long after the release, s: the
+/// time the tool takes to come back to a path that went on without it.
+pub const RECOVERY_S: f64 = 1.0;
+
+/// The contacts of the tool with an obstacle, and the tracking errors around them.
+#[derive(Debug, Default)]
+struct ObstacleWindows {
+    /// The obstacle's name in Truth.
+    name: String,
+    /// First contact, last contact seen, release, first contact after the release.
+    first: Option<f64>,
+    last: Option<f64>,
+    released: Option<f64>,
+    next: Option<f64>,
+    /// Before the first contact: Σ e², n of the force and position errors.
+    before_force: (f64, u64),
+    before_position: (f64, u64),
+    /// After the first contact: (time, force error², position error²) of every Truth.
+    after: Vec<(f64, Option<f64>, Option<f64>)>,
+}
+
+impl ObstacleWindows {
+    /// One Truth at `time`: whether the obstacle was touched, and the tick's errors.
+    fn add(&mut self, time: f64, touched: bool, force_sq: Option<f64>, position_sq: Option<f64>) {
+        if touched {
+            if self.first.is_none() {
+                self.first = Some(time);
+            } else if self.released.is_some() && self.next.is_none() {
+                self.next = Some(time);
+            }
+            self.last = Some(time);
+        } else if let (Some(last), None) = (self.last, self.released) {
+            if time - last >= RELEASE_S - 1e-9 {
+                self.released = Some(last);
+            }
+        }
+        if self.first.is_none() {
+            if let Some(e) = force_sq {
+                self.before_force.0 += e;
+                self.before_force.1 += 1;
+            }
+            if let Some(e) = position_sq {
+                self.before_position.0 += e;
+                self.before_position.1 += 1;
+            }
+        } else {
+            self.after.push((time, force_sq, position_sq));
+        }
+    }
+
+    /// RMS of the force and position errors from RECOVERY_S after the release to the next
+    /// contact (or the end).
+    fn after_rms(&self) -> (Option<f64>, Option<f64>) {
+        let Some(released) = self.released else { return (None, None) };
+        let window = self
+            .after
+            .iter()
+            .filter(|(t, _, _)| *t >= released + RECOVERY_S - 1e-9 && self.next.is_none_or(|n| *t < n));
+        let (mut f, mut p) = ((0.0, 0u64), (0.0, 0u64));
+        for (_, fe, pe) in window {
+            if let Some(e) = fe {
+                f = (f.0 + e, f.1 + 1);
+            }
+            if let Some(e) = pe {
+                p = (p.0 + e, p.1 + 1);
+            }
+        }
+        let rms = |(sq, n): (f64, u64)| (n > 0).then(|| (sq / n as f64).sqrt());
+        (rms(f), rms(p))
+    }
+}
 
 /// The pose task the position and orientation metrics are measured against.
 struct PoseReference {
@@ -104,12 +190,18 @@ pub struct Accuracy {
     stiffness: Option<Vec<f64>>,
     /// The hardware's `max_spring_energy_j`, J.
     energy_bound: Option<f64>,
+    /// The combiner's `max_spring_energy_j`, J.
+    combiner_energy_bound: Option<f64>,
     /// (seq, q) of the State seen last.
     previous_q: Option<(u64, Vec<f64>)>,
     /// The largest spring energy seen and the time of its State.
     spring_energy_max: Option<(f64, f64)>,
     /// States flagged ENERGY_LIMITED.
     energy_limited: u64,
+    /// σ_d along base x of the set's force task, N.
+    force_target: Option<f64>,
+    /// The scene's obstacle, if it has one.
+    obstacle: Option<ObstacleWindows>,
 }
 
 impl Accuracy {
@@ -127,6 +219,10 @@ impl Accuracy {
             crate::deploy::Hardware::Franka(c) => (Some(c.stiffness.clone()), None),
             crate::deploy::Hardware::LwrSim => (node.as_ref().map(|c| c.controller.stiffness.clone()), node.as_ref().and_then(|c| c.max_spring_energy_j)),
         };
+        let obstacle = node.as_ref().and_then(|c| match &c.scene {
+            strata_lwr_sim::SceneConfig::Obstacle(o) => Some(ObstacleWindows { name: o.name.clone(), ..Default::default() }),
+            _ => None,
+        });
         let mut reference: Option<(u32, PoseReference)> = None;
         for t in &set.tasks {
             // The deploy file was checked at load; a task that does not resolve has no σ_d.
@@ -169,9 +265,12 @@ impl Accuracy {
             object_force_20ms: Default::default(),
             stiffness: stiffness.filter(|k| k.len() == set.model.dof()),
             energy_bound,
+            combiner_energy_bound: set.max_spring_energy_j,
             previous_q: None,
             spring_energy_max: None,
             energy_limited: 0,
+            force_target: set.force_target_n,
+            obstacle,
         }
     }
 
@@ -304,15 +403,24 @@ impl Accuracy {
                 .or_insert_with(|| WindowMean::new(0.02))
                 .add(t.time, n);
         }
-        if settled {
-            self.track_pose(t.time, &pose);
+        let position_sq = if settled { self.track_pose(t.time, &pose) } else { None };
+        if let Some(o) = &mut self.obstacle {
+            let touched = t
+                .contacts
+                .iter()
+                .any(|c| c.object == o.name && c.force.iter().map(|v| v * v).sum::<f64>() > TOUCH_N * TOUCH_N);
+            if settled {
+                let force_sq = self.force_target.map(|target| (f - target).powi(2));
+                o.add(t.time, touched, force_sq, position_sq);
+            }
         }
     }
 
-    /// The tool's pose at `time` against the reference pose task's σ_d, within its subspace.
-    fn track_pose(&mut self, time: f64, pose: &Isometry3<f64>) {
-        let Some(r) = &self.reference else { return };
-        let Some((initial, t0)) = &r.start else { return };
+    /// The tool's pose at `time` against the reference pose task's σ_d, within its subspace:
+    /// the squared position error, if the subspace has translational rows.
+    fn track_pose(&mut self, time: f64, pose: &Isometry3<f64>) -> Option<f64> {
+        let Some(r) = &self.reference else { return None };
+        let Some((initial, t0)) = &r.start else { return None };
         let (pose_d, _) = r.spec.desired_pose(time - t0, initial);
         let e = pose_error(&pose_d, pose);
         // The subspace rows: translational ones give the position error, rotational ones
@@ -344,6 +452,7 @@ impl Accuracy {
             self.ori_max = self.ori_max.max(ori.sqrt().to_degrees());
             self.ori_n += 1;
         }
+        (pos_rows > 0).then_some(pos)
     }
 
     /// The metrics for metrics.json.
@@ -357,7 +466,7 @@ impl Accuracy {
     /// The metrics (None where a quantity was not measured).
     pub fn json(&self) -> serde_json::Value {
         let rms = |sq: f64, n: u64| (n > 0).then(|| (sq / n as f64).sqrt());
-        json!({
+        let mut metrics = json!({
             "pose_reference_task": self.reference.as_ref().map(|r| r.id.clone()),
             "position_rms_error_m": rms(self.pos_sq, self.pos_n),
             "position_max_error_m": (self.pos_n > 0).then_some(self.pos_max),
@@ -375,8 +484,18 @@ impl Accuracy {
             "spring_energy_max_j": self.spring_energy_max.map(|(e, _)| e),
             "spring_energy_max_at_s": self.spring_energy_max.map(|(_, t)| t),
             "spring_energy_bound_j": self.energy_bound,
+            "combiner_energy_bound_j": self.combiner_energy_bound,
             "energy_limited_ticks": self.last_state_seq.map(|_| self.energy_limited),
-        })
+        });
+        if let (Some(o), serde_json::Value::Object(m)) = (&self.obstacle, &mut metrics) {
+            let (force_after, position_after) = o.after_rms();
+            m.insert("obstacle_contact_s".into(), json!([o.first, o.released]));
+            m.insert("force_rms_error_before_obstacle_n".into(), json!(rms(o.before_force.0, o.before_force.1)));
+            m.insert("position_rms_error_before_obstacle_m".into(), json!(rms(o.before_position.0, o.before_position.1)));
+            m.insert("force_rms_error_after_obstacle_n".into(), json!(force_after));
+            m.insert("position_rms_error_after_obstacle_m".into(), json!(position_after));
+        }
+        metrics
     }
 }
 

@@ -182,6 +182,7 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
         ("--status-hz", set.status_hz.map(|v| format!("{v:?}"))),
         ("--limits", set.limits.clone()),
         ("--limit-band-rad", set.limit_band_rad.map(|v| format!("{v:?}"))),
+        ("--max-spring-energy-j", set.max_spring_energy_j.map(|v| format!("{v:?}"))),
     ];
     for (option, value) in given {
         if let Some(v) = value {

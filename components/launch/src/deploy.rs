@@ -17,7 +17,8 @@
 //! max_age = 2
 //! blend_s = 0.3
 //! limits = "lock"                # or "smooth" (with limit_band_rad = 0.1): joint limits
-//! # max_stall, damping, status_hz, limit_band_rad: as `strata combiner --max-stall` etc.
+//! # max_stall, damping, status_hz, limit_band_rad, max_spring_energy_j: as
+//! # `strata combiner --max-stall` etc.
 //!
 //! [estimator]                    # optional; exactly a `strata estimator --config` file
 //! id = "door"
@@ -83,6 +84,9 @@ pub struct Deploy {
     /// combiner's default "lock" otherwise).
     pub limits: Option<String>,
     pub limit_band_rad: Option<f64>,
+    /// `max_spring_energy_j` of `[combiner]` (J): the combiner's bound on the spring's
+    /// energy, which keeps level 1's share (none when the file gives none).
+    pub max_spring_energy_j: Option<f64>,
     pub tasks: Vec<DeployTask>,
     /// σ_d along base x of the first wrench task acting on x (N), if any.
     pub force_target_n: Option<f64>,
@@ -239,6 +243,8 @@ struct RawCombiner {
     limits: Option<String>,
     #[serde(default)]
     limit_band_rad: Option<f64>,
+    #[serde(default)]
+    max_spring_energy_j: Option<f64>,
 }
 
 use strata_runtime::line_of;
@@ -373,6 +379,9 @@ impl Deploy {
             c.limit_band_rad,
         )
         .map_err(|p| in_file(p.under("combiner")))?;
+        if let Some(e) = c.max_spring_energy_j {
+            strata_core::energy::check_max_spring_energy(e).map_err(|r| in_file(Problem::new("combiner.max_spring_energy_j", r)))?;
+        }
         let (hw, est, task_sections) = sections(text);
         let (hw_padded, mut hardware_text) = hw.ok_or_else(|| format!("{file}: hardware: missing (required)"))?;
         let (robot, model, contact_scene, hardware) = if raw.hardware.get("kind").and_then(|k| k.as_str()) == Some("franka") {
@@ -461,6 +470,7 @@ impl Deploy {
             status_hz: c.status_hz,
             limits: c.limits,
             limit_band_rad: c.limit_band_rad,
+            max_spring_energy_j: c.max_spring_energy_j,
             tasks,
             force_target_n,
             contact_scene,

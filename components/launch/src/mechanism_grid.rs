@@ -10,8 +10,8 @@
 //!   plane, and along −x sloped by −25° and +25°, × dry friction 1 and 6 N (14), each
 //!   with its stop at 0.3 m (the set's).
 //!
-//! Every point starts the tool at [`GRID_Q0`] with the set's first guess (−x): up to
-//! 60° off the true direction. Each must open (a door to 60°, a drawer by 0.25 m) within
+//! Every point starts the tool at [`GRID_Q0`] (a right-hinged door from its mirror image,
+//! [`Mechanism::start`]) with the set's first guess (−x): up to 60° off the true direction. Each must open (a door to 60°, a drawer by 0.25 m) within
 //! the set's 30 s, with an internal force RMS of at most [`INTERNAL_RMS_MAX_N`] and a
 //! grasp force of at most [`GRASP_MAX_N`] over the whole run, end stop included.
 
@@ -28,6 +28,12 @@ use strata_runtime::Exit;
 /// and 0.95 rad, clear of its singularity at 0, along every path of the grid.
 #[allow(clippy::approx_constant)] // q7 = 1.5708 as the deploy files write it
 pub const GRID_Q0: [f64; 7] = [0.0, -1.3142, 0.0, 0.4163, 0.0, 0.1597, 1.5708];
+
+/// The mirror image of a configuration in the base's x-z plane: the LWR's joints 1, 3, 5
+/// and 7 turn about axes that lie in that plane when the others do, so they change sign.
+pub fn mirrored(q: [f64; 7]) -> [f64; 7] {
+    [-q[0], q[1], -q[2], q[3], -q[4], q[5], -q[6]]
+}
 /// The doors' opening stop (62°): past the 60° goal, short of the arm's reach.
 pub const DOOR_STOP_RAD: f64 = 1.08;
 /// The continuous joint-limit handling with a 0.2 rad band: a 0.5 m door takes the elbow
@@ -61,9 +67,23 @@ impl Mechanism {
         [-a.cos() * s.cos(), a.sin() * s.cos(), s.sin()]
     }
 
+    /// The start pose: [`GRID_Q0`], or for a door hinged on the right its mirror image
+    /// (q7 = −90°: the same grasp of the vertical handle bar, the gripper turned over), as an
+    /// operator starts a door that opens the other way. The right-hinged door's path is the
+    /// mirror of the left one's, and so is the arm's: from [`GRID_Q0`] itself a 0.5 m door
+    /// hinged on the right turns q7 from 90° to 163°, 7° short of its limit, where q5 and q6
+    /// are in their bands too; with three wrist joints held back the arm settles into a
+    /// 1 Hz limit cycle against the door's stop (internal force 9.5 N RMS, grasp 53 N).
+    pub fn start(&self) -> [f64; 7] {
+        match self {
+            Mechanism::Door { hinge: "right", .. } => mirrored(GRID_Q0),
+            _ => GRID_Q0,
+        }
+    }
+
     /// The deploy file and the `--set` overrides of this point.
     fn point(&self) -> (&'static str, Vec<String>) {
-        let q0 = format!("hardware.q0=[{}]", GRID_Q0.map(|q| q.to_string()).join(", "));
+        let q0 = format!("hardware.q0=[{}]", self.start().map(|q| q.to_string()).join(", "));
         match self {
             Mechanism::Door { radius_m, hinge, spring_nm_per_rad, mass_kg } => (
                 "deploy/door_opening.toml",
@@ -256,6 +276,29 @@ mod tests {
                 assert!((a[2].asin().to_degrees() - slope_deg).abs() < 1e-9);
             }
         }
+    }
+
+    /// The mirrored start is the mirror image of GRID_Q0 by forward kinematics: the tool at
+    /// (x, −y, z), pointing the same way, its y axis vertical (turned over).
+    #[test]
+    fn a_right_hinged_door_starts_from_the_mirror_image() {
+        use strata_core::kinematics::pose;
+        use strata_core::RobotModel;
+        use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
+        let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap();
+        let right = Mechanism::Door { radius_m: 0.5, hinge: "right", spring_nm_per_rad: 1.0, mass_kg: 2.0 };
+        let left = Mechanism::Door { radius_m: 0.5, hinge: "left", spring_nm_per_rad: 1.0, mass_kg: 2.0 };
+        assert_eq!(left.start(), GRID_Q0);
+        assert_eq!(Mechanism::Drawer { azimuth_deg: 30.0, slope_deg: 0.0, friction_n: 1.0 }.start(), GRID_Q0);
+        let (a, b) = (pose(&model, &GRID_Q0, model.tip), pose(&model, &right.start(), model.tip));
+        let (pa, pb) = (a.translation.vector, b.translation.vector);
+        assert!((pa.x - pb.x).abs() < 1e-9 && (pa.y + pb.y).abs() < 1e-9 && (pa.z - pb.z).abs() < 1e-9, "{pa} vs {pb}");
+        assert!((pa - nalgebra::Vector3::new(0.85, 0.0, 0.35)).norm() < 5e-3, "GRID_Q0's tool at {pa}");
+        let axis = |p: &nalgebra::Isometry3<f64>, i: usize| p.rotation.to_rotation_matrix().matrix().column(i).into_owned();
+        assert!((axis(&a, 2) - axis(&b, 2)).norm() < 1e-9, "the tool points the same way");
+        assert!((axis(&a, 1).z - 1.0).abs() < 1e-6 && (axis(&b, 1).z + 1.0).abs() < 1e-6, "tool y vertical, turned over");
+        let q0 = right.point().1.into_iter().find(|s| s.starts_with("hardware.q0=")).unwrap();
+        assert!(q0.ends_with("-1.5708]"), "{q0}");
     }
 
     #[test]
