@@ -72,11 +72,11 @@ const NEVER_COMBINER: &str = "combiner.max_spring_energy_j=1e6";
 ///
 /// | | none | radial (hardware) | hierarchy (combiner) |
 /// |---|---|---|---|
-/// | force on the box, 20 ms | 51.4 N | 24.2 N | 24.7 N |
-/// | one tick | 89.8 N (slip) | 66.3 N (first touch) | 66.3 N (first touch) |
-/// | force RMS error, whole run | 1.91 N | ≈ 3 N | 1.70 N |
+/// | force on the box, 20 ms | 51.4 N | 24.7 N | 24.7 N |
+/// | one tick | 89.8 N (slip) | 66.5 N | 66.3 N (first touch) |
+/// | force RMS error, whole run | 1.91 N | 3.15 N | 1.70 N |
 /// | before the box: force, position | 0.997 N, 6.2 mm | same | same |
-/// | 1 s after release to the end: force, position | 1.21 N, 7.2 mm | — | 1.20 N, 7.1 mm |
+/// | 1 s after release to the end: force, position | 1.21 N, 7.2 mm | 1.16 N, 7.1 mm | 1.20 N, 7.1 mm |
 ///
 /// The radial cap shrinks the whole (q_v − q), the x part that holds the 8 N too, and the
 /// force task has to rebuild it; the hierarchy's keeps task 1's A₁ (q_v − q).
