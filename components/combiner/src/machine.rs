@@ -4,8 +4,9 @@
 //! received on `strata/{robot}/tasks/{id}`) and [`Combiner::cycle`] (one State), it
 //! decides which tasks are live, refuses bad inputs, stacks and solves (eq. 26/27 with
 //! joint-limit locking, or the continuous handling of `limits = Smooth`, and velocity
-//! limits), blends between task sets, integrates q_v and
-//! returns the Command. The node around it only moves bytes and keeps time; two runs fed
+//! limits), blends between task sets, integrates q_v, keeps the controller's spring within
+//! its energy bound if one is set (`Config::max_spring_energy_j`, keeping level 1's share:
+//! strata-core's `energy` module) and returns the Command. The node around it only moves bytes and keeps time; two runs fed
 //! the same inputs in the same per-cycle grouping give bit-identical commands.
 //!
 //! ## Which tasks are live at cycle k
