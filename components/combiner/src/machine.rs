@@ -543,8 +543,10 @@ impl Combiner {
 
     /// The energy bound on `q_v` against the State's `q`: the bounded q_v if it binds
     /// (`Config::max_spring_energy_j`), keeping the A₁ (q_v − q) of the highest level of
-    /// `set`. Capping the command itself, not only what the hardware applies, keeps q_v
-    /// from winding up while the robot is held.
+    /// `set` (the target of a blend: while sets blend, the newest one's level 1 is kept).
+    /// Capping the command itself, not only what the hardware applies, keeps q_v from
+    /// winding up while the robot is held. The pull towards q is not held to the velocity
+    /// limits (it can only shorten the spring); the hardware's set-point bounds apply to it.
     fn energy_bound(&mut self, set: &SetKey, q_v: &[f64], q: &[f64]) -> Option<Vec<f64>> {
         let max_energy = self.config.max_spring_energy_j?;
         if self.stiffness.len() != q.len() {
@@ -557,9 +559,13 @@ impl Combiner {
         let level_1 = stack_levels(q.len(), &rows).ok().and_then(|levels| levels.into_iter().next()).map(|l| l.a);
         let level_1 = level_1.unwrap_or_else(|| nalgebra::DMatrix::zeros(0, q.len()));
         let cap = strata_core::energy::hierarchy_energy_cap(&self.stiffness, q_v, q, max_energy, &level_1)?;
+        // Level 1's share need not lie between q and q_v: keep the set point within the
+        // limits (which only shortens |q_v − q| while q is within them), and count the
+        // cycle as keeping level 1 only if the clamp left it alone.
+        let clamped: Vec<f64> = cap.q_v.iter().zip(&self.limits).map(|(v, l)| v.clamp(l.lower, l.upper)).collect();
         self.energy_capped += 1;
-        self.energy_capped_kept += cap.kept_level_1 as u64;
-        Some(cap.q_v.iter().zip(&self.limits).map(|(v, l)| v.clamp(l.lower, l.upper)).collect())
+        self.energy_capped_kept += (cap.kept_level_1 && clamped == cap.q_v) as u64;
+        Some(clamped)
     }
 
     /// One cycle for `state`: the Command answering it. A State with the wrong number of
@@ -678,7 +684,8 @@ impl Combiner {
             return Err(format!("State {k}: {e}"));
         }
 
-        // Safety: finite, within the velocity limits, q_v within the position limits.
+        // Safety: finite, within the velocity limits, q_v within the position limits (the
+        // energy bound below may pull q_v further towards q).
         if !qdot.iter().all(|v| v.is_finite()) {
             qdot = DVector::zeros(n);
         }

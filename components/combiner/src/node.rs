@@ -171,10 +171,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
         max_spring_energy_j: args.max_spring_energy_j,
         ..Config::default()
     };
-    if args.max_spring_energy_j.is_some() && model_msg.stiffness.len() != model.dof() {
+    if args.max_spring_energy_j.is_some() && (model_msg.stiffness.len() != model.dof() || !model_msg.stiffness.iter().all(|k| k.is_finite() && *k >= 0.0)) {
         return Err(Exit::Failure(format!(
-            "--max-spring-energy-j needs the controller's stiffness, and the hardware's Model gives {} entries for {} joints",
-            model_msg.stiffness.len(),
+            "--max-spring-energy-j needs the controller's stiffness, one finite K ≥ 0 per joint, and the hardware's Model gives {:?} for {} joints",
+            model_msg.stiffness,
             model.dof()
         )));
     }

@@ -17,7 +17,9 @@
 //! smallest-energy deviation with level 1's A₁ Δ, and A₁ w = 0. The two are K-orthogonal
 //! (Δ_pᵀ K w = yᵀ A₁ w = 0 for some y), so E(Δ_p + t w) = E(Δ_p) + t² E(w), and the nearest
 //! admissible Δ' keeps Δ_p and scales w by t = √((E_max − E(Δ_p)) / E(w)). When level 1
-//! alone needs more than E_max (E(Δ_p) ≥ E_max), the bound wins: the whole Δ is scaled.
+//! alone needs more than E_max (E(Δ_p) ≥ E_max), the bound wins: Δ_p itself is scaled to
+//! E_max, √(E_max / E(Δ_p)) Δ_p, which is where the first case ends as E(Δ_p) → E_max
+//! (t → 0), so the cap is continuous across the switch.
 
 use crate::linalg::{PseudoInverse, RankTolerance};
 use nalgebra::{DMatrix, DVector};
@@ -54,16 +56,17 @@ pub fn radial_energy_cap(stiffness: &[f64], q_v: &[f64], q: &[f64], max_energy: 
 pub struct EnergyCap {
     /// The bounded set point.
     pub q_v: Vec<f64>,
-    /// Level 1's A₁ (q_v − q) is kept (false: level 1 alone needed more than E_max, or K
-    /// has a joint without stiffness, and the whole deviation was scaled).
+    /// Level 1's A₁ (q_v − q) is kept (false: level 1 alone needed more than E_max and its
+    /// share was scaled down, or the cap was radial: no level-1 rows, or K has a joint
+    /// without stiffness).
     pub kept_level_1: bool,
 }
 
 /// The hierarchy-respecting cap of the module docs: if E(q_v) > `max_energy`, the set
 /// point nearest to q_v in the K metric that keeps `level_1` · (q_v − q) and holds E_max;
 /// `None` when E ≤ E_max. `level_1` is the highest level's stacked A (m × n; m = 0 keeps
-/// nothing). Falls back to the radial cap when level 1 alone needs more than E_max or some
-/// K_j is not positive (no K⁻¹).
+/// nothing). When level 1 alone needs more than E_max its share is scaled to E_max; the cap
+/// is radial when some K_j is not positive (no K⁻¹) or `level_1` has no rows.
 pub fn hierarchy_energy_cap(stiffness: &[f64], q_v: &[f64], q: &[f64], max_energy: f64, level_1: &DMatrix<f64>) -> Option<EnergyCap> {
     let e = spring_energy(stiffness, q_v, q);
     if !(e > max_energy) {
@@ -85,7 +88,12 @@ pub fn hierarchy_energy_cap(stiffness: &[f64], q_v: &[f64], q: &[f64], max_energ
     let rest = &delta - &kept;
     let energy = |x: &DVector<f64>| 0.5 * x.iter().zip(stiffness).map(|(x, k)| k * x * x).sum::<f64>();
     let (e_kept, e_rest) = (energy(&kept), energy(&rest));
-    if !(e_kept < max_energy) || !(e_rest > 0.0) {
+    if !(e_kept < max_energy) {
+        // Level 1 alone needs more: the bound wins, along level 1's share.
+        let s = (max_energy / e_kept).sqrt();
+        return Some(EnergyCap { q_v: (0..n).map(|j| q[j] + s * kept[j]).collect(), kept_level_1: false });
+    }
+    if !(e_rest > 0.0) {
         return Some(radial());
     }
     let t = ((max_energy - e_kept) / e_rest).sqrt().min(1.0);

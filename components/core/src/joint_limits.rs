@@ -49,7 +49,7 @@
 //! - **Lock at the limit.** A joint at its limit (d_j ≤ 0) that would move outward gets
 //!   h_j = 1: exactly zero velocity and [`LimitHandling::Lock`]'s solution, computed with
 //!   the locked terms' floor on the singular values (next section), which changes only
-//!   directions weaker than 1 % of their level.
+//!   directions with σ below ε_i = 10⁻² ‖A_i‖_F.
 //! - **Never beyond the limit.** Inside the band an outward-moving joint keeps the share
 //!   1 − h_j = s(d_j/b_j) ≤ 3 (d_j/b_j)² of its free velocity σ_j (one joint in the band),
 //!   so an Euler step of Δt leaves it inside whenever 3 σ_j Δt < b_j (σ_j < 16 rad/s for

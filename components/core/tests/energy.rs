@@ -43,9 +43,8 @@ fn the_cap_holds_e_max_keeps_level_1_and_is_the_nearest_such_set_point() {
         let capped = DVector::from_iterator(7, cap.q_v.iter().zip(&q).map(|(v, q)| v - q));
         let e_capped = spring_energy(&K, &cap.q_v, &q);
         if !cap.kept_level_1 {
-            // Level 1 alone needs more than E_max: the radial cap, E = E_max.
-            assert_eq!(Some(cap.q_v.clone()), radial_energy_cap(&K, &q_v, &q, e_max));
-            assert!((e_capped / e_max - 1.0).abs() < 1e-12);
+            // Level 1 alone needs more than E_max: its share, scaled to E = E_max.
+            assert!((e_capped / e_max - 1.0).abs() < 1e-9);
             continue;
         }
         assert!((e_capped / e_max - 1.0).abs() < 1e-9, "case {case}: E = {e_capped}, E_max = {e_max}");
@@ -94,9 +93,38 @@ fn the_cap_falls_back_to_scaling_the_whole_deviation() {
     soft[3] = 0.0;
     let cap = hierarchy_energy_cap(&soft, &q_v, &q, 0.1 * spring_energy(&soft, &q_v, &q), &DMatrix::identity(1, 7)).unwrap();
     assert!(!cap.kept_level_1);
-    // Level 1 = every joint: keeping A₁Δ would keep all of Δ, which holds E > E_max.
+    // Level 1 = every joint: keeping A₁Δ would keep all of Δ, which holds E > E_max; its
+    // share is all of Δ, so the result is the radial cap.
     let all = hierarchy_energy_cap(&K, &q_v, &q, 0.5 * e, &DMatrix::identity(7, 7)).unwrap();
-    assert_eq!((all.q_v, all.kept_level_1), (radial, false));
+    assert!(!all.kept_level_1);
+    for j in 0..7 {
+        assert!((all.q_v[j] - radial[j]).abs() < 1e-12, "joint {j}: {} vs {}", all.q_v[j], radial[j]);
+    }
+}
+
+/// As level 1's own share of the energy rises through E_max, the capped set point moves
+/// continuously: from keeping level 1 and scaling the rest (t → 0) to level 1's share
+/// scaled down, with no jump at the switch.
+#[test]
+fn the_cap_is_continuous_where_level_1_alone_reaches_the_bound() {
+    let k = [100.0, 200.0];
+    let a = DMatrix::from_row_slice(1, 2, &[1.0, 0.0]);
+    let e_max = 0.3;
+    // E(Δ_p) = ½ 100 a² crosses 0.3 J at a = √0.006 ≈ 0.0775.
+    let mut previous: Option<Vec<f64>> = None;
+    let mut largest = 0.0_f64;
+    let steps = 20_000;
+    for i in 0..=steps {
+        let x = 0.07 + 0.015 * i as f64 / steps as f64;
+        let cap = hierarchy_energy_cap(&k, &[x, 0.1], &[0.0, 0.0], e_max, &a).unwrap();
+        assert!((spring_energy(&k, &cap.q_v, &[0.0, 0.0]) / e_max - 1.0).abs() < 1e-9);
+        if let Some(p) = &previous {
+            largest = largest.max(((cap.q_v[0] - p[0]).powi(2) + (cap.q_v[1] - p[1]).powi(2)).sqrt());
+        }
+        previous = Some(cap.q_v);
+    }
+    // The input moves 7.5e-7 per step; the set point must not move much more anywhere.
+    assert!(largest < 1e-3, "the cap jumps by {largest}");
 }
 
 /// The radial cap shrinks what level 1 sees by the same factor; the hierarchy's keeps it.

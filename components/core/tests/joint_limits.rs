@@ -125,7 +125,7 @@ proptest! {
     /// A joint at its limit that the solution would move further out gets exactly zero
     /// velocity, and the whole solution is Lock's with the locked terms' floor, bit for bit.
     #[test]
-    fn at_the_limit_moving_outward_smooth_is_exactly_lock(seed in any::<u64>(), n in 2usize..9, count in 1usize..5, eq27 in any::<bool>()) {
+    fn at_the_limit_moving_outward_smooth_is_exactly_lock_with_the_locked_terms_floor(seed in any::<u64>(), n in 2usize..9, count in 1usize..5, eq27 in any::<bool>()) {
         let mut rng = Rng::new(seed);
         let rows: Vec<usize> = (0..count).map(|_| 1 + rng.next_u64() as usize % n).collect();
         let levels = random_levels(&mut rng, n, &rows);

@@ -567,6 +567,44 @@ mod tests {
     use strata_robots::{KUKA_LWR4_TOOL, KUKA_LWR4_URDF};
     use strata_schemas::{ContactTruth, Matrix, Pose};
 
+    /// The obstacle's windows on synthetic ticks (2 ms): errors before the first touch, none
+    /// while touched, the after-window from RECOVERY_S past the release (the last touch
+    /// before RELEASE_S without one) to the next touch; and a run that ends in contact.
+    #[test]
+    fn the_obstacle_windows_cut_the_run_at_the_touch_the_release_and_the_next_touch() {
+        let tick = |w: &mut ObstacleWindows, from: f64, to: f64, touched: bool, e: f64| {
+            let mut t = from;
+            while t < to - 1e-9 {
+                w.add(t, touched, Some(e * e), Some(e * e));
+                t += 0.002;
+            }
+        };
+        let mut w = ObstacleWindows { name: "box".into(), ..Default::default() };
+        tick(&mut w, 2.0, 5.0, false, 1.0); // before: error 1
+        tick(&mut w, 5.0, 6.0, true, 50.0); // touched
+        tick(&mut w, 6.0, 6.05, false, 9.0); // a gap shorter than RELEASE_S: not a release
+        tick(&mut w, 6.05, 8.0, true, 50.0);
+        tick(&mut w, 8.0, 9.0, false, 9.0); // free, recovering: not measured
+        tick(&mut w, 9.0, 12.0, false, 2.0); // after: error 2
+        tick(&mut w, 12.0, 13.0, true, 50.0); // the next touch ends the window
+        tick(&mut w, 13.0, 14.0, false, 7.0);
+        assert_eq!(w.first, Some(5.0));
+        let released = w.released.expect("released");
+        assert!((released - 7.998).abs() < 1e-9, "the release is the last touch: {released}");
+        assert!((w.next.unwrap() - 12.0).abs() < 1e-9);
+        let rms = |(sq, n): (f64, u64)| (sq / n as f64).sqrt();
+        assert!((rms(w.before_force) - 1.0).abs() < 1e-12 && (rms(w.before_position) - 1.0).abs() < 1e-12);
+        let (f, p) = w.after_rms();
+        // 8.998 s on (RECOVERY_S after the release) to 12 s: all but the first tick at 2.
+        assert!((f.unwrap() - 2.0).abs() < 0.05 && (p.unwrap() - 2.0).abs() < 0.05, "{f:?} {p:?}");
+        // A run that ends in contact: no release, no after-window.
+        let mut held = ObstacleWindows { name: "box".into(), ..Default::default() };
+        tick(&mut held, 2.0, 5.0, false, 1.0);
+        tick(&mut held, 5.0, 9.0, true, 50.0);
+        assert_eq!((held.first, held.released), (Some(5.0), None));
+        assert_eq!(held.after_rms(), (None, None));
+    }
+
     const SET: &str = r#"name = "t"
 duration_s = 4.0
 settle_s = 1.0
