@@ -329,7 +329,7 @@ impl Accuracy {
             Some((seq, q)) if *seq + 1 == st.seq => q.as_slice(),
             _ => st.q.as_slice(),
         };
-        let e = 0.5 * k.iter().zip(&st.q_v).zip(q).map(|((k, v), q)| k * (v - q) * (v - q)).sum::<f64>();
+        let e = strata_core::energy::spring_energy(k, &st.q_v, q);
         if e.is_finite() && self.spring_energy_max.is_none_or(|(max, _)| e > max) {
             self.spring_energy_max = Some((e, st.time));
         }
