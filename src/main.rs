@@ -75,6 +75,8 @@ fn finish(command: &str, result: Result<Option<String>, Exit>) -> ExitCode {
 }
 
 fn main() -> ExitCode {
+    // Before any thread: zenoh reads its runtime once, from the environment.
+    strata_bus::configure_zenoh_runtime();
     let cli = Cli::parse();
     let printed = |r: Result<String, Exit>| r.map(Some);
     let quiet = |r: Result<(), Exit>| r.map(|()| None);

@@ -340,7 +340,33 @@ pub const OPEN_TIMEOUT_MS: u64 = 500;
 /// How long a client keeps trying to reach its router when the session opens, ms.
 pub const CONNECT_TIMEOUT_MS: u64 = 2000;
 
-/// An open zenoh session bound to one robot's keys.
+/// The zenoh runtime every Strata process runs (zenoh-runtime's RON syntax): the receive
+/// pool is handed over to the application pool, which keeps one worker. zenoh's default
+/// (two receive workers beside the application's) wakes one more thread per sample on a
+/// link that carries a few small messages per cycle, which the cycle benchmark showed as
+/// more context switches and more time per cycle (README, cycle benchmark).
+pub const ZENOH_RUNTIME: &str = "(rx: (handover: app), app: (worker_threads: 1))";
+
+/// Where zenoh reads its runtime from, once, when its first runtime starts.
+const ZENOH_RUNTIME_ENV: &str = "ZENOH_RUNTIME";
+
+/// Sets [`ZENOH_RUNTIME`] for this process and its children, unless the environment
+/// already names one (kept: an operator's experiment). Call it first in `main`, before
+/// any thread starts and before zenoh is used. Returns the runtime in force.
+pub fn configure_zenoh_runtime() -> String {
+    match std::env::var(ZENOH_RUNTIME_ENV) {
+        Ok(own) if !own.trim().is_empty() => own,
+        _ => {
+            std::env::set_var(ZENOH_RUNTIME_ENV, ZENOH_RUNTIME);
+            ZENOH_RUNTIME.to_owned()
+        }
+    }
+}
+
+/// An open zenoh session bound to one robot's keys. A clone is another handle on the
+/// same session (tasks co-located in one process share it); [`Bus::close`] on any
+/// handle closes it for all.
+#[derive(Clone)]
 pub struct Bus {
     session: zenoh::Session,
     keys: Keys,
