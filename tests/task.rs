@@ -241,3 +241,131 @@ fn a_task_stopped_for_50_ms_skips_the_backlog_and_answers_the_newest_state() {
     // Without the rule the first answer is to the oldest queued State, ≈ 25 behind.
     assert!(behind.iter().any(|b| *b <= 5), "the first answer after a resume was always ≥ 6 States old: {behind:?}");
 }
+
+/// The States of a lockstep run of `tasks` (id, file text) for seq 0..=`last`, the tasks
+/// in one process each or, `colocated`, all in one `strata task` with a `--config` each.
+fn lockstep_states(test: &str, tasks: &[(&str, &str)], colocated: bool, last: u64) -> Vec<State> {
+    let mut set = Set::start(test);
+    let bus = set.client();
+    let rec = Recorder::new(&bus);
+    set.sim(&Q0, &["--lockstep"]);
+    let files: Vec<String> = tasks.iter().map(|(id, text)| set.file(&format!("{id}.toml"), text)).collect();
+    if colocated {
+        let mut args = Vec::new();
+        for f in &files {
+            args.extend(["--config", f.as_str()]);
+        }
+        set.spawn("tasks", "task", &args);
+    } else {
+        for ((id, _), f) in tasks.iter().zip(&files) {
+            set.spawn(&format!("task-{id}"), "task", &["--config", f]);
+        }
+    }
+    let ids: Vec<&str> = tasks.iter().map(|(id, _)| *id).collect();
+    rec.wait_alive(&ids, Duration::from_secs(30));
+    set.spawn("combiner", "combiner", &["--lockstep"]);
+    let mut states: Vec<State> = Vec::new();
+    rec.until("the last State", LONG, |_, ev| match ev {
+        Ev::State(s) => {
+            states.push(s.clone());
+            (s.seq >= last).then_some(())
+        }
+        _ => None,
+    });
+    assert_eq!(set.procs.len(), if colocated { 3 } else { 2 + tasks.len() }, "processes of the set");
+    for i in 0..set.procs.len() {
+        assert!(set.proc(i).running(), "{} stopped", set.procs[i].name);
+    }
+    if colocated {
+        let log = set.procs[1].log_text();
+        assert!(log.contains(&format!("{} tasks co-located in this process", tasks.len())), "{log}");
+    }
+    states
+}
+
+/// Two levels of the hierarchy in one process (`--config` twice, one zenoh session) drive
+/// the lockstep set through the same States, bit for bit, as the same tasks in a process
+/// each: the combiner cannot tell them apart.
+#[test]
+fn co_located_tasks_give_the_states_of_a_process_each_bit_for_bit() {
+    let hold = "id = \"hold\"\npriority = 1\ntype = \"pose\"\ngain = 5.0\n[subspace]\naxes = [0, 1, 2]\n[desired]\nbase = \"initial\"\n";
+    let target: Vec<f64> = Q0.iter().zip([0.5, 0.0, 0.5, 0.0, 0.5, 0.0, 0.5]).map(|(a, b)| a + b).collect();
+    let joints = format!("id = \"joints\"\npriority = 2\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = {}\n", list(&target));
+    let tasks = [("hold", hold), ("joints", joints.as_str())];
+    let last = 400;
+    let apart = lockstep_states("apart", &tasks, false, last);
+    let together = lockstep_states("together", &tasks, true, last);
+    let by_seq = |states: &[State]| states.iter().map(|s| (s.seq, s.q_v.clone())).collect::<std::collections::BTreeMap<_, _>>();
+    let (apart, together) = (by_seq(&apart), by_seq(&together));
+    let common: Vec<u64> = apart.keys().filter(|seq| together.contains_key(seq)).copied().collect();
+    assert!(common.len() > 300 && common.contains(&last), "States seen by both runs: {} of {}", common.len(), last + 1);
+    for seq in &common {
+        assert_eq!(apart[seq], together[seq], "q_v at State {seq}");
+    }
+    let moved = max_diff(&apart[&last], &Q0);
+    println!("{} States compared, bit-identical; q_v moved {moved:.3} rad", common.len());
+    assert!(moved > 0.05, "the tasks did not act: q_v moved {moved}");
+}
+
+/// `strata task` with several `--config` files refuses, before the network, what cannot
+/// be co-located: an `--id` for all of them, two files of one id, a bad file (named).
+#[test]
+fn co_located_tasks_refuse_one_id_for_several_files_and_duplicate_ids() {
+    let mut set = Set::start("colocate-refusals");
+    let a = set.file("a.toml", "id = \"same\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
+    let b = set.file("b.toml", "id = \"same\"\npriority = 2\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
+    let bad = set.file("bad.toml", "id = \"other\"\npriority = 0\n");
+    let cases: [(&str, Vec<&str>, String); 3] = [
+        ("one-id", vec!["--config", &a, "--config", &b, "--id", "x"], "--id names one task, and 2 --config files were given".to_owned()),
+        ("same-id", vec!["--config", &a, "--config", &b], format!("{a} and {b}: both are task 'same'")),
+        ("bad-file", vec!["--config", &a, "--config", &bad], "bad.toml:2: priority".to_owned()),
+    ];
+    for (name, args, expected) in cases {
+        let i = set.spawn(name, "task", &args);
+        assert_eq!(set.proc(i).wait_exit(Duration::from_secs(20)), Some(2), "{name}: {}", set.procs[i].log_text());
+        let log = set.procs[i].log_text();
+        assert!(log.contains(&expected), "{name}: expected «{expected}» in: {log}");
+    }
+}
+
+/// Names of the threads of process `pid` (Linux: /proc/PID/task/*/comm).
+fn thread_names(pid: u32) -> Vec<String> {
+    let dir = std::fs::read_dir(format!("/proc/{pid}/task")).expect("/proc/PID/task");
+    dir.filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+        .map(|n| n.trim().to_owned())
+        .collect()
+}
+
+/// Every strata process runs zenoh's runtime as Strata ships it (strata_bus::ZENOH_RUNTIME:
+/// the receive pool handed over to the application's, so no `rx-*` threads), unless the
+/// environment names another, which wins.
+#[test]
+fn processes_run_the_shipped_zenoh_runtime_unless_the_environment_names_one() {
+    let mut set = Set::start("zenoh-runtime");
+    let bus = set.client();
+    let rec = Recorder::new(&bus);
+    set.sim(&Q0, &["--lockstep"]);
+    let file = set.file("joints.toml", "id = \"joints\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
+    // Both started with this test's own ZENOH_RUNTIME, if any, removed.
+    let spawn = |id: &str, runtime: Option<&str>| {
+        let log = set.dir.join(format!("task-{id}.log"));
+        let mut command = std::process::Command::new(common::strata_bin());
+        command
+            .args(["task", "--connect", &set.endpoint, "--config", &file, "--id", id])
+            .env_remove("ZENOH_RUNTIME");
+        if let Some(r) = runtime {
+            command.env("ZENOH_RUNTIME", r);
+        }
+        command.stdout(std::process::Stdio::null()).stderr(std::fs::File::create(&log).unwrap());
+        common::Proc { child: command.spawn().expect("strata task"), name: format!("task-{id}"), log }
+    };
+    let (mut own, mut shipped) = (spawn("own", Some("(rx: (worker_threads: 2))")), spawn("shipped", None));
+    rec.wait_alive(&["own", "shipped"], Duration::from_secs(30));
+    let (shipped_threads, environment) = (thread_names(shipped.pid()), thread_names(own.pid()));
+    println!("shipped runtime: {shipped_threads:?}\nZENOH_RUNTIME from the environment: {environment:?}");
+    let count = |names: &[String], prefix: &str| names.iter().filter(|n| n.starts_with(prefix)).count();
+    assert_eq!(count(&shipped_threads, "rx-"), 0, "{shipped_threads:?}");
+    assert!(count(&shipped_threads, "app-") >= 1, "{shipped_threads:?}");
+    assert!(count(&environment, "rx-") >= 2, "{environment:?}");
+    assert!(own.running() && shipped.running(), "{}\n{}", own.log_text(), shipped.log_text());
+}

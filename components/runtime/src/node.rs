@@ -44,12 +44,22 @@ pub struct NodeShell<S> {
     shared: Shared<S>,
     inputs: Vec<Subscription>,
     token: Option<AliveToken>,
+    /// Whether ending the node closes the session (not when other nodes of the process
+    /// share it: their owner closes it once all have ended).
+    owns_session: bool,
 }
 
 impl<S: Send + 'static> NodeShell<S> {
     /// A shell around `state` on `bus`, ending when `stop` is set ([`crate::stop_flag`]).
     pub fn new(bus: Bus, stop: Arc<AtomicBool>, state: S) -> Self {
-        NodeShell { bus, stop, shared: Arc::new(Mutex::new(Slot { state: Some(state), failed: None })), inputs: Vec::new(), token: None }
+        NodeShell { bus, stop, shared: Arc::new(Mutex::new(Slot { state: Some(state), failed: None })), inputs: Vec::new(), token: None, owns_session: true }
+    }
+
+    /// A shell like [`NodeShell::new`] on a session other nodes of this process share
+    /// (a clone of their [`Bus`]): ending it undeclares its inputs and withdraws its token
+    /// but leaves the session open for the others.
+    pub fn sharing(bus: Bus, stop: Arc<AtomicBool>, state: S) -> Self {
+        NodeShell { owns_session: false, ..NodeShell::new(bus, stop, state) }
     }
 
     /// The session, for publishers and queries.
@@ -133,11 +143,15 @@ impl<S: Send + 'static> NodeShell<S> {
     }
 
     /// Inputs undeclared; the answer under way finished (the lock) and no other one begun
-    /// (the state taken); then the token withdrawn and the session closed.
+    /// (the state taken); then the token withdrawn and the session closed (when this node
+    /// owns it).
     fn end(mut self) -> S {
         self.inputs.clear();
         let state = self.shared.lock().expect("node state").state.take().expect("ended once");
         drop(self.token.take());
+        if !self.owns_session {
+            return state;
+        }
         if let Err(e) = self.bus.close() {
             eprintln!("strata: closing the session: {e}");
         }

@@ -44,10 +44,13 @@ use strata_schemas::{Constraint, Contribution, Matrix, Model, State};
 pub struct Args {
     #[command(flatten)]
     pub bus: BusArgs,
-    /// The task config file (TOML; see deploy/tasks/).
-    #[arg(long, value_name = "FILE")]
-    pub config: PathBuf,
-    /// Overrides the file's id (the key strata/{robot}/tasks/{id}).
+    /// The task config file (TOML; see deploy/tasks/). Repeatable: with several, the tasks
+    /// run co-located in this one process, each still its own task on the bus (its own
+    /// key, liveliness token and State subscription), sharing one zenoh session — or, with
+    /// `--certs`, each with its own session and certificate.
+    #[arg(long, value_name = "FILE", required = true)]
+    pub config: Vec<PathBuf>,
+    /// Overrides the file's id (the key strata/{robot}/tasks/{id}); one `--config` only.
     #[arg(long)]
     pub id: Option<String>,
     /// How long to wait for the hardware's Model (s).
@@ -383,21 +386,140 @@ impl Responder {
     }
 }
 
-/// Runs the node until SIGINT/SIGTERM.
+/// Runs the task, or the co-located tasks, until SIGINT/SIGTERM. Every file is read
+/// before the network is touched (a syntax error exits 2 naming its file).
 pub fn run(args: Args) -> Result<(), Exit> {
-    let raw = config::read(&args.config)?;
+    let raws = args.config.iter().map(|path| config::read(path)).collect::<Result<Vec<_>, _>>()?;
     if let Some(id) = &args.id {
         strata_bus::keys::check_id(id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
+        if raws.len() > 1 {
+            return Err(Exit::Input(format!("--id names one task, and {} --config files were given: co-located tasks keep their files' ids", raws.len())));
+        }
+    }
+    let ids: Vec<String> = raws.iter().map(|raw| args.id.clone().unwrap_or_else(|| raw.id.clone())).collect();
+    for (i, id) in ids.iter().enumerate() {
+        if let Some(j) = ids[..i].iter().position(|other| other == id) {
+            return Err(Exit::Input(format!(
+                "{} and {}: both are task '{id}'; tasks co-located in one process need distinct ids",
+                args.config[j].display(),
+                args.config[i].display()
+            )));
+        }
     }
     let stop = stop_flag()?;
-    let bus = args
-        .bus
-        .open_as(&strata_security::Identity::Task(args.id.clone().unwrap_or_else(|| raw.id.clone())))?;
-    let who = format!("strata task {}", args.id.clone().unwrap_or_else(|| args.config.display().to_string()));
-    let model_msg = strata_runtime::wait_for_model_as(&bus, &who, args.model_timeout, &stop)?;
-    let model = robot_model(&model_msg)?;
-    let TaskConfig { id, spec, from_constraint } = raw.resolve(&model, Some(&model_msg.tool_link), args.id.as_deref())?;
+    let options = TaskOptions::of(&args);
+    if raws.len() == 1 {
+        let (raw, id) = (raws.into_iter().next().expect("one"), ids.into_iter().next().expect("one"));
+        let bus = args.bus.open_as(&strata_security::Identity::Task(id.clone()))?;
+        return run_task(bus, Session::Own, raw, &id, options, stop);
+    }
+    run_colocated(&args, raws, ids, options, stop)
+}
 
+/// The options of `strata task` every co-located task shares.
+#[derive(Debug, Clone, Copy)]
+struct TaskOptions {
+    model_timeout: f64,
+    lockstep: bool,
+    constraint_max_age: u64,
+    constraint_wait: f64,
+}
+
+impl TaskOptions {
+    fn of(args: &Args) -> TaskOptions {
+        TaskOptions {
+            model_timeout: args.model_timeout,
+            lockstep: args.lockstep,
+            constraint_max_age: args.constraint_max_age,
+            constraint_wait: args.constraint_wait,
+        }
+    }
+}
+
+/// Whether a task's session is its own (closed when the task ends) or shared with the
+/// other tasks of the process.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Session {
+    Own,
+    Shared,
+}
+
+/// Several tasks in this process, one thread each (its timed work: a lockstep wait for a
+/// Constraint, the skip summaries; the answers come on zenoh's threads). In the clear
+/// they share one zenoh session: one link to each peer, one State received for all of
+/// them, each still its own publisher, subscriber and liveliness token, so the combiner
+/// and outside tools see the same tasks as from separate processes. With `--certs` each
+/// opens its own session and presents its own certificate (task/<id>), so that the
+/// access control still binds each task to its own key. When one task fails the others
+/// are stopped, cleanly, and the process exits with the first failure.
+fn run_colocated(
+    args: &Args,
+    raws: Vec<config::RawConfig>,
+    ids: Vec<String>,
+    options: TaskOptions,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Result<(), Exit> {
+    let secure = args.bus.security.certs.is_some();
+    let shared = if secure { None } else { Some(args.bus.open_as(&strata_security::Identity::Task(ids[0].clone()))?) };
+    eprintln!(
+        "strata task: {} tasks co-located in this process ({}), {}",
+        ids.len(),
+        ids.join(", "),
+        if secure { "each with its own session and certificate" } else { "sharing one zenoh session" }
+    );
+    let mut threads = Vec::new();
+    for (raw, id) in raws.into_iter().zip(ids) {
+        let (bus, session) = match &shared {
+            Some(bus) => (bus.clone(), Session::Shared),
+            None => match args.bus.open_as(&strata_security::Identity::Task(id.clone())) {
+                Ok(bus) => (bus, Session::Own),
+                Err(e) => {
+                    stop.store(true, std::sync::atomic::Ordering::SeqCst);
+                    threads.into_iter().for_each(|t: std::thread::JoinHandle<Result<(), Exit>>| drop(t.join()));
+                    return Err(e);
+                }
+            },
+        };
+        let stop = stop.clone();
+        let thread = std::thread::Builder::new().name(format!("task-{id}")).spawn(move || {
+            let result = run_task(bus, session, raw, &id, options, stop.clone());
+            if result.is_err() {
+                // One failed task ends the process: the others stop cleanly first.
+                stop.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
+            result
+        });
+        threads.push(thread.map_err(|e| Exit::Failure(format!("cannot start a thread: {e}")))?);
+    }
+    let mut first = Ok(());
+    for t in threads {
+        let result = t.join().unwrap_or_else(|_| Err(Exit::Failure("a task's thread panicked".into())));
+        if first.is_ok() {
+            first = result;
+        }
+    }
+    if let Some(bus) = shared {
+        if let Err(e) = bus.close() {
+            eprintln!("strata task: closing the session: {e}");
+        }
+    }
+    first
+}
+
+/// Runs one task on `bus` until `stop`: its Model, its spec, its inputs and token, then
+/// the answers (see the module docs).
+fn run_task(
+    bus: strata_bus::Bus,
+    session: Session,
+    raw: config::RawConfig,
+    id: &str,
+    options: TaskOptions,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> Result<(), Exit> {
+    let who = format!("strata task {id}");
+    let model_msg = strata_runtime::wait_for_model_as(&bus, &who, options.model_timeout, &stop)?;
+    let model = robot_model(&model_msg)?;
+    let TaskConfig { id, spec, from_constraint } = raw.resolve(&model, Some(&model_msg.tool_link), Some(id))?;
     let ifc = Impedance::of(&model_msg, &spec)?;
     let to_base = model_msg.base_pose.rotation().inverse();
     let constraints = from_constraint.clone().map(|from| Constraints {
@@ -406,7 +528,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         received: Default::default(),
         alive: None,
         hung: false,
-        max_age: args.constraint_max_age,
+        max_age: options.constraint_max_age,
         to_base,
     });
     eprintln!("strata task {id}: priority {}, {} rows, publishing on {}", spec.priority, spec.subspace.rows(), bus.keys().task(&id));
@@ -415,19 +537,22 @@ pub fn run(args: Args) -> Result<(), Exit> {
         model,
         ifc,
         task: Task::new(spec),
-        publisher: bus.publisher_for::<Contribution>(&bus.keys().task(&id), args.lockstep)?,
+        publisher: bus.publisher_for::<Contribution>(&bus.keys().task(&id), options.lockstep)?,
         constraints,
-        lockstep: args.lockstep,
-        constraint_wait: args.constraint_wait,
+        lockstep: options.lockstep,
+        constraint_wait: options.constraint_wait,
         source: None,
         t0: None,
         last_error: None,
         pending: None,
         waiting_since: None,
-        backlog: BacklogFilter::for_rate(model_msg.rate_hz, args.lockstep),
+        backlog: BacklogFilter::for_rate(model_msg.rate_hz, options.lockstep),
         skips: RateLimitedLog::new(&format!("strata task {id}"), "States skipped as a backlog"),
     };
-    let mut shell = NodeShell::new(bus, stop, responder);
+    let mut shell = match session {
+        Session::Own => NodeShell::new(bus, stop, responder),
+        Session::Shared => NodeShell::sharing(bus, stop, responder),
+    };
     if let Some(fc) = &from_constraint {
         let key = shell.keys().constraint(&fc.estimator);
         shell.subscribe::<Constraint, _>(&key, |r, m| match m.message {
