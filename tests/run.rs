@@ -267,6 +267,13 @@ fn values_a_component_would_refuse_fail_before_starting_anything() {
     let header = bad.lines().enumerate().filter(|(_, l)| l.starts_with("[[task]]")).nth(1).unwrap().0 + 1;
     let err = refused(file.to_str().unwrap(), &[]);
     assert!(err.contains(&format!("bad.toml:{header}: task.circle.type: missing (required)")), "{err}");
+    // Co-located tasks run on one host: a set placed on several is refused, by name.
+    let mut run = start_run(&d, &[&common::repo("deploy/surface_tracking_hosts.toml"), "--colocate-tasks", "--out", out.to_str().unwrap()]);
+    let status = wait_or_kill(&mut run, Duration::from_secs(20)).expect("strata run hung on --colocate-tasks");
+    let err = stderr_of(&d);
+    assert_eq!(status.code(), Some(2), "{err}");
+    assert!(err.contains("--colocate-tasks: ") && err.contains("surface_tracking_hosts.toml places its components on several hosts ([placement])"), "{err}");
+    assert!(!out.exists(), "something was started or written: {err}");
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -121,12 +121,13 @@ fn plain_tcp_to_another_host_is_refused() {
 }
 
 /// Lockstep is deterministic: the secure profile (mutual TLS on every link, access
-/// control at every node) gives exactly the figures of the plain run.
+/// control at every node) gives exactly the figures of the plain run, and so do the
+/// set's tasks co-located in one process, each with its own session and certificate.
 #[test]
 fn a_secure_lockstep_run_gives_the_plain_figures() {
     let d = dir("lockstep");
-    let (plain, secure) = (d.join("plain"), d.join("secure"));
-    for (out, extra) in [(&plain, None), (&secure, Some("--secure"))] {
+    let (plain, secure, colocated) = (d.join("plain"), d.join("secure"), d.join("colocated"));
+    for (out, extra) in [(&plain, vec![]), (&secure, vec!["--secure"]), (&colocated, vec!["--secure", "--colocate-tasks"])] {
         let mut args = vec![
             set("surface_tracking.toml"),
             "--lockstep".into(),
@@ -138,16 +139,21 @@ fn a_secure_lockstep_run_gives_the_plain_figures() {
             "off".into(),
             "--no-plots".into(),
         ];
-        args.extend(extra.map(String::from));
+        args.extend(extra.into_iter().map(String::from));
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let mut run = start_run(&d, &args);
         let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
         assert!(status.success(), "{}", std::fs::read_to_string(d.join("run.err")).unwrap_or_default());
     }
-    let (a, b) = (metrics(&plain), metrics(&secure));
+    let (a, b, c) = (metrics(&plain), metrics(&secure), metrics(&colocated));
     for k in ["cycles", "force_rms_error_n", "force_max_n", "position_rms_error_m", "orientation_rms_error_rad"] {
         assert_eq!(a[k], b[k], "{k}: plain {} vs secure {}", a[k], b[k]);
+        assert_eq!(a[k], c[k], "{k}: plain {} vs secure co-located {}", a[k], c[k]);
     }
+    let log = std::fs::read_to_string(colocated.join("logs/tasks.log")).unwrap();
+    assert!(log.contains("3 tasks co-located in this process (wrench_x, circle, joints_zero), each with its own session and certificate"), "{log}");
+    let log = std::fs::read_to_string(colocated.join("logs/lwr-sim.log")).unwrap();
+    assert!(!log.contains("access control refused"), "the co-located tasks' traffic was refused:\n{log}");
     assert!(secure.join("certs/hardware.key").is_file());
     let log = std::fs::read_to_string(secure.join("logs/lwr-sim.log")).unwrap();
     assert!(!log.contains("access control refused"), "the set's own traffic was refused:\n{log}");

@@ -151,6 +151,17 @@ fn tool(args: &[&str]) -> (Option<i32>, String) {
     (o.status.code(), String::from_utf8_lossy(&o.stderr).into_owned() + &String::from_utf8_lossy(&o.stdout))
 }
 
+/// Checks that the set still runs, stops it with SIGTERM (status 130, no child left) and
+/// returns its metrics.
+fn interrupt_running_set(run: &mut Child, d: &Path, out: &Path) -> serde_json::Value {
+    assert!(run.try_wait().unwrap().is_none(), "the set stopped:\n{}", stderr_of(d));
+    Command::new("kill").args(["-TERM", &run.id().to_string()]).status().unwrap();
+    let status = wait_or_kill(run, Duration::from_secs(30)).expect("strata run did not stop");
+    assert_eq!(status.code(), Some(130), "{}", stderr_of(d));
+    assert_gone(&children(out));
+    metrics(out)
+}
+
 #[test]
 fn add_task_and_remove_task_change_a_running_lockstep_set() {
     let d = dir("addremove");
@@ -173,15 +184,43 @@ fn add_task_and_remove_task_change_a_running_lockstep_set() {
     assert!(!alive(extra.1), "task-extra still runs after remove-task");
     let (code, text) = tool(&["remove-task", "extra", "--run", o]);
     assert_eq!(code, Some(2), "unknown id: {text}");
-    assert!(run.try_wait().unwrap().is_none(), "the set stopped:\n{}", stderr_of(&d));
-    Command::new("kill").args(["-TERM", &run.id().to_string()]).status().unwrap();
-    let status = wait_or_kill(&mut run, Duration::from_secs(30)).expect("strata run did not stop");
-    assert_eq!(status.code(), Some(130), "{}", stderr_of(&d));
-    assert_gone(&children(&out));
-    let m = metrics(&out);
+    let m = interrupt_running_set(&mut run, &d, &out);
     assert_eq!(m["tasks_added"], serde_json::json!(["extra"]));
     assert_eq!(m["tasks_removed"], serde_json::json!(["extra"]));
     assert!(m["tasks"]["extra"]["samples"].as_u64().unwrap() > 0, "the added task never contributed: {m}");
+    let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `strata run --colocate-tasks`: the set's three tasks in one process (`tasks`), each
+/// still seen and metered as its own; `add-task` starts a process of its own, which
+/// `remove-task` stops; a co-located task cannot be removed alone and says why.
+#[test]
+fn a_co_located_set_adds_and_removes_its_own_tasks_and_refuses_a_co_located_one() {
+    let d = dir("colocated");
+    let out = d.join("out");
+    let o = out.to_str().unwrap();
+    let mut run = start_run(
+        &d,
+        &[&repo("deploy/surface_tracking.toml"), "--colocate-tasks", "--lockstep", "--duration", "1000", "--record", "off", "--no-plots", "--out", o],
+    );
+    let at = wait_tasks(&d, 3, 0);
+    let names: Vec<String> = children(&out).into_iter().map(|(n, _)| n).collect();
+    assert!(names.contains(&"tasks".to_owned()) && !names.iter().any(|n| n.starts_with("task-")), "children: {names:?}");
+    let (code, text) = tool(&["add-task", &repo("deploy/tasks/table2_joints.toml"), "--id", "extra", "--run", o]);
+    assert_eq!(code, Some(0), "{text}");
+    let at = wait_tasks(&d, 4, at);
+    assert!(children(&out).iter().any(|(n, _)| n == "task-extra"), "no process of its own for the added task");
+    let (code, text) = tool(&["remove-task", "circle", "--run", o]);
+    assert_eq!(code, Some(2), "{text}");
+    assert!(text.contains("task 'circle' runs co-located with the set's other tasks"), "{text}");
+    let (code, text) = tool(&["remove-task", "extra", "--run", o]);
+    assert_eq!(code, Some(0), "{text}");
+    wait_tasks(&d, 3, at);
+    let m = interrupt_running_set(&mut run, &d, &out);
+    for id in ["wrench_x", "circle", "joints_zero", "extra"] {
+        assert!(m["tasks"][id]["samples"].as_u64().unwrap_or(0) > 0, "{id} never contributed: {m}");
+    }
+    assert_eq!(m["tasks_removed"], serde_json::json!(["extra"]));
     let _ = std::fs::remove_dir_all(&d);
 }
 

@@ -76,7 +76,14 @@ pub struct Launch {
     /// A Franka set: the robot's address and whether it is franka-sim (the adapter then
     /// skips franka-rs's realtime checks).
     pub franka: Option<(String, bool)>,
+    /// `strata run --colocate-tasks`: the set's tasks run in one `strata task` process
+    /// ([`COLOCATED_TASKS`]) instead of one process each.
+    pub colocate_tasks: bool,
 }
+
+/// The child name of the process that runs a set's tasks co-located
+/// (`strata run --colocate-tasks`).
+pub const COLOCATED_TASKS: &str = "tasks";
 
 /// How a task joins: with the set at the start, or added to a running set by
 /// `strata add-task`.
@@ -109,13 +116,23 @@ fn component(launch: &Launch, role: &str) -> Vec<String> {
 
 /// One task, with its config file `config` (`--id` given when it is [`Joining::Added`]).
 pub fn task_spec(launch: &Launch, id: &str, config: &Path, joining: Joining) -> ChildSpec {
+    let mut spec = tasks_spec(launch, &[config], joining);
+    if joining == Joining::Added {
+        let at = spec.args.iter().position(|a| a == "--config").expect("one --config") + 2;
+        spec.args.splice(at..at, ["--id".to_owned(), id.to_owned()]);
+    }
+    ChildSpec { name: format!("task-{id}"), ..spec }
+}
+
+/// One `strata task` process for the tasks of `configs` (several: co-located), named
+/// [`COLOCATED_TASKS`].
+fn tasks_spec(launch: &Launch, configs: &[&Path], joining: Joining) -> ChildSpec {
     let mut args = component(launch, "task");
     if let (Some(m), Joining::AtStart) = (launch.mesh.as_ref().filter(|m| m.tasks), joining) {
         args.extend(owned(&["--connect", &m.hardware, "--connect", &m.combiner]));
     }
-    args.extend(["--config".to_owned(), config.display().to_string()]);
-    if joining == Joining::Added {
-        args.extend(["--id".to_owned(), id.to_owned()]);
+    for config in configs {
+        args.extend(["--config".to_owned(), config.display().to_string()]);
     }
     if launch.lockstep {
         args.push("--lockstep".into());
@@ -123,7 +140,7 @@ pub fn task_spec(launch: &Launch, id: &str, config: &Path, joining: Joining) -> 
     if joining == Joining::AtStart {
         args.extend(launch.scheduling.iter().cloned());
     }
-    ChildSpec { name: format!("task-{id}"), role: ChildRole::Task, args }
+    ChildSpec { name: COLOCATED_TASKS.into(), role: ChildRole::Task, args }
 }
 
 /// The hardware's role and child name: `lwr-sim` or `franka`.
@@ -156,8 +173,13 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     }
     sim.extend(launch.scheduling.iter().cloned());
     let mut specs = vec![ChildSpec { name: name.into(), role: ChildRole::Hardware, args: sim }];
-    for t in &set.tasks {
-        specs.push(task_spec(launch, &t.id, &config_dir.join(format!("{}.toml", t.id)), Joining::AtStart));
+    let task_configs: Vec<PathBuf> = set.tasks.iter().map(|t| config_dir.join(format!("{}.toml", t.id))).collect();
+    if launch.colocate_tasks && set.tasks.len() > 1 {
+        specs.push(tasks_spec(launch, &task_configs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), Joining::AtStart));
+    } else {
+        for (t, config) in set.tasks.iter().zip(&task_configs) {
+            specs.push(task_spec(launch, &t.id, config, Joining::AtStart));
+        }
     }
     if set.estimator.is_some() {
         let mut a = component(launch, "estimator");
@@ -353,6 +375,7 @@ mod tests {
             lockstep,
             scheduling: vec!["--cpus".into(), "1".into()],
             security: Vec::new(),
+            colocate_tasks: false,
         }
     }
 
@@ -428,5 +451,37 @@ mod tests {
         let t = task_spec(&launch(true, true), "extra", Path::new("c/extra.toml"), Joining::Added);
         assert_eq!(t.name, "task-extra");
         assert_eq!(line(&t), "task --robot arm2 --connect tcp/127.0.0.1:1 --config c/extra.toml --id extra --lockstep");
+    }
+
+    /// `--colocate-tasks`: the set's tasks in one process named `tasks`, a `--config` each,
+    /// linked as one task process would be; the combiner still expects each task.
+    #[test]
+    fn co_located_tasks_are_one_process_with_a_config_each() {
+        let mut l = launch(true, true);
+        l.colocate_tasks = true;
+        let s = specs(&set(), Path::new("c"), &l);
+        let names: Vec<_> = s.iter().map(|c| (c.name.as_str(), c.role)).collect();
+        assert_eq!(
+            names,
+            [("lwr-sim", ChildRole::Hardware), (COLOCATED_TASKS, ChildRole::Task), ("estimator", ChildRole::Estimator), ("combiner", ChildRole::Combiner)]
+        );
+        let ep = "--robot arm2 --connect tcp/127.0.0.1:1";
+        assert_eq!(
+            line(&s[1]),
+            format!("task {ep} --connect tcp/127.0.0.1:2 --connect tcp/127.0.0.1:3 --config c/a.toml --config c/b.toml --lockstep --cpus 1")
+        );
+        assert!(line(&s[3]).ends_with("--expect a --expect b --cpus 1"), "{}", line(&s[3]));
+    }
+
+    /// A set of one task has nothing to co-locate: its process keeps its usual name.
+    #[test]
+    fn one_task_is_not_co_located() {
+        let mut set = set();
+        set.tasks.truncate(1);
+        let mut l = launch(false, false);
+        l.colocate_tasks = true;
+        let s = specs(&set, Path::new("c"), &l);
+        assert_eq!(s[1].name, "task-a");
+        assert_eq!(line(&s[1]), "task --robot arm2 --connect tcp/127.0.0.1:1 --config c/a.toml --cpus 1");
     }
 }

@@ -116,6 +116,12 @@ pub struct Args {
     /// endpoints can then command the robot.
     #[arg(long, conflicts_with = "secure")]
     pub insecure: bool,
+    /// Run the set's tasks in one `strata task` process (each still its own task on the
+    /// bus, sharing one zenoh session) instead of one process each: less CPU per cycle on
+    /// a host with few cores (README, cycle benchmark). `strata remove-task` then refuses
+    /// to stop one of them; `strata add-task` still starts a process of its own.
+    #[arg(long)]
+    pub colocate_tasks: bool,
     /// Show the set to ROS 2 as well: start `strata ros2` (/joint_states, /tf, /wrench,
     /// /robot_description, /diagnostics over rmw_zenoh, docs/ROS2.md) with the set's
     /// `[ros2]` section, or domain 0 and node `strata` when it has none.
@@ -298,6 +304,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
     if !(duration.is_finite() && duration > 0.0) {
         return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {duration}")));
     }
+    if args.colocate_tasks && set.placement.is_some() {
+        return Err(Exit::Input(format!(
+            "--colocate-tasks: {} places its components on several hosts ([placement]); co-located tasks run on one host, so run this set with a process per task",
+            args.file.display()
+        )));
+    }
     let site = Site::of(&args, &set)?;
     let out = default_out(&set.name);
     let (config_dir, logs) = (out.join("config"), out.join("logs"));
@@ -361,6 +373,7 @@ fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec
         scheduling,
         security: security.to_vec(),
         franka: None,
+        colocate_tasks: false,
     };
     children.push(Child::spawn(&run.exe, &children::router_spec(&launch), &run.logs)?);
     children::write_children(&run.out, children);
@@ -438,8 +451,17 @@ const ROUTER_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// A session of the launcher's own (`--certs`: as `launcher`). Across hosts the router
 /// may start after this part: it is tried until [`ROUTER_TIMEOUT`].
-fn launcher_bus(run: &Run, stop: &AtomicBool, endpoint: &str, certs: Option<&PathBuf>) -> Result<Bus, String> {
+///
+/// In a mesh on loopback the launcher links to the hardware and the combiner directly
+/// too, as the tasks do: the State, Truth and Command it observes every cycle then skip
+/// the router, which otherwise spent more CPU per cycle than any task relaying them
+/// (README, cycle benchmark).
+fn launcher_bus(run: &Run, stop: &AtomicBool, endpoint: &str, certs: Option<&PathBuf>, mesh: Option<&Mesh>) -> Result<Bus, String> {
     let mut options = BusOptions::client(&run.set.robot_name, endpoint);
+    if let Some(m) = mesh.filter(|m| m.tasks) {
+        options.mode = strata_bus::SessionMode::Peer;
+        options.connect.extend([m.hardware.clone(), m.combiner.clone()]);
+    }
     let security = strata_runtime::SecurityArgs { certs: certs.cloned(), identity: None, insecure: run.args.insecure };
     security.apply(&mut options, &Identity::Launcher).map_err(|e| e.to_string())?;
     let deadline = Instant::now() + ROUTER_TIMEOUT;
@@ -612,11 +634,6 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             p.router_endpoint(run.site.host.as_deref().unwrap_or_default(), scheme)
         }
     };
-    // Our own subscriptions, before anything publishes.
-    let bus = match launcher_bus(run, stop, &endpoint, certs.as_ref()) {
-        Ok(b) => b,
-        Err(e) => return failed(e),
-    };
     // On loopback the cycle's ends link directly (a mesh) by default. Across hosts every
     // component is a client of the router, except that the hardware and the combiner,
     // on one host, link directly there too: a State and its Command then skip the router.
@@ -624,6 +641,11 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         _ if args.topology != "mesh" => None,
         None => Some(Mesh::on_free_ports(scheme)),
         Some(p) => (p.combiner == p.hardware && run.site.here(&p.hardware)).then(|| Mesh::hardware_and_combiner(scheme)),
+    };
+    // Our own subscriptions, before anything publishes.
+    let bus = match launcher_bus(run, stop, &endpoint, certs.as_ref(), mesh.as_ref()) {
+        Ok(b) => b,
+        Err(e) => return failed(e),
     };
     let launch = Launch {
         robot: set.robot_name.clone(),
@@ -633,6 +655,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         scheduling: children::scheduling_args(args.rt_priority, args.cpus.as_ref()),
         security,
         franka: run.franka.map(|f| (f.address.clone(), f.simulated)),
+        colocate_tasks: args.colocate_tasks,
     };
     let specs: Vec<children::ChildSpec> = children::specs(set, &run.config_dir, &launch).into_iter().filter(|s| placed_here(run, s)).collect();
     if set.placement.as_ref().is_some_and(|p| !run.site.here(&p.hardware)) {
@@ -819,7 +842,11 @@ fn control_request(request: control::Request, run: &Run, launch: &Launch, childr
             (result, reply)
         }
         control::Request::Remove { id, reply } => {
+            let colocated = run.args.colocate_tasks && run.set.tasks.len() > 1 && run.set.tasks.iter().any(|t| t.id == id);
             let result = match running(children, &format!("task-{id}")) {
+                None if colocated => Err(format!(
+                    "remove-task: task '{id}' runs co-located with the set's other tasks in one process (--colocate-tasks), which cannot stop one of them alone; run the set without --colocate-tasks to remove tasks while it runs"
+                )),
                 None => Err(format!("remove-task: no running task '{id}'")),
                 Some(i) => {
                     retired.insert(i);
