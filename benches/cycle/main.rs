@@ -5,7 +5,8 @@
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
-//! [--no-probe] [--trace-misses N] [--platform-only S] [--goals] [--transport T]`
+//! [--no-probe] [--trace-misses N] [--platform-only S] [--goals] [--transport T]
+//! [--colocate no|yes|both]`
 //!
 //! `--goals`: the realtime goals of a 4-task set — p99 State → Command ≤ 600 µs and no
 //! deadline miss in 60 s at 500 Hz, realtime, mesh, with `--rt-compare`/`--cpus` as given —
@@ -27,6 +28,10 @@
 //! over `quic/` on every link, the set's access control at every node — and `both` runs
 //! every set over tcp and then over quic in the same invocation, to compare the two. The
 //! baseline round trip is measured over each transport given.
+//! `--colocate no|yes|both` (default no): `yes` runs a set's tasks in one `strata task`
+//! process with a `--config` each (what `strata run --colocate-tasks` does), `both` runs
+//! every set with a process per task and then co-located; the task CPU column is then per
+//! task (the task processes' CPU divided by the task count).
 //!
 //! Cycle latency is measured **at an observer**: this process subscribes to State and
 //! Command through the same router and takes, per seq, arrival(Command k) − arrival(State k).
@@ -79,6 +84,9 @@ struct Opts {
     goals: bool,
     /// Transports to run: `false` plain tcp/, `true` the secure profile (mutual TLS, quic/).
     transports: Vec<bool>,
+    /// How the tasks run: `false` a process each, `true` co-located in one process
+    /// (`strata task --config A --config B …`).
+    colocated: Vec<bool>,
 }
 
 fn parse_opts() -> Opts {
@@ -96,6 +104,7 @@ fn parse_opts() -> Opts {
         platform_only: None,
         goals: false,
         transports: vec![false],
+        colocated: vec![false],
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -159,6 +168,14 @@ fn parse_opts() -> Opts {
                 let p: u8 = next(i).parse().expect("--rt-priority P (1-99)");
                 o.arms = if args[i] == "--rt-priority" { vec![Some(p)] } else { vec![None, Some(p)] };
                 i += 1;
+            }
+            "--colocate" => {
+                o.colocated = match next(i).as_str() {
+                    "no" => vec![false],
+                    "yes" => vec![true],
+                    "both" => vec![false, true],
+                    other => panic!("--colocate no|yes|both, not {other}"),
+                };
             }
             "--bench" => {} // added by cargo bench
             other => eprintln!("cycle bench: ignoring argument {other}"),
@@ -544,8 +561,10 @@ fn run_mode(
         (Some(a), Some(b)) => a.per_cycle(b, cycles),
         _ => (f64::NAN, f64::NAN),
     };
+    // Per task: the task processes' CPU over the task count (one process each, or the
+    // co-located process carrying all of them).
     let task_uses: Vec<(f64, f64)> = (3..pids.len()).map(use_of).collect();
-    let mean = |f: fn(&(f64, f64)) -> f64| task_uses.iter().map(f).sum::<f64>() / task_uses.len().max(1) as f64;
+    let mean = |f: fn(&(f64, f64)) -> f64| task_uses.iter().map(f).sum::<f64>() / n_tasks.max(1) as f64;
     res.cpu = [use_of(0), use_of(1), use_of(2), (mean(|u| u.0), mean(|u| u.1))];
     let cores = std::thread::available_parallelism().map_or(1, |c| c.get()) as f64;
     let total_us: f64 = (0..pids.len()).map(|i| use_of(i).0).filter(|u| u.is_finite()).sum();
@@ -757,17 +776,19 @@ fn main() {
     }
 
     let mut rows: Vec<(usize, String, RunResult)> = Vec::new();
-    let mut combos: Vec<(usize, Option<u8>, bool, bool)> = Vec::new();
+    let mut combos: Vec<(usize, Option<u8>, bool, bool, bool)> = Vec::new();
     for &n in &opts.tasks {
         for &a in &opts.arms {
             for &m in &opts.topologies {
                 for &secure in &opts.transports {
-                    combos.push((n, a, m, secure));
+                    for &colocated in &opts.colocated {
+                        combos.push((n, a, m, secure, colocated));
+                    }
                 }
             }
         }
     }
-    for (n, arm, meshed, secure) in combos {
+    for (n, arm, meshed, secure, colocated) in combos {
         let rt_value = arm.map(|p| p.to_string());
         let mut rt: Vec<&str> = match &rt_value {
             Some(p) => vec!["--rt-priority", p.as_str()],
@@ -776,7 +797,13 @@ fn main() {
         if let (Some(_), Some(cpus)) = (arm, &opts.cpus) {
             rt.extend(["--cpus", cpus.as_str()]);
         }
-        let tag = format!("{}{}{}", if arm.is_some() { "-rt" } else { "" }, if meshed { "-mesh" } else { "" }, if secure { "-quic" } else { "" });
+        let tag = format!(
+            "{}{}{}{}",
+            if arm.is_some() { "-rt" } else { "" },
+            if meshed { "-mesh" } else { "" },
+            if secure { "-quic" } else { "" },
+            if colocated { "-co" } else { "" }
+        );
         let certs = secure.then(|| bench_certs(&format!("{n}{tag}"), n));
         let set = match &certs {
             Some(c) => Set::start_secure(&format!("bench-{n}{tag}"), &rt, c),
@@ -810,16 +837,23 @@ fn main() {
         let mut set = set;
         let mut ids = Vec::new();
         let started = Instant::now();
+        let mut files = Vec::new();
         for i in 0..n {
             let (id, text) = task_toml(i);
-            let file = set.file(&format!("{id}.toml"), &text);
-            let mut task_args = vec!["--config", file.as_str(), "--model-timeout", "180"];
+            files.push(set.file(&format!("{id}.toml"), &text));
+            ids.push(id);
+        }
+        // A process per task, or all of them in one (`--config` repeated).
+        let groups: Vec<Vec<String>> = if colocated { vec![files] } else { files.into_iter().map(|f| vec![f]).collect() };
+        for (g, group) in groups.iter().enumerate() {
+            let mut task_args: Vec<&str> = group.iter().flat_map(|f| ["--config", f.as_str()]).collect();
+            task_args.extend(["--model-timeout", "180"]);
             task_args.extend_from_slice(&rt);
             if let Some((hw, comb)) = &mesh {
                 task_args.extend(["--connect", hw.as_str(), "--connect", comb.as_str()]);
             }
-            set.spawn(&format!("task-{id}"), "task", &task_args);
-            ids.push(id);
+            let name = if colocated { "tasks".to_owned() } else { format!("task-{}", ids[g]) };
+            set.spawn(&name, "task", &task_args);
         }
         let mut modes: Vec<(f64, bool)> = opts.rates.iter().map(|&r| (r, false)).collect();
         if opts.lockstep {
@@ -832,8 +866,8 @@ fn main() {
                 if lockstep { "lockstep".to_string() } else { format!("{} Hz", rate as u64) },
                 if meshed { " mesh" } else { " router" },
                 if secure { " quic" } else { "" },
-                if arm.is_some() { " FIFO" } else { "" }
-            );
+                if arm.is_some() { " FIFO" } else { "" },
+            ) + if colocated { " co-located" } else { "" };
             eprintln!(
                 "  {n:>2} tasks {label:>8}: obs p50 {} p99 {} p99.9 {} µs; combiner lat p50 {} compute p50 {} µs; misses {}/{} (status) {} (obs); {:.0} cmd/s {}  [{:.0} s]",
                 f(r.obs.p50),
