@@ -176,6 +176,7 @@ fn parse_opts() -> Opts {
                     "both" => vec![false, true],
                     other => panic!("--colocate no|yes|both, not {other}"),
                 };
+                i += 1;
             }
             "--bench" => {} // added by cargo bench
             other => eprintln!("cycle bench: ignoring argument {other}"),
