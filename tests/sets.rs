@@ -76,6 +76,23 @@ fn surface_tracking_k400_tracks_8_n_and_the_circle() {
     assert_eq!(num(&m, "max_joint_limit_violation_rad"), 0.0, "{m}");
 }
 
+/// The same set with the hardware and the combiner at 1 kHz (`hardware.controller.rate_hz`;
+/// the combiner and tasks follow the Model's rate) tracks as well as at 500 Hz: the same
+/// bounds, and force and position errors within 10 % of the 500 Hz run's (20 s runs:
+/// 1.065 N / 6.96 mm at 1 kHz, 1.062 N / 6.92 mm at 500 Hz).
+#[test]
+fn surface_tracking_at_1_khz_tracks_as_at_500_hz() {
+    let (at500, at1k) = (run("surface_tracking", Some(12.0)), run_with("surface_tracking", Some(12.0), &["hardware.controller.rate_hz=1000"]));
+    assert_eq!((num(&at500, "cycles"), num(&at1k, "cycles")), (6000.0, 12000.0), "the rates: {at500} {at1k}");
+    for key in ["force_rms_error_n", "position_rms_error_m"] {
+        let (a, b) = (num(&at500, key), num(&at1k, key));
+        println!("{key}: 500 Hz {a:.4}, 1 kHz {b:.4}");
+        assert!((b - a).abs() <= 0.1 * a, "{key}: 1 kHz {b} against 500 Hz {a}");
+    }
+    assert!(num(&at1k, "force_rms_error_n") <= 1.5 && num(&at1k, "position_rms_error_m") <= 0.010, "{at1k}");
+    assert!((num(&at1k, "force_mean_n") - 8.0).abs() < 1.0, "{at1k}");
+}
+
 /// `feedback = "model_damped"` takes the IFC's damping torque D q̇ out of identity (15):
 /// while the circle is drawn the true contact force stays much closer to 8 N than with
 /// the paper's static model wrench (20 s runs: RMS error 0.38 N against 1.06 N).

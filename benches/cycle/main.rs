@@ -668,6 +668,92 @@ fn baseline(seconds: f64, payload: State, router_args: &[&str], secure: bool) ->
     (pcts(rtts), lost)
 }
 
+/// Set to a router endpoint, this executable is the echo process of [`process_floor`].
+const ECHO_ENV: &str = "STRATA_BENCH_ECHO";
+
+/// The least a task process does: a client of the router that answers every State with
+/// one sample from inside the zenoh callback, as `strata task` does, with the zenoh runtime
+/// Strata ships. Runs until killed.
+fn echo(endpoint: &str) {
+    strata_bus::configure_zenoh_runtime();
+    let bus = Bus::open(&BusOptions::client("lwr", endpoint)).expect("echo: session");
+    let reply = bus.publisher::<State>(&bus.keys().command()).expect("echo: publisher");
+    let _answer = bus
+        .subscribe::<State, _>(&bus.keys().state(), move |r| {
+            if let Ok(m) = r.message {
+                let _ = reply.put(&m);
+            }
+        })
+        .expect("echo: subscriber");
+    loop {
+        std::thread::sleep(Duration::from_secs(3600));
+    }
+}
+
+/// What one sample in and one out costs a process of its own on this machine: the echo
+/// process ([`echo`]) answering States, paced at 500 Hz (`paced`) or back to back as in
+/// lockstep; its CPU time and context switches per answer from /proc. Returns (round
+/// trips, CPU µs per answer, switches per answer).
+fn process_floor(seconds: f64, payload: &State, paced: bool) -> (Pcts, f64, f64) {
+    let set = Set::start_with(if paced { "bench-floor-paced" } else { "bench-floor" }, &[]);
+    let log = set.dir.join("echo.log");
+    let child = std::process::Command::new(std::env::current_exe().expect("this bench"))
+        .env(ECHO_ENV, &set.endpoint)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log).expect("echo.log"))
+        .spawn()
+        .expect("the echo process");
+    let echo = Proc { child, name: "echo".into(), log };
+    let ping = Bus::open(&BusOptions::client("lwr", &set.endpoint)).expect("ping session");
+    let ping_pub = ping.publisher::<State>(&ping.keys().state()).unwrap();
+    let (tx, rx) = mpsc::channel::<u64>();
+    let _pong = ping
+        .subscribe::<State, _>(&ping.keys().command(), move |r| {
+            if let Ok(m) = r.message {
+                let _ = tx.send(m.seq);
+            }
+        })
+        .unwrap();
+    let mut msg = payload.clone();
+    let answered = |seq: u64, msg: &mut State| {
+        msg.seq = seq;
+        let sent = Instant::now();
+        ping_pub.put(msg).unwrap();
+        while let Ok(k) = rx.recv_timeout(Duration::from_millis(100)) {
+            if k == seq {
+                return Some(sent.elapsed().as_secs_f64() * 1e6);
+            }
+        }
+        None
+    };
+    // Until the echo answers (its session up, its subscriber declared).
+    let up = Instant::now();
+    let mut seq = 0;
+    while answered(seq, &mut msg).is_none() {
+        assert!(up.elapsed() < Duration::from_secs(20), "the echo process never answered: {}", echo.log_text());
+        seq += 1;
+    }
+    let (mut rtts, start) = (Vec::new(), Instant::now());
+    let cpu0 = CpuUse::of(echo.pid()).expect("echo running");
+    let (mut cycles, t0) = (0u64, Instant::now());
+    while start.elapsed().as_secs_f64() < seconds {
+        if paced {
+            let slot = t0 + Duration::from_micros(2000 * cycles);
+            if let Some(d) = slot.checked_duration_since(Instant::now()) {
+                std::thread::sleep(d);
+            }
+        }
+        seq += 1;
+        cycles += 1;
+        if let Some(rtt) = answered(seq, &mut msg) {
+            rtts.push(rtt);
+        }
+    }
+    let cpu1 = CpuUse::of(echo.pid()).expect("echo running");
+    let (cpu, switches) = cpu0.per_cycle(&cpu1, cycles);
+    (pcts(rtts), cpu, switches)
+}
+
 /// A State like the hardware's (7 joints), for a payload of the real size.
 fn sample_state() -> State {
     let m = |r: u32, c: u32| strata_schemas::Matrix { rows: r, cols: c, data: vec![0.1; (r * c) as usize] };
@@ -726,6 +812,9 @@ fn platform_only(probe: &StallProbe, seconds: f64) {
 }
 
 fn main() {
+    if let Ok(endpoint) = std::env::var(ECHO_ENV) {
+        return echo(&endpoint);
+    }
     let opts = parse_opts();
     // The measuring end runs at the arms' priority in every arm (before any zenoh thread).
     if let Some(p) = opts.arms.iter().flatten().next() {
@@ -774,6 +863,18 @@ fn main() {
             f(base.max)
         );
         baselines.push((arm_label, base));
+    }
+    // The floor of a task process on this machine, under ordinary scheduling.
+    let mut floors = Vec::new();
+    for paced in [true, false] {
+        let (rtt, cpu, switches) = process_floor(opts.seconds.min(10.0), &state, paced);
+        let how = if paced { "paced at 500 Hz" } else { "back to back, as in lockstep" };
+        println!(
+            "process floor, {how}: a process of its own answering each State with one sample (a client of the router): {cpu:.1} µs CPU and {switches:.1} context switches per answer; round trip p50 {} µs, {} answers/s",
+            f(rtt.p50),
+            f(rtt.n as f64 / opts.seconds.min(10.0))
+        );
+        floors.push((how, rtt, cpu, switches));
     }
 
     let mut rows: Vec<(usize, String, RunResult)> = Vec::new();
@@ -1034,6 +1135,12 @@ fn main() {
             f(base.p999),
             f(base.max),
             base.n
+        );
+    }
+    for (how, rtt, cpu, switches) in &floors {
+        println!(
+            "process floor ({how}): {cpu:.1} µs CPU, {switches:.1} context switches per answer of a process that only answers each State with one sample; round trip p50 {} µs",
+            f(rtt.p50)
         );
     }
     if opts.goals {
