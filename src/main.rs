@@ -75,9 +75,11 @@ fn finish(command: &str, result: Result<Option<String>, Exit>) -> ExitCode {
 }
 
 fn main() -> ExitCode {
-    // Before any thread: zenoh reads its runtime once, from the environment.
-    strata_bus::configure_zenoh_runtime();
     let cli = Cli::parse();
+    // Before any thread: zenoh reads its runtime once, from the environment. A task in a
+    // process of its own sends one sample per State: all of zenoh on one thread.
+    let one_thread = matches!(&cli.command, Command::Task(args) if args.config.len() == 1);
+    strata_bus::configure_zenoh_runtime(if one_thread { strata_bus::ZENOH_RUNTIME_ONE_THREAD } else { strata_bus::ZENOH_RUNTIME });
     let printed = |r: Result<String, Exit>| r.map(Some);
     let quiet = |r: Result<(), Exit>| r.map(|()| None);
     let (command, result) = match cli.command {

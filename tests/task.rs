@@ -336,36 +336,57 @@ fn thread_names(pid: u32) -> Vec<String> {
         .collect()
 }
 
-/// Every strata process runs zenoh's runtime as Strata ships it (strata_bus::ZENOH_RUNTIME:
-/// the receive pool handed over to the application's, so no `rx-*` threads), unless the
-/// environment names another, which wins.
+/// Every strata process runs zenoh's runtime as Strata ships it for its role: a task in a
+/// process of its own strata_bus::ZENOH_RUNTIME_ONE_THREAD (all of zenoh on the
+/// application's worker: no `rx-`, `tx-`, `acc-` or `net-` threads), co-located tasks and
+/// the hardware strata_bus::ZENOH_RUNTIME (no `rx-`, a transmit thread); a runtime a parent
+/// strata process set is replaced by the role's own, one the environment names otherwise
+/// wins.
 #[test]
 fn processes_run_the_shipped_zenoh_runtime_unless_the_environment_names_one() {
     let mut set = Set::start("zenoh-runtime");
     let bus = set.client();
     let rec = Recorder::new(&bus);
-    set.sim(&Q0, &["--lockstep"]);
-    let file = set.file("joints.toml", "id = \"joints\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
-    // Both started with this test's own ZENOH_RUNTIME, if any, removed.
-    let spawn = |id: &str, runtime: Option<&str>| {
-        let log = set.dir.join(format!("task-{id}.log"));
+    let sim = set.sim(&Q0, &["--lockstep"]);
+    let joints = |id: &str| format!("id = \"{id}\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
+    let file = set.file("joints.toml", &joints("joints"));
+    let pair = [set.file("pair-a.toml", &joints("pair-a")), set.file("pair-b.toml", &joints("pair-b"))];
+    // Each started with this test's own ZENOH_RUNTIME, if any, removed.
+    let spawn = |name: &str, args: &[&str], env: &[(&str, &str)]| {
+        let log = set.dir.join(format!("task-{name}.log"));
         let mut command = std::process::Command::new(common::strata_bin());
         command
-            .args(["task", "--connect", &set.endpoint, "--config", &file, "--id", id])
-            .env_remove("ZENOH_RUNTIME");
-        if let Some(r) = runtime {
-            command.env("ZENOH_RUNTIME", r);
-        }
+            .args(["task", "--connect", &set.endpoint])
+            .args(args)
+            .env_remove("ZENOH_RUNTIME")
+            .env_remove(strata_bus::ZENOH_RUNTIME_SET_BY_STRATA_ENV);
+        command.envs(env.iter().copied());
         command.stdout(std::process::Stdio::null()).stderr(std::fs::File::create(&log).unwrap());
-        common::Proc { child: command.spawn().expect("strata task"), name: format!("task-{id}"), log }
+        common::Proc { child: command.spawn().expect("strata task"), name: format!("task-{name}"), log }
     };
-    let (mut own, mut shipped) = (spawn("own", Some("(rx: (worker_threads: 2))")), spawn("shipped", None));
-    rec.wait_alive(&["own", "shipped"], Duration::from_secs(30));
-    let (shipped_threads, environment) = (thread_names(shipped.pid()), thread_names(own.pid()));
-    println!("shipped runtime: {shipped_threads:?}\nZENOH_RUNTIME from the environment: {environment:?}");
+    let two_rx = "(rx: (worker_threads: 2))";
+    let one = |id: &'static str| ["--config", file.as_str(), "--id", id];
+    let mut own = spawn("own", &one("own"), &[("ZENOH_RUNTIME", two_rx)]);
+    let mut shipped = spawn("shipped", &one("shipped"), &[]);
+    let mut inherited = spawn("inherited", &one("inherited"), &[("ZENOH_RUNTIME", two_rx), (strata_bus::ZENOH_RUNTIME_SET_BY_STRATA_ENV, two_rx)]);
+    let mut pair_proc = spawn("pair", &["--config", &pair[0], "--config", &pair[1]], &[]);
+    rec.wait_alive(&["own", "shipped", "inherited", "pair-a", "pair-b"], Duration::from_secs(30));
+    let names = |p: &common::Proc| thread_names(p.pid());
+    let (hardware, pair_threads, own_threads) = (thread_names(set.procs[sim].pid()), names(&pair_proc), names(&own));
+    let one_thread = [("shipped", names(&shipped)), ("inherited", names(&inherited))];
+    println!("{one_thread:?}\nco-located: {pair_threads:?}\nhardware: {hardware:?}\nown: {own_threads:?}");
     let count = |names: &[String], prefix: &str| names.iter().filter(|n| n.starts_with(prefix)).count();
-    assert_eq!(count(&shipped_threads, "rx-"), 0, "{shipped_threads:?}");
-    assert!(count(&shipped_threads, "app-") >= 1, "{shipped_threads:?}");
-    assert!(count(&environment, "rx-") >= 2, "{environment:?}");
-    assert!(own.running() && shipped.running(), "{}\n{}", own.log_text(), shipped.log_text());
+    for (what, names) in &one_thread {
+        let others: usize = ["rx-", "tx-", "acc-", "net-"].iter().map(|p| count(names, p)).sum();
+        assert_eq!(others, 0, "{what}: {names:?}");
+        assert!(count(names, "app-") >= 1, "{what}: {names:?}");
+    }
+    for (what, names) in [("co-located", &pair_threads), ("hardware", &hardware)] {
+        assert_eq!(count(names, "rx-"), 0, "{what}: {names:?}");
+        assert!(count(names, "tx-") >= 1 && count(names, "app-") >= 1, "{what}: {names:?}");
+    }
+    assert!(count(&own_threads, "rx-") >= 2, "{own_threads:?}");
+    for p in [&mut own, &mut shipped, &mut inherited, &mut pair_proc] {
+        assert!(p.running(), "{}", p.log_text());
+    }
 }

@@ -673,9 +673,9 @@ const ECHO_ENV: &str = "STRATA_BENCH_ECHO";
 
 /// The least a task process does: a client of the router that answers every State with
 /// one sample from inside the zenoh callback, as `strata task` does, with the zenoh runtime
-/// Strata ships. Runs until killed.
+/// of a task in a process of its own. Runs until killed.
 fn echo(endpoint: &str) {
-    strata_bus::configure_zenoh_runtime();
+    strata_bus::configure_zenoh_runtime(strata_bus::ZENOH_RUNTIME_ONE_THREAD);
     let bus = Bus::open(&BusOptions::client("lwr", endpoint)).expect("echo: session");
     let reply = bus.publisher::<State>(&bus.keys().command()).expect("echo: publisher");
     let _answer = bus

@@ -340,25 +340,44 @@ pub const OPEN_TIMEOUT_MS: u64 = 500;
 /// How long a client keeps trying to reach its router when the session opens, ms.
 pub const CONNECT_TIMEOUT_MS: u64 = 2000;
 
-/// The zenoh runtime every Strata process runs (zenoh-runtime's RON syntax): the receive
-/// pool is handed over to the application pool, which keeps one worker. zenoh's default
-/// (two receive workers beside the application's) wakes one more thread per sample on a
-/// link that carries a few small messages per cycle, which the cycle benchmark showed as
-/// more context switches and more time per cycle (README, cycle benchmark).
+/// The zenoh runtime of a Strata process (zenoh-runtime's RON syntax): the receive pool
+/// handed over to the application pool, which keeps one worker, so that a sample is
+/// received and answered on one thread. zenoh's default (two receive workers beside the
+/// application's) wakes one more thread per sample on a link that carries a few small
+/// messages per cycle (README, cycle benchmark: more context switches per cycle).
 pub const ZENOH_RUNTIME: &str = "(rx: (handover: app), app: (worker_threads: 1))";
+
+/// The runtime of a task in a process of its own, which answers each State with one
+/// Contribution: every zenoh pool on the one application worker, so that a State is
+/// received, answered and the answer sent on one thread, without waking a transmit thread
+/// (README, cycle benchmark: the task's CPU per cycle 88 → 52 µs in lockstep, context
+/// switches 3.5 → 1.0). Only for a process whose callbacks send a sample or two each: one
+/// that queues more than a link's 16 real-time slots before it returns waits for a
+/// transmit task that cannot run until it returns (64 co-located tasks on this runtime,
+/// each answering the one State, stopped coming up). The hardware and the combiner on it
+/// ran faster in lockstep but once left a set of 16 co-located tasks half up (5 of 16
+/// tokens seen in 200 s), which the shipped [`ZENOH_RUNTIME`] never did: they keep that.
+pub const ZENOH_RUNTIME_ONE_THREAD: &str = "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), app: (worker_threads: 1))";
 
 /// Where zenoh reads its runtime from, once, when its first runtime starts.
 const ZENOH_RUNTIME_ENV: &str = "ZENOH_RUNTIME";
 
-/// Sets [`ZENOH_RUNTIME`] for this process and its children, unless the environment
-/// already names one (kept: an operator's experiment). Call it first in `main`, before
+/// The runtime a Strata process set for itself, which its children inherit with
+/// `ZENOH_RUNTIME`: theirs is then not an operator's but replaced by their own role's.
+pub const ZENOH_RUNTIME_SET_BY_STRATA_ENV: &str = "STRATA_ZENOH_RUNTIME";
+
+/// Sets `runtime` ([`ZENOH_RUNTIME`] or [`ZENOH_RUNTIME_ONE_THREAD`]) for this process,
+/// unless the environment names another that Strata did not set (kept: an operator's
+/// experiment, passed on to every child of `strata run`). Call it first in `main`, before
 /// any thread starts and before zenoh is used. Returns the runtime in force.
-pub fn configure_zenoh_runtime() -> String {
+pub fn configure_zenoh_runtime(runtime: &str) -> String {
+    let inherited = std::env::var(ZENOH_RUNTIME_SET_BY_STRATA_ENV).ok();
     match std::env::var(ZENOH_RUNTIME_ENV) {
-        Ok(own) if !own.trim().is_empty() => own,
+        Ok(own) if !own.trim().is_empty() && inherited.as_deref() != Some(own.as_str()) => own,
         _ => {
-            std::env::set_var(ZENOH_RUNTIME_ENV, ZENOH_RUNTIME);
-            ZENOH_RUNTIME.to_owned()
+            std::env::set_var(ZENOH_RUNTIME_ENV, runtime);
+            std::env::set_var(ZENOH_RUNTIME_SET_BY_STRATA_ENV, runtime);
+            runtime.to_owned()
         }
     }
 }
