@@ -105,6 +105,27 @@ fn lockstep_waits_for_the_command_and_republishes_its_state() {
     assert_eq!(stream.last().unwrap().command_seq, 1, "State echoes the Command whose q_v it applied");
 }
 
+/// A subscriber of Truth that comes after the first Truth was put (a launcher whose
+/// declaration had not reached the hardware yet) still gets Truth(0): the waiting lockstep
+/// hardware republishes it with State(0), the same bits each time.
+#[test]
+fn a_waiting_lockstep_hardware_republishes_its_truth_for_a_late_subscriber() {
+    let mut set = Set::start("lwr-sim-truth");
+    let bus = set.client();
+    let (_sub, rx) = states(&bus);
+    let _sim = lwr_sim(&mut set, &["--lockstep"]);
+    assert_eq!(recv(&rx, "State", LONG).seq, 0);
+    let (tx, truths) = mpsc::channel();
+    let _late = bus
+        .subscribe::<strata_schemas::Truth, _>(&bus.keys().truth(), move |r| {
+            let _ = tx.send(r.message.expect("Truth decodes"));
+        })
+        .unwrap();
+    let (a, b) = (recv(&truths, "republished Truth", Duration::from_secs(2)), recv(&truths, "republished Truth", Duration::from_secs(2)));
+    assert_eq!((a.seq, b.seq), (0, 0), "the hardware waits at tick 0");
+    assert_eq!(a, b, "a republished Truth is the same Truth");
+}
+
 #[test]
 fn state_carries_the_contract_fields_and_the_model_is_served() {
     let mut set = Set::start("lwr-sim-2");

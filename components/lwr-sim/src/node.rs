@@ -212,7 +212,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
         let header = rules.state_header(&last.saturated, &last.q);
         let state = state_message(&model, &last, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
         state_pub.put(&state)?;
-        truth_pub.put(&truth_message(&sim, header.seq))?;
+        let truth = truth_message(&sim, header.seq);
+        truth_pub.put(&truth)?;
 
         // Wait for Command(seq): forever in lockstep (republishing), until the next tick in
         // realtime.
@@ -256,7 +257,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 return Ok(());
             }
             if Instant::now() >= republish {
+                // Truth too: a first Truth put before a subscriber's declaration reached
+                // this session is lost, and the metrics would then miss its row.
                 state_pub.put(&state)?;
+                truth_pub.put(&truth)?;
                 republish = Instant::now() + Duration::from_millis(50);
             }
         }
