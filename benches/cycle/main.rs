@@ -141,21 +141,11 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--topology" => {
-                o.topologies = match next(i).as_str() {
-                    "router" => vec![false],
-                    "mesh" => vec![true],
-                    "both" => vec![false, true],
-                    other => panic!("--topology router|mesh|both, not {other}"),
-                };
+                o.topologies = one_or_both("--topology", &next(i), ["router", "mesh"]);
                 i += 1;
             }
             "--transport" => {
-                o.transports = match next(i).as_str() {
-                    "tcp" => vec![false],
-                    "quic" => vec![true],
-                    "both" => vec![false, true],
-                    other => panic!("--transport tcp|quic|both, not {other}"),
-                };
+                o.transports = one_or_both("--transport", &next(i), ["tcp", "quic"]);
                 i += 1;
             }
             "--cpus" => {
@@ -170,12 +160,7 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--colocate" => {
-                o.colocated = match next(i).as_str() {
-                    "no" => vec![false],
-                    "yes" => vec![true],
-                    "both" => vec![false, true],
-                    other => panic!("--colocate no|yes|both, not {other}"),
-                };
+                o.colocated = one_or_both("--colocate", &next(i), ["no", "yes"]);
                 i += 1;
             }
             "--bench" => {} // added by cargo bench
@@ -666,6 +651,17 @@ fn baseline(seconds: f64, payload: State, router_args: &[&str], secure: bool) ->
         seq += 1;
     }
     (pcts(rtts), lost)
+}
+
+/// The arms of a two-way option (`--topology router|mesh|both` and the like): `[false]`
+/// for the first name, `[true]` for the second, both for `both`.
+fn one_or_both(flag: &str, value: &str, names: [&str; 2]) -> Vec<bool> {
+    match value {
+        v if v == names[0] => vec![false],
+        v if v == names[1] => vec![true],
+        "both" => vec![false, true],
+        other => panic!("{flag} {}|{}|both, not {other}", names[0], names[1]),
+    }
 }
 
 /// Set to a router endpoint, this executable is the echo process of [`process_floor`].

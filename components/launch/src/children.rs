@@ -116,23 +116,28 @@ fn component(launch: &Launch, role: &str) -> Vec<String> {
 
 /// One task, with its config file `config` (`--id` given when it is [`Joining::Added`]).
 pub fn task_spec(launch: &Launch, id: &str, config: &Path, joining: Joining) -> ChildSpec {
-    let mut spec = tasks_spec(launch, &[config], joining);
-    if joining == Joining::Added {
-        let at = spec.args.iter().position(|a| a == "--config").expect("one --config") + 2;
-        spec.args.splice(at..at, ["--id".to_owned(), id.to_owned()]);
-    }
-    ChildSpec { name: format!("task-{id}"), ..spec }
+    let named = (joining == Joining::Added).then_some(id);
+    ChildSpec { name: format!("task-{id}"), ..task_process(launch, &[config], named, joining) }
+}
+
+/// Whether `strata run` puts the tasks of `set` in one process: asked for, and more than
+/// one task to share it.
+pub fn colocates(launch: &Launch, set: &Deploy) -> bool {
+    launch.colocate_tasks && set.tasks.len() > 1
 }
 
 /// One `strata task` process for the tasks of `configs` (several: co-located), named
-/// [`COLOCATED_TASKS`].
-fn tasks_spec(launch: &Launch, configs: &[&Path], joining: Joining) -> ChildSpec {
+/// [`COLOCATED_TASKS`]; `id` overrides the id of a single file.
+fn task_process(launch: &Launch, configs: &[&Path], id: Option<&str>, joining: Joining) -> ChildSpec {
     let mut args = component(launch, "task");
     if let (Some(m), Joining::AtStart) = (launch.mesh.as_ref().filter(|m| m.tasks), joining) {
         args.extend(owned(&["--connect", &m.hardware, "--connect", &m.combiner]));
     }
     for config in configs {
         args.extend(["--config".to_owned(), config.display().to_string()]);
+    }
+    if let Some(id) = id {
+        args.extend(["--id".to_owned(), id.to_owned()]);
     }
     if launch.lockstep {
         args.push("--lockstep".into());
@@ -174,8 +179,8 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     sim.extend(launch.scheduling.iter().cloned());
     let mut specs = vec![ChildSpec { name: name.into(), role: ChildRole::Hardware, args: sim }];
     let task_configs: Vec<PathBuf> = set.tasks.iter().map(|t| config_dir.join(format!("{}.toml", t.id))).collect();
-    if launch.colocate_tasks && set.tasks.len() > 1 {
-        specs.push(tasks_spec(launch, &task_configs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), Joining::AtStart));
+    if colocates(launch, set) {
+        specs.push(task_process(launch, &task_configs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), None, Joining::AtStart));
     } else {
         for (t, config) in set.tasks.iter().zip(&task_configs) {
             specs.push(task_spec(launch, &t.id, config, Joining::AtStart));
