@@ -842,7 +842,7 @@ fn control_request(request: control::Request, run: &Run, launch: &Launch, childr
             (result, reply)
         }
         control::Request::Remove { id, reply } => {
-            let colocated = children::colocates(launch, &run.set) && run.set.tasks.iter().any(|t| t.id == id);
+            let colocated = children::colocates(launch, run.set) && run.set.tasks.iter().any(|t| t.id == id);
             let result = match running(children, &format!("task-{id}")) {
                 None if colocated => Err(format!(
                     "remove-task: task '{id}' runs co-located with the set's other tasks in one process (--colocate-tasks), which cannot stop one of them alone; run the set without --colocate-tasks to remove tasks while it runs"
