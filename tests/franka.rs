@@ -401,27 +401,50 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     let _one = one_at_a_time();
     // The move: joint 4 by 0.2 rad, q0 + A (1 − cos(π t / T)) / 2 over T = 2 s.
     let (joint, amplitude, duration) = (3usize, 0.2, 2.0);
+    // deploy/hardware/franka.toml's rate_hz = 500.
+    const TICK: f64 = 0.002;
+    let tick_time = |seq: u64, seq0: u64| seq.saturating_sub(seq0) as f64 * TICK;
     let profile = move |t: f64| amplitude * (1.0 - (std::f64::consts::PI * t.clamp(0.0, duration) / duration).cos()) / 2.0;
 
     // Franka's own libfranka (pylibfranka) on a fresh franka-sim.
     let mut set = Set::start("franka-compare");
-    let reference = {
-        let Some(sim) = FrankaSim::start(&set.dir, "franka-sim-libfranka") else { return };
-        let csv = set.dir.join("libfranka.csv");
+    // Each path against the profile it was asked for: franka-sim's own timing (it runs
+    // below real time here) moves either by about a millisecond.
+    let own = |trace: &[(f64, Vec<f64>)]| {
+        let start = trace.first().map(|(_, q)| q[joint]).unwrap_or_default();
+        trace
+            .iter()
+            .filter(|(t, _)| (0.0..=duration + 0.5).contains(t))
+            .map(|(t, q)| (q[joint] - start - profile(*t)).abs())
+            .fold(0.0, f64::max)
+    };
+    // The reference is the instrument: a run that franka-sim's timing on this shared
+    // machine disturbed (its path 1.5 mrad or more off its own profile; 0.6–0.8 mrad
+    // undisturbed, docs/FRANKA.md) is made again on a fresh franka-sim, up to 3 times.
+    let mut reference = Vec::new();
+    for attempt in 1..=3 {
+        let Some(sim) = FrankaSim::start(&set.dir, &format!("franka-sim-libfranka-{attempt}")) else { return };
+        let csv = set.dir.join(format!("libfranka-{attempt}.csv"));
         let script = root().join("tests/tools/franka_joint_motion.py");
         let status = Command::new(venv().join("bin/python"))
             .args([script.to_str().unwrap(), "--host", "127.0.0.1", "--port", &sim.port.to_string()])
             .args(["--joint", &(joint + 1).to_string(), "--amplitude", &amplitude.to_string(), "--duration", &duration.to_string()])
             .args(["--out", csv.to_str().unwrap()])
-            .stdout(File::create(set.dir.join("libfranka.out")).unwrap())
-            .stderr(File::create(set.dir.join("libfranka.log")).unwrap())
+            .stdout(File::create(set.dir.join(format!("libfranka-{attempt}.out"))).unwrap())
+            .stderr(File::create(set.dir.join(format!("libfranka-{attempt}.log"))).unwrap())
             .status()
             .unwrap();
-        let log = std::fs::read_to_string(set.dir.join("libfranka.log")).unwrap_or_default();
+        let log = std::fs::read_to_string(set.dir.join(format!("libfranka-{attempt}.log"))).unwrap_or_default();
         assert!(status.success(), "franka_joint_motion.py: {status}\n{log}");
         assert_eq!(sim.violations(), Vec::<String>::new());
-        read_csv(&csv)
-    };
+        reference = read_csv(&csv);
+        let off = own(&reference);
+        if off < 1.5e-3 {
+            break;
+        }
+        eprintln!("libfranka's reference run {attempt} is {:.3} mrad off its own profile (franka-sim's timing on this machine)", off * 1e3);
+    }
+    assert!(own(&reference) < 1.5e-3, "libfranka's reference was disturbed in 3 runs of 3: {:.3} mrad off its own profile", own(&reference) * 1e3);
 
     // The same q_v(t) as Commands through strata franka, on another fresh franka-sim.
     let sim = FrankaSim::start(&set.dir, "franka-sim-strata").expect("franka-sim");
@@ -430,8 +453,12 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     let hw = adapter(&mut set, &sim);
     let q0 = first_state(&rec).q;
     // The motion starts with the first State that names an applied Command (the adapter
-    // follows the test combiner from then on); before, the Commands hold q0.
-    let start = Arc::new(Mutex::new(None::<f64>));
+    // follows the test combiner from then on); before, the Commands hold q0. Its seq and
+    // time: the profile runs on the ticks' time, (seq − seq₀)·2 ms, since a State's time
+    // is the robot's clock at the state it carries, which after lost robot cycles can be
+    // a millisecond past its tick (docs/FRANKA.md, The tick); a profile read at that time
+    // would ask for a 1 ms jump the rules' bounds then limit.
+    let start = Arc::new(Mutex::new(None::<(u64, f64)>));
     let (started, started_v) = (start.clone(), start.clone());
     let n = q0.len();
     let velocity = move |t: f64| {
@@ -447,16 +474,16 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
             if s.command_seq == State::NO_COMMAND {
                 return Some(q0.clone());
             }
-            let t0 = *started.lock().unwrap().get_or_insert(s.time);
+            let (seq0, _) = *started.lock().unwrap().get_or_insert((s.seq, s.time));
             let mut q = q0.clone();
             // Command(k) is applied from tick k + 1: ask for the profile one tick ahead.
-            q[joint] += profile(s.time + 0.002 - t0);
+            q[joint] += profile(tick_time(s.seq, seq0) + TICK);
             Some(q)
         },
         move |s| {
             let mut v = vec![0.0; n];
-            if let Some(t0) = *started_v.lock().unwrap() {
-                v[joint] = velocity(s.time + 0.002 - t0);
+            if let Some((seq0, _)) = *started_v.lock().unwrap() {
+                v[joint] = velocity(tick_time(s.seq, seq0) + TICK);
             }
             v
         },
@@ -464,16 +491,32 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     let states = states_for(&rec, Duration::from_secs_f64(duration + 1.5));
     assert_eq!(set.proc(hw).terminate(Duration::from_secs(10)), Some(0));
     assert_eq!(sim.violations(), Vec::<String>::new());
-    let t0 = start.lock().unwrap().expect("the test combiner answered");
+    let (_, t0) = start.lock().unwrap().expect("the test combiner answered");
     let strata: Vec<(f64, Vec<f64>)> = states.iter().map(|(_, s)| (s.time - t0, s.q.clone())).collect();
-    // Kept beside libfranka.csv for a failure's analysis.
+    // Kept beside the libfranka-N.csv of the reference runs for a failure's analysis.
     let rows: Vec<String> = strata
         .iter()
         .map(|(t, q)| format!("{t},{}", q.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")))
         .collect();
     std::fs::write(set.dir.join("strata.csv"), format!("t,q1,q2,q3,q4,q5,q6,q7\n{}\n", rows.join("\n"))).unwrap();
-    let limited = states.iter().filter(|(_, s)| s.flags & State::SETPOINT_LIMITED != 0).count();
-    assert_eq!(limited, 0, "the profile is within the rules' bounds");
+    // The profile is within the rules' bounds: a tick is limited only after the test
+    // combiner missed one (a State whose Command came late or not at all, from this
+    // machine's load: the set point then coasted at its velocity while the profile
+    // accelerated, and the gap is closed within the acceleration bound).
+    let missed = |s: &State| s.command_seq == State::NO_COMMAND || s.command_seq + 1 != s.seq;
+    let unexplained: Vec<u64> = states
+        .iter()
+        .enumerate()
+        .filter(|(_, (_, s))| s.flags & State::SETPOINT_LIMITED != 0)
+        .filter(|(i, _)| !states[i.saturating_sub(6)..=*i].iter().any(|(_, s)| missed(s)))
+        .map(|(_, (_, s))| s.seq)
+        .collect();
+    assert!(
+        unexplained.is_empty(),
+        "{} States limited with every Command of the 6 ticks before on time (the first: seq {:?})",
+        unexplained.len(),
+        &unexplained[..unexplained.len().min(8)]
+    );
 
     // The two measured trajectories, both from their motion's start, compared at
     // libfranka's samples up to 0.5 s past the end of the move; the best time offset
@@ -495,16 +538,6 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     let aligned = compare(0.0);
     let end_ref = at(&reference, duration + 0.5);
     let end_strata = at(&strata, duration + 0.5);
-    // Each path against the profile it was asked for: franka-sim's own timing (it runs
-    // below real time here) moves either by about a millisecond.
-    let own = |trace: &[(f64, Vec<f64>)]| {
-        let start = trace.first().map(|(_, q)| q[joint]).unwrap_or_default();
-        trace
-            .iter()
-            .filter(|(t, _)| (0.0..=duration + 0.5).contains(t))
-            .map(|(t, q)| (q[joint] - start - profile(*t)).abs())
-            .fold(0.0, f64::max)
-    };
     eprintln!(
         "joint 4 by {amplitude} rad in {duration} s: libfranka vs strata franka, measured q: max |Δq| {:.3} mrad at the same robot time, \
          {:.3} mrad with strata {:+.0} ms; at rest {:.3} mrad apart; each from its profile: libfranka {:.3} mrad, strata {:.3} mrad",
