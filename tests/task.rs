@@ -339,7 +339,8 @@ fn thread_names(pid: u32) -> Vec<String> {
 /// Every strata process runs zenoh's runtime as Strata ships it for its role: a task in a
 /// process of its own strata_bus::ZENOH_RUNTIME_ONE_THREAD (all of zenoh on the
 /// application's worker: no `rx-`, `tx-`, `acc-` or `net-` threads), co-located tasks and
-/// the hardware strata_bus::ZENOH_RUNTIME (no `rx-`, a transmit thread); a runtime a parent
+/// the hardware strata_bus::ZENOH_RUNTIME (no `rx-`, `acc-` or `net-`, a transmit thread);
+/// a runtime a parent
 /// strata process set is replaced by the role's own, one the environment names otherwise
 /// wins.
 #[test]
@@ -382,7 +383,8 @@ fn processes_run_the_shipped_zenoh_runtime_unless_the_environment_names_one() {
         assert!(count(names, "app-") >= 1, "{what}: {names:?}");
     }
     for (what, names) in [("co-located", &pair_threads), ("hardware", &hardware)] {
-        assert_eq!(count(names, "rx-"), 0, "{what}: {names:?}");
+        let received_elsewhere: usize = ["rx-", "acc-", "net-"].iter().map(|p| count(names, p)).sum();
+        assert_eq!(received_elsewhere, 0, "{what}: {names:?}");
         assert!(count(names, "tx-") >= 1 && count(names, "app-") >= 1, "{what}: {names:?}");
     }
     assert!(count(&own_threads, "rx-") >= 2, "{own_threads:?}");

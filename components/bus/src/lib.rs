@@ -340,12 +340,17 @@ pub const OPEN_TIMEOUT_MS: u64 = 500;
 /// How long a client keeps trying to reach its router when the session opens, ms.
 pub const CONNECT_TIMEOUT_MS: u64 = 2000;
 
-/// The zenoh runtime of a Strata process (zenoh-runtime's RON syntax): the receive pool
-/// handed over to the application pool, which keeps one worker, so that a sample is
-/// received and answered on one thread. zenoh's default (two receive workers beside the
-/// application's) wakes one more thread per sample on a link that carries a few small
-/// messages per cycle (README, cycle benchmark: more context switches per cycle).
-pub const ZENOH_RUNTIME: &str = "(rx: (handover: app), app: (worker_threads: 1))";
+/// The zenoh runtime of a Strata process (zenoh-runtime's RON syntax): the receive,
+/// network and accept pools handed over to the application pool, which keeps one worker,
+/// so that a sample is received and handled on one thread. A link is read by the reactor
+/// of the pool that made it (network: links this process opened; accept: links it
+/// accepted): on their own threads every sample woke that thread, then the application's
+/// (README, cost per cycle: the launcher 166–176 → 116–130 µs per cycle, lockstep surface
+/// tracking 3.2–3.4× → 3.7–4.0× real time). zenoh's default (two receive workers beside
+/// the application's) wakes more threads still. The transmit pool keeps its thread: a
+/// callback that queues more than a link's real-time slots waits for it
+/// ([`ZENOH_RUNTIME_ONE_THREAD`]).
+pub const ZENOH_RUNTIME: &str = "(rx: (handover: app), net: (handover: app), acc: (handover: app), app: (worker_threads: 1))";
 
 /// The runtime of a task in a process of its own, which answers each State with one
 /// Contribution: every zenoh pool on the one application worker, so that a State is
@@ -355,8 +360,8 @@ pub const ZENOH_RUNTIME: &str = "(rx: (handover: app), app: (worker_threads: 1))
 /// that queues more than a link's 16 real-time slots before it returns waits for a
 /// transmit task that cannot run until it returns (64 co-located tasks on this runtime,
 /// each answering the one State, stopped coming up). The hardware and the combiner on it
-/// ran faster in lockstep but once left a set of 16 co-located tasks half up (5 of 16
-/// tokens seen in 200 s), which the shipped [`ZENOH_RUNTIME`] never did: they keep that.
+/// once left a set of 16 co-located tasks half up (5 of 16 tokens seen in 200 s), which
+/// [`ZENOH_RUNTIME`], its transmit thread kept, never did: they keep that.
 pub const ZENOH_RUNTIME_ONE_THREAD: &str = "(rx: (handover: app), tx: (handover: app), net: (handover: app), acc: (handover: app), app: (worker_threads: 1))";
 
 /// Where zenoh reads its runtime from, once, when its first runtime starts.

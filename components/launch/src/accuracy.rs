@@ -48,8 +48,7 @@
 
 use nalgebra::{Isometry3, Vector3};
 use serde_json::json;
-use std::sync::{Arc, Mutex};
-use strata_bus::{Bus, BusError, Subscription};
+use std::sync::Arc;
 use strata_core::tasks::pose_error;
 use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec};
 use strata_schemas::{Command, Contribution, State, Truth};
@@ -525,39 +524,6 @@ impl WindowMean {
             self.max = Some(self.max.map_or(mean, |m| m.max(mean)));
         }
     }
-}
-
-/// Subscribes `accuracy` to State, Truth and Command of the set's bus.
-pub fn subscribe(bus: &Bus, accuracy: &Arc<Mutex<Accuracy>>) -> Result<Vec<Subscription>, BusError> {
-    let a = accuracy.clone();
-    let states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| {
-        if let Ok(m) = r.message {
-            a.lock().unwrap().on_state(&m);
-        }
-    })?;
-    let a = accuracy.clone();
-    let truths = bus.subscribe::<Truth, _>(&bus.keys().truth(), move |r| {
-        if let Ok(m) = r.message {
-            a.lock().unwrap().on_truth(&m);
-        }
-    })?;
-    let a = accuracy.clone();
-    let commands = bus.subscribe::<Command, _>(&bus.keys().command(), move |r| {
-        if let Ok(m) = r.message {
-            a.lock().unwrap().on_command(&m);
-        }
-    })?;
-    let mut subs = vec![states, truths, commands];
-    let reference = accuracy.lock().unwrap().reference.as_ref().map(|r| r.id.clone());
-    if let Some(id) = reference {
-        let a = accuracy.clone();
-        subs.push(bus.subscribe::<Contribution, _>(&bus.keys().task(&id), move |r| {
-            if let Ok(m) = r.message {
-                a.lock().unwrap().on_contribution(&m);
-            }
-        })?);
-    }
-    Ok(subs)
 }
 
 #[cfg(test)]

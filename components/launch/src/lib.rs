@@ -33,6 +33,7 @@ pub mod mechanism;
 pub mod mechanism_grid;
 pub mod metrics;
 pub mod monitor;
+pub mod observe;
 pub mod overrides;
 pub mod placement;
 pub mod plot;
@@ -47,13 +48,14 @@ use children::{Child, Joining, Launch, Mesh};
 use deploy::Deploy;
 use metrics::TaskChanges;
 use monitor::Monitor;
+use observe::Collectors;
 use std::collections::{BTreeMap, BTreeSet};
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use strata_bus::{Bus, BusOptions, Subscription};
+use strata_bus::{Bus, BusOptions};
 use strata_runtime::{Exit, Identity};
 
 /// Options of `strata run`.
@@ -263,7 +265,7 @@ impl Site {
 
 /// What the collectors gathered, at the end of a run that started.
 struct Collected {
-    collectors: Collectors,
+    collectors: Arc<Collectors>,
     /// Times the estimator child exited (a fault the set rides out: its tasks fall back).
     estimator_exits: u64,
     changes: TaskChanges,
@@ -548,12 +550,12 @@ fn run_part(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>, bus: Bus, s
     (ended.0, ended.1, None)
 }
 
-/// The recorder of every message of the run (`None` with `--record off`) and its
-/// subscription.
-fn start_recording(run: &Run, bus: &Bus) -> Result<(Option<record::Recorder>, Option<Subscription>), String> {
+/// The recorder of every message of the run (`None` with `--record off`); its samples
+/// come through [`observe::subscribe`].
+fn start_recording(run: &Run) -> Result<Option<record::Recorder>, String> {
     let args = run.args;
     if args.record == "off" {
-        return Ok((None, None));
+        return Ok(None);
     }
     let meta = BTreeMap::from([
         ("scenario".to_owned(), run.set.name.clone()),
@@ -567,44 +569,25 @@ fn start_recording(run: &Run, bus: &Bus) -> Result<(Option<record::Recorder>, Op
         eprintln!("strata run: {}: hardware.scene cannot be drawn ({e}); the recording has no /scene", run.args.file.display());
         None
     });
-    let r = record::Recorder::create(&run.out.join("recording.mcap"), args.record == "json", meta, scene)?;
-    let sub = bus.subscribe_raw(&bus.keys().all(), r.sink()).map_err(|e| format!("cannot subscribe: {e}"))?;
-    Ok((Some(r), Some(sub)))
+    record::Recorder::create(&run.out.join("recording.mcap"), args.record == "json", meta, scene).map(Some)
 }
 
-/// The collectors while the run goes on, each behind the lock its subscriptions share.
-struct Collectors {
-    monitor: Arc<Mutex<Monitor>>,
-    accuracy: Arc<Mutex<accuracy::Accuracy>>,
-    series: Arc<Mutex<series::RunSeries>>,
-    mechanism: Option<Arc<Mutex<mechanism::Tracker>>>,
-}
-
-impl Collectors {
-    /// Every collector, subscribed before anything publishes.
-    fn subscribe(run: &Run, bus: &Bus) -> Result<(Collectors, Vec<Subscription>), String> {
-        let (set, duration) = (run.set, run.duration);
-        let monitor = Arc::new(Mutex::new(Monitor::new(duration, set.settle_s, set.force_target_n)));
-        let sub_error = |e: strata_bus::BusError| format!("cannot subscribe: {e}");
-        let mut subs = monitor::subscribe(bus, &monitor).map_err(sub_error)?;
-        let accuracy = Arc::new(Mutex::new(accuracy::Accuracy::new(set, duration)));
-        subs.extend(accuracy::subscribe(bus, &accuracy).map_err(sub_error)?);
-        let series = Arc::new(Mutex::new(series::RunSeries::new(duration)));
-        subs.extend(series::subscribe(bus, &series).map_err(sub_error)?);
-        let doors = matches!(set.hardware, deploy::Hardware::LwrSim);
-        let tracker =
-            if doors { mechanism::Tracker::for_set(&set.hardware_text, &set.model, set.estimator.as_ref().map(|e| e.0.clone()), duration) } else { Ok(None) };
-        let mechanism = match tracker {
-            Ok(Some(t)) => {
-                let t = Arc::new(Mutex::new(t));
-                subs.extend(mechanism::subscribe(bus, &t).map_err(sub_error)?);
-                Some(t)
-            }
-            Ok(None) => None,
-            Err(e) => return Err(format!("the door/drawer truth: {e}")),
-        };
-        Ok((Collectors { monitor, accuracy, series, mechanism }, subs))
-    }
+/// Every collector of the run, empty.
+fn collectors(run: &Run) -> Result<Collectors, String> {
+    let (set, duration) = (run.set, run.duration);
+    let doors = matches!(set.hardware, deploy::Hardware::LwrSim);
+    let tracker =
+        if doors { mechanism::Tracker::for_set(&set.hardware_text, &set.model, set.estimator.as_ref().map(|e| e.0.clone()), duration) } else { Ok(None) };
+    let mechanism = match tracker {
+        Ok(t) => t.map(|t| Arc::new(Mutex::new(t))),
+        Err(e) => return Err(format!("the door/drawer truth: {e}")),
+    };
+    Ok(Collectors {
+        monitor: Arc::new(Mutex::new(Monitor::new(duration, set.settle_s, set.force_target_n))),
+        accuracy: Arc::new(Mutex::new(accuracy::Accuracy::new(set, duration))),
+        series: Arc::new(Mutex::new(series::RunSeries::new(duration))),
+        mechanism,
+    })
 }
 
 /// Starts the router, opens the launcher's bus session and its collectors, spawns the
@@ -661,8 +644,8 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     if set.placement.as_ref().is_some_and(|p| !run.site.here(&p.hardware)) {
         return run_part(run, stop, children, bus, specs);
     }
-    // The recording first, so that it holds every message from the first State on.
-    let (recorder, recording_sub) = match start_recording(run, &bus) {
+    // The recording's file first: an unwritable one shows before anything starts.
+    let recorder = match start_recording(run) {
         Ok(r) => r,
         Err(e) => return failed(e),
     };
@@ -673,9 +656,17 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         Ok(v) => v,
         Err(e) => return failed(format!("cannot declare the control queryables: {e}")),
     };
-    let (collectors, subs) = match Collectors::subscribe(run, &bus) {
-        Ok(c) => c,
+    // The collectors and the recorder on one subscription, before anything publishes, so
+    // that the recording holds every message from the first State on.
+    let collectors = match collectors(run) {
+        Ok(c) => Arc::new(c),
         Err(e) => return failed(e),
+    };
+    let subs = match observe::subscribe(&bus, &collectors, recorder.as_ref().map(|r| r.sink()))
+        .and_then(|samples| Ok([samples, monitor::watch_tasks(&bus, &collectors.monitor)?]))
+    {
+        Ok(s) => s,
+        Err(e) => return failed(format!("cannot subscribe: {e}")),
     };
     let monitor = collectors.monitor.clone();
     for spec in specs {
@@ -795,7 +786,6 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     children::stop_all(&mut children[1..n]);
     drop(control_services);
     drop(subs);
-    drop(recording_sub);
     drop(bus);
     let recording = recorder.map(|r| r.finish());
     (outcome, code, Some(Collected { collectors, estimator_exits, changes, recording }))

@@ -8,8 +8,6 @@
 //! controller never sees either.
 
 use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex};
-use strata_bus::{Bus, BusError, Subscription};
 use strata_lwr_sim::scene::Mechanism;
 use strata_lwr_sim::SceneConfig;
 use strata_schemas::{Constraint, State, Truth};
@@ -91,13 +89,13 @@ impl Tracker {
         }))
     }
 
-    fn on_truth(&mut self, t: &Truth) {
+    pub fn on_truth(&mut self, t: &Truth) {
         let Some(joint) = t.objects.iter().find(|o| o.object == self.object) else { return };
         let force = t.contacts.iter().find(|c| c.object == self.object).map(|c| c.force).unwrap_or([0.0; 3]);
         self.truth.insert(t.seq, Sample { time: t.time, position: joint.position, force });
     }
 
-    fn on_constraint(&mut self, c: &Constraint) {
+    pub fn on_constraint(&mut self, c: &Constraint) {
         if Some(&c.estimator_id) == self.estimator.as_ref() {
             self.estimates.insert(c.seq, c.direction);
             if c.at_end() && self.at_end.is_none_or(|s| c.seq < s) {
@@ -106,7 +104,7 @@ impl Tracker {
         }
     }
 
-    fn on_state(&mut self, s: &State) {
+    pub fn on_state(&mut self, s: &State) {
         self.limit_states.insert(s.seq, s.flags & State::AT_JOINT_LIMIT != 0);
     }
 
@@ -192,33 +190,6 @@ impl Tracker {
             "drawer travel (m)"
         }
     }
-}
-
-/// Subscribes `tracker` to Truth, State and the estimator's Constraints.
-pub fn subscribe(bus: &Bus, tracker: &Arc<Mutex<Tracker>>) -> Result<Vec<Subscription>, BusError> {
-    let mut subs = Vec::new();
-    let t = tracker.clone();
-    subs.push(bus.subscribe::<Truth, _>(&bus.keys().truth(), move |r| {
-        if let Ok(m) = r.message {
-            t.lock().unwrap().on_truth(&m);
-        }
-    })?);
-    let t = tracker.clone();
-    subs.push(bus.subscribe::<State, _>(&bus.keys().state(), move |r| {
-        if let Ok(m) = r.message {
-            t.lock().unwrap().on_state(&m);
-        }
-    })?);
-    let estimator = tracker.lock().unwrap().estimator.clone();
-    if let Some(id) = estimator {
-        let t = tracker.clone();
-        subs.push(bus.subscribe::<Constraint, _>(&bus.keys().constraint(&id), move |r| {
-            if let Ok(m) = r.message {
-                t.lock().unwrap().on_constraint(&m);
-            }
-        })?);
-    }
-    Ok(subs)
 }
 
 impl Tracker {

@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{Bus, BusError, Role, Subscription};
-use strata_schemas::{Command, Contribution, State, Status, Truth};
+use strata_schemas::{Contribution, State, Status, Truth};
 
 /// The contact force along base x of a Truth: the sum over the scene's objects of the
 /// force on each (the `force_*` metrics, the progress line, first contact).
@@ -245,42 +245,11 @@ impl Monitor {
 /// How many task ids' contributions are kept before one is seen holding a token.
 const MAX_UNTOKENED: usize = 64;
 
-/// Subscribes `monitor` to State, Command, Status, Truth, every task's Contribution and
-/// the tasks' liveliness.
-pub fn subscribe(bus: &Bus, monitor: &Arc<Mutex<Monitor>>) -> Result<Vec<Subscription>, BusError> {
+/// Watches the tasks' liveliness for `monitor` (its samples come through
+/// [`crate::observe`]).
+pub fn watch_tasks(bus: &Bus, monitor: &Arc<Mutex<Monitor>>) -> Result<Subscription, BusError> {
     let m = monitor.clone();
-    let states = bus.subscribe::<State, _>(&bus.keys().state(), move |r| {
-        if let Ok(st) = r.message {
-            m.lock().unwrap().on_state(&st);
-        }
-    });
-    let m = monitor.clone();
-    let commands = bus.subscribe::<Command, _>(&bus.keys().command(), move |r| {
-        if r.message.is_ok() {
-            m.lock().unwrap().on_command(Instant::now());
-        }
-    });
-    let m = monitor.clone();
-    let status = bus.subscribe::<Status, _>(&bus.keys().status(), move |r| {
-        if let Ok(st) = r.message {
-            m.lock().unwrap().on_status(st);
-        }
-    });
-    let m = monitor.clone();
-    let truths = bus.subscribe::<Truth, _>(&bus.keys().truth(), move |r| {
-        if let Ok(t) = r.message {
-            m.lock().unwrap().on_truth(&t);
-        }
-    });
-    let m = monitor.clone();
-    let contributions = bus.subscribe::<Contribution, _>(&bus.keys().all_tasks(), move |r| {
-        if let Ok(c) = r.message {
-            m.lock().unwrap().on_contribution(&c);
-        }
-    });
-    let m = monitor.clone();
-    let alive = bus.watch_alive(Some(Role::Task), move |l| m.lock().unwrap().on_alive(l.id, l.alive));
-    [states, commands, status, truths, contributions, alive].into_iter().collect()
+    bus.watch_alive(Some(Role::Task), move |l| m.lock().unwrap().on_alive(l.id, l.alive))
 }
 
 #[cfg(test)]

@@ -5,8 +5,6 @@
 use crate::plot::{hline, write_png, Chart, Line, SIZE};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
-use strata_bus::{Bus, BusError, Subscription};
 use strata_schemas::{Command, Contribution, State, Truth};
 
 /// Every series of one run, in simulated time.
@@ -32,6 +30,32 @@ impl RunSeries {
 
     fn in_run(&self, t: f64) -> bool {
         t <= self.duration_s + 1e-9
+    }
+
+    /// A State: its time by seq, and q (the first State of each seq in the run).
+    pub fn on_state(&mut self, st: State) {
+        if self.in_run(st.time) && self.times.insert(st.seq, st.time).is_none() {
+            self.q.push((st.time, st.q));
+        }
+    }
+
+    /// A Truth: the contact force along base x, newer ones only.
+    pub fn on_truth(&mut self, t: &Truth) {
+        if self.in_run(t.time) && self.force.last().is_none_or(|(t0, _)| t.time > *t0) {
+            self.force.push((t.time, t.contacts.iter().map(|c| c.force[0]).sum()));
+        }
+    }
+
+    /// A Command: ‖q̇_v‖ by its seq.
+    pub fn on_command(&mut self, c: &Command) {
+        self.qdot_v.insert(c.seq, c.qdot_v.iter().map(|v| v * v).sum::<f64>().sqrt());
+    }
+
+    /// A Contribution: its task's priority and error norm by State seq.
+    pub fn on_contribution(&mut self, c: &Contribution) {
+        let e = self.errors.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
+        e.0 = c.priority;
+        e.1.insert(c.state_seq, c.error_norm);
     }
 
     fn timed(&self, by_seq: &BTreeMap<u64, f64>) -> Vec<(f64, f64)> {
@@ -114,43 +138,4 @@ impl RunSeries {
         }
         Ok(written)
     }
-}
-
-/// Subscribes to what the series need.
-pub fn subscribe(bus: &Bus, series: &Arc<Mutex<RunSeries>>) -> Result<Vec<Subscription>, BusError> {
-    let keys = bus.keys().clone();
-    let s = series.clone();
-    let state = bus.subscribe::<State, _>(&keys.state(), move |r| {
-        if let Ok(st) = r.message {
-            let mut s = s.lock().unwrap();
-            if s.in_run(st.time) && s.times.insert(st.seq, st.time).is_none() {
-                s.q.push((st.time, st.q));
-            }
-        }
-    })?;
-    let s = series.clone();
-    let truth = bus.subscribe::<Truth, _>(&keys.truth(), move |r| {
-        if let Ok(t) = r.message {
-            let mut s = s.lock().unwrap();
-            if s.in_run(t.time) && s.force.last().is_none_or(|(t0, _)| t.time > *t0) {
-                s.force.push((t.time, t.contacts.iter().map(|c| c.force[0]).sum()));
-            }
-        }
-    })?;
-    let s = series.clone();
-    let command = bus.subscribe::<Command, _>(&keys.command(), move |r| {
-        if let Ok(c) = r.message {
-            s.lock().unwrap().qdot_v.insert(c.seq, c.qdot_v.iter().map(|v| v * v).sum::<f64>().sqrt());
-        }
-    })?;
-    let s = series.clone();
-    let tasks = bus.subscribe::<Contribution, _>(&keys.all_tasks(), move |r| {
-        if let Ok(c) = r.message {
-            let mut s = s.lock().unwrap();
-            let e = s.errors.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
-            e.0 = c.priority;
-            e.1.insert(c.state_seq, c.error_norm);
-        }
-    })?;
-    Ok(vec![state, truth, command, tasks])
 }
