@@ -401,9 +401,10 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     let _one = one_at_a_time();
     // The move: joint 4 by 0.2 rad, q0 + A (1 − cos(π t / T)) / 2 over T = 2 s.
     let (joint, amplitude, duration) = (3usize, 0.2, 2.0);
-    // deploy/hardware/franka.toml's rate_hz = 500.
-    const TICK: f64 = 0.002;
-    let tick_time = |seq: u64, seq0: u64| seq.saturating_sub(seq0) as f64 * TICK;
+    // The adapter's tick, from the config it runs with.
+    let config: toml::Table = toml::from_str(&std::fs::read_to_string(root().join("deploy/hardware/franka.toml")).unwrap()).unwrap();
+    let tick = 1.0 / config["rate_hz"].as_integer().expect("rate_hz") as f64;
+    let tick_time = move |seq: u64, seq0: u64| seq.saturating_sub(seq0) as f64 * tick;
     let profile = move |t: f64| amplitude * (1.0 - (std::f64::consts::PI * t.clamp(0.0, duration) / duration).cos()) / 2.0;
 
     // Franka's own libfranka (pylibfranka) on a fresh franka-sim.
@@ -477,13 +478,13 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
             let (seq0, _) = *started.lock().unwrap().get_or_insert((s.seq, s.time));
             let mut q = q0.clone();
             // Command(k) is applied from tick k + 1: ask for the profile one tick ahead.
-            q[joint] += profile(tick_time(s.seq, seq0) + TICK);
+            q[joint] += profile(tick_time(s.seq, seq0) + tick);
             Some(q)
         },
         move |s| {
             let mut v = vec![0.0; n];
             if let Some((seq0, _)) = *started_v.lock().unwrap() {
-                v[joint] = velocity(tick_time(s.seq, seq0) + TICK);
+                v[joint] = velocity(tick_time(s.seq, seq0) + tick);
             }
             v
         },
@@ -491,7 +492,14 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     let states = states_for(&rec, Duration::from_secs_f64(duration + 1.5));
     assert_eq!(set.proc(hw).terminate(Duration::from_secs(10)), Some(0));
     assert_eq!(sim.violations(), Vec::<String>::new());
-    let (_, t0) = start.lock().unwrap().expect("the test combiner answered");
+    // The motion's start on the robot's clock: the start State's tick (its time may be a
+    // millisecond past it), the earliest time − (seq − seq₀)·tick of the States since.
+    let (seq0, _) = start.lock().unwrap().expect("the test combiner answered");
+    let t0 = states
+        .iter()
+        .filter(|(_, s)| s.seq >= seq0)
+        .map(|(_, s)| s.time - tick_time(s.seq, seq0))
+        .fold(f64::INFINITY, f64::min);
     let strata: Vec<(f64, Vec<f64>)> = states.iter().map(|(_, s)| (s.time - t0, s.q.clone())).collect();
     // Kept beside the libfranka-N.csv of the reference runs for a failure's analysis.
     let rows: Vec<String> = strata
@@ -503,17 +511,20 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     // combiner missed one (a State whose Command came late or not at all, from this
     // machine's load: the set point then coasted at its velocity while the profile
     // accelerated, and the gap is closed within the acceleration bound).
-    let missed = |s: &State| s.command_seq == State::NO_COMMAND || s.command_seq + 1 != s.seq;
-    let unexplained: Vec<u64> = states
+    // Each miss explains two limited ticks at most. (A State published after lost robot
+    // cycles ended several ticks at once is a miss too: no Command came for those ticks.)
+    let missed = |s: &State| s.command_seq != State::NO_COMMAND && s.command_seq + 1 != s.seq;
+    let misses = states.iter().filter(|(_, s)| missed(s)).count();
+    let limited: Vec<usize> = (0..states.len()).filter(|&i| states[i].1.flags & State::SETPOINT_LIMITED != 0).collect();
+    let unexplained: Vec<u64> = limited
         .iter()
-        .enumerate()
-        .filter(|(_, (_, s))| s.flags & State::SETPOINT_LIMITED != 0)
-        .filter(|(i, _)| !states[i.saturating_sub(6)..=*i].iter().any(|(_, s)| missed(s)))
-        .map(|(_, (_, s))| s.seq)
+        .filter(|&&i| !states[i.saturating_sub(6)..=i].iter().any(|(_, s)| missed(s)))
+        .map(|&i| states[i].1.seq)
         .collect();
     assert!(
-        unexplained.is_empty(),
-        "{} States limited with every Command of the 6 ticks before on time (the first: seq {:?})",
+        unexplained.is_empty() && limited.len() <= 2 * misses,
+        "{} States limited, {} of them with every Command of the 6 ticks before on time (the first: seq {:?}); {misses} missed",
+        limited.len(),
         unexplained.len(),
         &unexplained[..unexplained.len().min(8)]
     );

@@ -586,24 +586,34 @@ impl Bus {
     }
 
     /// Answers every query on `key` that carries a UTF-8 payload with `reply(payload)`:
-    /// `Ok(text)` as a reply, `Err(text)` as an error reply (the launcher's control
-    /// requests, `strata add-task` / `strata remove-task`).
+    /// `Ok(text)` as a reply, `Err(text)` as an error reply (the hardware's `recover`).
+    /// `reply` runs in zenoh's callback: one that waits belongs in
+    /// [`Bus::serve_text_later`].
     pub fn serve_text<F>(&self, key: &str, reply: F) -> Result<Service, BusError>
     where
         F: Fn(&str) -> Result<String, String> + Send + Sync + 'static,
+    {
+        self.serve_text_later(key, move |query| {
+            let answer = reply(query.text());
+            query.answer(answer);
+        })
+    }
+
+    /// Hands every query on `key` to `take` as a [`TextQuery`], which may be answered
+    /// later from any thread (the launcher's control requests, `strata add-task` /
+    /// `strata remove-task`, which its main loop answers): zenoh's callback returns at
+    /// once, so a request that takes seconds does not hold up the process's zenoh worker,
+    /// which reads its links too ([`ZENOH_RUNTIME`]).
+    pub fn serve_text_later<F>(&self, key: &str, take: F) -> Result<Service, BusError>
+    where
+        F: Fn(TextQuery) + Send + Sync + 'static,
     {
         let inner = self
             .session
             .declare_queryable(key.to_owned())
             .callback(move |query| {
                 let text = query.payload().map(|p| String::from_utf8_lossy(&p.to_bytes()).into_owned()).unwrap_or_default();
-                let sent = match reply(&text) {
-                    Ok(ok) => query.reply(query.key_expr().clone(), ok).wait(),
-                    Err(e) => query.reply_err(e).wait(),
-                };
-                if let Err(e) = sent {
-                    eprintln!("strata-bus: reply on {} failed: {e}", query.key_expr());
-                }
+                take(TextQuery { query, text });
             })
             .wait()
             .map_err(zenoh_error)?;
@@ -647,6 +657,31 @@ pub struct Received<M> {
     pub key: String,
     /// The message, or why the payload is not one.
     pub message: Result<M, DecodeError>,
+}
+
+/// A query of [`Bus::serve_text_later`], not answered yet. Dropped unanswered, the asker
+/// gets no reply and waits out its timeout.
+pub struct TextQuery {
+    query: zenoh::query::Query,
+    text: String,
+}
+
+impl TextQuery {
+    /// Its payload as text (lossy UTF-8; empty without one).
+    pub fn text(&self) -> &str {
+        &self.text
+    }
+
+    /// Answers it: `Ok(text)` as a reply, `Err(text)` as an error reply.
+    pub fn answer(self, result: Result<String, String>) {
+        let sent = match result {
+            Ok(ok) => self.query.reply(self.query.key_expr().clone(), ok).wait(),
+            Err(e) => self.query.reply_err(e).wait(),
+        };
+        if let Err(e) = sent {
+            eprintln!("strata-bus: reply on {} failed: {e}", self.query.key_expr());
+        }
+    }
 }
 
 /// A component appearing (`alive`) or disappearing.

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc::{channel, Sender};
 use std::sync::Arc;
 use std::time::Duration;
-use strata_bus::{Bus, Service};
+use strata_bus::{Bus, Service, TextQuery};
 use strata_core::RobotModel;
 use strata_runtime::{BusArgs, Exit};
 
@@ -35,8 +35,16 @@ const ANSWER: Duration = Duration::from_secs(15);
 
 /// A request for the launcher's main loop.
 pub enum Request {
-    Add { id: String, text: String, reply: Sender<Result<String, String>> },
-    Remove { id: String, reply: Sender<Result<String, String>> },
+    Add { id: String, text: String, reply: TextQuery },
+    Remove { id: String, reply: TextQuery },
+}
+
+impl Request {
+    /// Answers it with `why` as the error, without carrying it out.
+    pub fn refuse(self, why: &str) {
+        let (Request::Add { reply, .. } | Request::Remove { reply, .. }) = self;
+        reply.answer(Err(why.to_owned()));
+    }
 }
 
 /// Where to find the running set.
@@ -82,32 +90,34 @@ pub fn check_task(file: &str, text: &str, id: Option<&str>, model: &RobotModel, 
     Ok(resolved.id)
 }
 
-/// Declares the two queryables; requests go to `tx` (the run's main loop answers them).
-/// Task files are checked against `model`, the set's robot.
+/// Declares the two queryables; requests go to `tx`, and the run's main loop answers
+/// them (zenoh's callback does not wait for it). Task files are checked against `model`,
+/// the set's robot.
 pub fn serve(bus: &Bus, tx: Sender<Request>, model: Arc<RobotModel>) -> Result<Vec<Service>, strata_bus::BusError> {
     let keys = bus.keys().clone();
+    // A request the loop no longer takes (the run is ending) is answered here.
+    let hand_over = |tx: &std::sync::Mutex<Sender<Request>>, request: Request| {
+        if let Err(std::sync::mpsc::SendError(request)) = tx.lock().unwrap().send(request) {
+            request.refuse("the run is ending");
+        }
+    };
     let add_tx = std::sync::Mutex::new(tx.clone());
-    let add = bus.serve_text(&keys.launch("add-task"), move |payload| {
-        let v: serde_json::Value = serde_json::from_str(payload).map_err(|e| format!("add-task: malformed request: {e}"))?;
-        let (file, text) = (v["file"].as_str().unwrap_or("task"), v["text"].as_str().unwrap_or(""));
-        let id = check_task(file, text, v["id"].as_str(), &model, None)?;
-        let (reply, answer) = channel();
-        add_tx
-            .lock()
-            .unwrap()
-            .send(Request::Add { id, text: text.to_owned(), reply })
-            .map_err(|_| "the run is ending".to_owned())?;
-        answer.recv_timeout(ANSWER).map_err(|_| "the run did not answer".to_owned())?
+    let add = bus.serve_text_later(&keys.launch("add-task"), move |query| {
+        let checked = serde_json::from_str::<serde_json::Value>(query.text())
+            .map_err(|e| format!("add-task: malformed request: {e}"))
+            .and_then(|v| {
+                let (file, text) = (v["file"].as_str().unwrap_or("task"), v["text"].as_str().unwrap_or(""));
+                check_task(file, text, v["id"].as_str(), &model, None).map(|id| (id, text.to_owned()))
+            });
+        match checked {
+            Ok((id, text)) => hand_over(&add_tx, Request::Add { id, text, reply: query }),
+            Err(e) => query.answer(Err(e)),
+        }
     })?;
     let remove_tx = std::sync::Mutex::new(tx);
-    let remove = bus.serve_text(&keys.launch("remove-task"), move |id| {
-        let (reply, answer) = channel();
-        remove_tx
-            .lock()
-            .unwrap()
-            .send(Request::Remove { id: id.trim().to_owned(), reply })
-            .map_err(|_| "the run is ending".to_owned())?;
-        answer.recv_timeout(ANSWER).map_err(|_| "the run did not answer".to_owned())?
+    let remove = bus.serve_text_later(&keys.launch("remove-task"), move |query| {
+        let id = query.text().trim().to_owned();
+        hand_over(&remove_tx, Request::Remove { id, reply: query });
     })?;
     Ok(vec![add, remove])
 }

@@ -11,7 +11,7 @@
 //! force, task errors, ‖q̇_v‖ and joints ([`series`], [`plot`]); `endpoint`, the router of
 //! the set, and `robot`, its robot name, where `strata add-task` / `strata remove-task`
 //! reach it ([`control`]). Children and their command lines: [`children`]; the launcher's
-//! own subscriptions: [`monitor`]; metrics.json: [`metrics`].
+//! view of the bus: [`observe`], feeding [`monitor`]; metrics.json: [`metrics`].
 //! `--set KEY=VALUE` changes the deploy file before it is checked ([`overrides`]);
 //! `strata experiment` sweeps it ([`experiment`]).
 //!
@@ -573,7 +573,7 @@ fn start_recording(run: &Run) -> Result<Option<record::Recorder>, String> {
 }
 
 /// Every collector of the run, empty.
-fn collectors(run: &Run) -> Result<Collectors, String> {
+fn empty_collectors(run: &Run) -> Result<Collectors, String> {
     let (set, duration) = (run.set, run.duration);
     let doors = matches!(set.hardware, deploy::Hardware::LwrSim);
     let tracker =
@@ -658,15 +658,17 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     };
     // The collectors and the recorder on one subscription, before anything publishes, so
     // that the recording holds every message from the first State on.
-    let collectors = match collectors(run) {
+    let collectors = match empty_collectors(run) {
         Ok(c) => Arc::new(c),
         Err(e) => return failed(e),
     };
-    let subs = match observe::subscribe(&bus, &collectors, recorder.as_ref().map(|r| r.sink()))
-        .and_then(|samples| Ok([samples, monitor::watch_tasks(&bus, &collectors.monitor)?]))
-    {
+    let samples = match observe::subscribe(&bus, &collectors, recorder.as_ref().map(|r| r.sink())) {
         Ok(s) => s,
         Err(e) => return failed(format!("cannot subscribe: {e}")),
+    };
+    let tokens = match monitor::watch_tasks(&bus, &collectors.monitor) {
+        Ok(s) => s,
+        Err(e) => return failed(format!("cannot watch the tasks' liveliness: {e}")),
     };
     let monitor = collectors.monitor.clone();
     for spec in specs {
@@ -781,11 +783,15 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             }
         }
     };
+    // Requests that came too late are answered, not left to time out.
+    drop(control_services);
+    while let Ok(request) = control_rx.try_recv() {
+        request.refuse("the run is ending");
+    }
     // Stop the components while our session still works, then leave.
     let n = children.len();
     children::stop_all(&mut children[1..n]);
-    drop(control_services);
-    drop(subs);
+    drop((samples, tokens));
     drop(bus);
     let recording = recorder.map(|r| r.finish());
     (outcome, code, Some(Collected { collectors, estimator_exits, changes, recording }))
@@ -853,7 +859,7 @@ fn control_request(request: control::Request, run: &Run, launch: &Launch, childr
         Ok(m) => eprintln!("strata run: {m}"),
         Err(e) => eprintln!("strata run: {e}"),
     }
-    let _ = reply.send(result);
+    reply.answer(result);
 }
 
 /// metrics.json, mechanism.csv, qdot_v.csv and the plots of a run that started.

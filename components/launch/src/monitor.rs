@@ -1,8 +1,8 @@
-//! What the launcher's own subscriptions see: the progress line's time, cycles, tasks and
-//! contact force; the States (run length, settling, refused commands); the combiner's
-//! Status; the task contributions' error norms; the force statistics; whether the
-//! hardware applies the Commands it is sent ([`Applying`]). The bus closures only forward
-//! into [`Monitor`], whose methods do the arithmetic.
+//! What the launcher sees of the bus ([`crate::observe`]): the progress line's time,
+//! cycles, tasks and contact force; the States (run length, settling, refused commands);
+//! the combiner's Status; the task contributions' error norms; the force statistics;
+//! whether the hardware applies the Commands it is sent ([`Applying`]). The bus callback
+//! only forwards into [`Monitor`], whose methods do the arithmetic.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
@@ -104,7 +104,7 @@ impl Applying {
 /// State it answers.
 pub type TaskErrors = BTreeMap<String, (u32, BTreeMap<u64, f64>)>;
 
-/// What the launcher's own subscriptions saw.
+/// What the launcher saw of the bus.
 #[derive(Debug, Default)]
 pub struct Monitor {
     /// Run length (simulated s) and settling time; the force target of the set.

@@ -100,7 +100,7 @@ impl Recorder {
         Ok(Recorder { tx, dropped: Arc::new(AtomicU64::new(0)), thread })
     }
 
-    /// The callback for [`strata_bus::Bus::subscribe_raw`]: queues, never blocks.
+    /// Where [`crate::observe::subscribe`] hands every sample: queues, never blocks.
     pub fn sink(&self) -> impl Fn(&str, Vec<u8>, u64) + Send + Sync + 'static {
         let tx = self.tx.clone();
         let dropped = self.dropped.clone();

@@ -1,5 +1,5 @@
-//! The time series `strata run` keeps for its plots (`DIR/*.png`), from its own
-//! subscriptions: contact force (Truth) against σ_d, each task's error norm
+//! The time series `strata run` keeps for its plots (`DIR/*.png`), from what it sees of
+//! the bus ([`crate::observe`]): contact force (Truth) against σ_d, each task's error norm
 //! (Contribution), ‖q̇_v‖ (Command) and the joint positions against their limits (State).
 
 use crate::plot::{hline, write_png, Chart, Line, SIZE};
