@@ -46,6 +46,9 @@ pub enum Topic<'k> {
 
 /// A sample decoded as its key's message.
 #[derive(Debug, Clone, PartialEq)]
+// One per sample, moved once into the collectors and never stored: boxing the State would
+// only add an allocation.
+#[allow(clippy::large_enum_variant)]
 pub enum Observed {
     State(State),
     Truth(Truth),
