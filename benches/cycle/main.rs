@@ -257,7 +257,8 @@ fn pcts(mut v: Vec<f64>) -> Pcts {
 }
 
 enum Ev {
-    State(u64, Instant),
+    /// seq, the hardware's publication time (`State.sent_ns`), arrival.
+    State(u64, u64, Instant),
     Command(u64, Instant),
     Status(Box<Status>, Instant),
     Contribution(String, u64, Instant),
@@ -293,7 +294,7 @@ impl Observer {
             .subscribe::<State, _>(&bus.keys().state(), move |r| {
                 let at = Instant::now();
                 if let Ok(m) = r.message {
-                    let _ = t.send(Ev::State(m.seq, at));
+                    let _ = t.send(Ev::State(m.seq, m.sent_ns, at));
                 }
             })
             .unwrap();
@@ -445,13 +446,15 @@ fn run_mode(
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(opts.seconds);
     let mut states: BTreeMap<u64, Instant> = BTreeMap::new();
+    let mut sent_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut cmds: BTreeMap<u64, Instant> = BTreeMap::new();
     let mut statuses: Vec<(Status, Instant)> = Vec::new();
     let mut contributions: BTreeMap<u64, Vec<(String, Instant)>> = BTreeMap::new();
     while Instant::now() < end {
         match obs.rx.recv_timeout(end.saturating_duration_since(Instant::now())) {
-            Ok(Ev::State(k, at)) => {
+            Ok(Ev::State(k, sent, at)) => {
                 states.entry(k).or_insert(at);
+                sent_ns.entry(k).or_insert(sent);
             }
             Ok(Ev::Command(k, at)) => {
                 cmds.entry(k).or_insert(at);
@@ -521,8 +524,15 @@ fn run_mode(
                     .filter(|st| st.from + st.length + Duration::from_millis(3) >= s_at && st.from <= s_at + Duration::from_millis(3))
                     .map(|st| format!("cpu{} {} for {:.0}", st.cpu, us(st.from), st.length.as_secs_f64() * 1e6))
                     .collect();
+                // The hardware's own clock: State k put late (its tick started late) or on
+                // time and delivered late (a hop between the two).
+                let sent = |j: u64| sent_ns.get(&j).map(|ns| *ns as f64 / 1e3);
+                let put_gap = match (sent(k.wrapping_sub(1)), sent(*k), sent(k + 1)) {
+                    (Some(before), Some(this), Some(next)) => format!("{:.0} after State {}, {:.0} before State {}", this - before, k - 1, next - this, k + 1),
+                    _ => "—".into(),
+                };
                 eprintln!(
-                    "           miss at State {k}: contributions [{}], Command {}, next State {}, stalls nearby [{}] (µs from State {k})",
+                    "           miss at State {k}: contributions [{}], Command {}, next State {}, stalls nearby [{}] (µs from State {k}); the hardware put it {put_gap} µs",
                     tasks.join(", "),
                     cmds.get(k).map_or("never".into(), |c| us(*c)),
                     next_state.map_or("—".into(), us),
