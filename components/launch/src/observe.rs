@@ -117,8 +117,8 @@ impl Routes {
 }
 
 impl Collectors {
-    /// Hands one message to every collector that reads it (`now`: when it arrived).
-    pub fn on_message(&self, message: Observed, now: Instant) {
+    /// Hands one message to every collector that reads it, as it arrives.
+    pub fn on_message(&self, message: Observed) {
         match message {
             Observed::State(s) => {
                 self.monitor.lock().unwrap().on_state(&s);
@@ -137,7 +137,8 @@ impl Collectors {
                 }
             }
             Observed::Command(c) => {
-                self.monitor.lock().unwrap().on_command(now);
+                // Only the Commands' arrival times are read (the monitor's "applying").
+                self.monitor.lock().unwrap().on_command(Instant::now());
                 self.accuracy.lock().unwrap().on_command(&c);
                 self.series.lock().unwrap().on_command(&c);
             }
@@ -172,7 +173,7 @@ pub fn subscribe(
             record(key, payload, log_time);
         }
         if let Some(m) = message {
-            c.on_message(m, Instant::now());
+            c.on_message(m);
         }
     })
 }
