@@ -767,3 +767,74 @@ fn rt_priority_and_cpus_reach_every_thread_of_the_process_or_fail_with_the_reaso
     child.kill().unwrap();
     child.wait().unwrap();
 }
+
+/// `(policy, rt_priority)` of every thread of `pid` by its name (Linux /proc).
+fn thread_scheduling(pid: u32) -> Vec<(u32, String, String, String)> {
+    let threads: Vec<_> = std::fs::read_dir(format!("/proc/{pid}/task")).unwrap().flatten().collect();
+    threads
+        .iter()
+        .filter_map(|t| {
+            let tid = t.file_name().to_str()?.parse().ok()?;
+            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+            let comm_end = stat.rfind(')')?;
+            let fields: Vec<&str> = stat[comm_end + 2..].split(' ').collect();
+            let name = std::fs::read_to_string(t.path().join("comm")).ok()?.trim().to_owned();
+            // After "pid (comm) ": field 3 is fields[0]; rt_priority is field 40, policy 41.
+            Some((tid, name, fields[41 - 3].to_owned(), fields[40 - 3].to_owned()))
+        })
+        .collect()
+}
+
+/// Under `--rt-priority P` the simulated hardware's tick thread (the main thread: it steps
+/// and puts State) runs at SCHED_FIFO P + 1 and zenoh's threads at P, so that a tick's
+/// wake-up preempts the answerers at P (docs/ARCHITECTURE.md §8).
+#[test]
+fn the_simulated_hardwares_tick_thread_runs_one_priority_above_its_zenoh_threads() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut router = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["router", "--listen", &endpoint])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let log = std::env::temp_dir().join(format!("strata-cli-tick-priority-{}.log", std::process::id()));
+    let mut sim = Command::new(env!("CARGO_BIN_EXE_strata"))
+        .args(["lwr-sim", "--connect", &endpoint, "--rt-priority", "7", "--duration", "30"])
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    let text = loop {
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        if let Some(status) = sim.try_wait().unwrap() {
+            // An unprivileged machine: exit 1, and the reason.
+            assert_eq!(status.code(), Some(1), "{text}");
+            assert!(text.contains("--rt-priority 7") && text.contains("CAP_SYS_NICE"), "{text}");
+            router.kill().unwrap();
+            router.wait().unwrap();
+            return;
+        }
+        if text.contains("realtime at") {
+            break text;
+        }
+        assert!(std::time::Instant::now() < deadline, "lwr-sim did not start: {text}");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert!(text.contains("the tick thread runs at SCHED_FIFO 8, zenoh's at 7"), "{text}");
+    let pid = sim.id();
+    let threads = thread_scheduling(pid);
+    let tick = threads.iter().find(|t| t.0 == pid).expect("the main thread");
+    assert_eq!((tick.2.as_str(), tick.3.as_str()), ("1", "8"), "the tick thread runs SCHED_FIFO at 8");
+    let zenoh: Vec<_> = threads.iter().filter(|t| t.0 != pid && t.1 != "ctrl-c").collect();
+    assert!(!zenoh.is_empty(), "zenoh runs threads of its own");
+    for t in zenoh {
+        assert_eq!((t.2.as_str(), t.3.as_str()), ("1", "7"), "thread {} runs SCHED_FIFO at 7", t.1);
+    }
+    sim.kill().unwrap();
+    sim.wait().unwrap();
+    router.kill().unwrap();
+    router.wait().unwrap();
+}

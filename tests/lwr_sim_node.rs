@@ -438,3 +438,67 @@ fn a_config_naming_a_missing_urdf_or_an_unknown_tool_link_is_refused() {
     assert_eq!(code, Some(2), "{stderr}");
     assert!(stderr.contains(&path) && stderr.contains("tool_link = \"lwr_gripper\""), "names the config file, the key and the tool link:\n{stderr}");
 }
+
+/// The (p50, max, count) of one histogram in the hardware's per-tick summary line:
+/// `NAME p50 A µs, p99 B µs, max C µs of N`.
+fn tick_figures(log: &str, name: &str) -> (u64, u64, u64) {
+    let line = log
+        .lines()
+        .find_map(|l| l.strip_prefix("strata lwr-sim: per tick: "))
+        .unwrap_or_else(|| panic!("no per-tick summary in:\n{log}"));
+    let part = line
+        .split("; ")
+        .find_map(|p| p.strip_prefix(name))
+        .unwrap_or_else(|| panic!("no '{name}' in '{line}'"));
+    let numbers: Vec<u64> = part
+        .split(|c: char| !c.is_ascii_digit())
+        .filter(|w| !w.is_empty())
+        .map(|w| w.parse().unwrap())
+        .collect();
+    // The digits of "p50", A, "p99", B, C, N.
+    assert_eq!(numbers.len(), 6, "'{name}' in '{line}': {numbers:?}");
+    (numbers[1], numbers[4], numbers[5])
+}
+
+/// The summary at the end says where a tick's time went: in lockstep the wait for the
+/// Command is the combiner's answer time (here a test combiner that answers every State
+/// 3 ms late), the physics the simulator's own; in realtime, the thread's wake-up after
+/// each deadline.
+#[test]
+fn the_hardware_says_where_its_ticks_time_went() {
+    let mut set = Set::start("lwr-sim-ticks");
+    let bus = set.client();
+    let (_sub, rx) = states(&bus);
+    let sim = lwr_sim(&mut set, &["--lockstep"]);
+    let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
+    let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
+    let mut answered = 0u64;
+    while answered < 60 {
+        let state = recv(&rx, "State", LONG);
+        if state.seq < answered {
+            continue; // a republished State
+        }
+        std::thread::sleep(Duration::from_millis(3));
+        publisher
+            .put(&Command { seq: state.seq, q_v: state.q_v.clone(), qdot_v: vec![0.0; 7], combiner_id: "main".into() })
+            .unwrap();
+        answered = state.seq + 1;
+    }
+    recv(&rx, "the last State", LONG);
+    assert_eq!(set.proc(sim).terminate(LONG), Some(0), "lwr-sim stops cleanly on SIGTERM");
+    let log = set.proc(sim).log_text();
+    let (waited, _, waits) = tick_figures(&log, "waited for the Command ");
+    assert!((3000..20000).contains(&waited), "the wait is the answer's 3 ms and a hop: p50 {waited} µs");
+    let (physics, physics_max, steps) = tick_figures(&log, "physics ");
+    assert!(physics > 0 && physics_max < 20_000, "a free-space step takes some µs: p50 {physics} µs, max {physics_max} µs");
+    assert_eq!((waits, steps), (60, 60), "one wait and one step per answered State");
+    let (to_state, _, _) = tick_figures(&log, "step to State put ");
+    assert!(to_state >= physics, "the step is part of the time to the State put: {to_state} < {physics} µs");
+
+    let realtime = set.spawn("lwr-sim-rt", "lwr-sim", &["--duration", "1", "--id", "rt"]);
+    assert_eq!(set.proc(realtime).wait_exit(LONG), Some(0), "a 1 s realtime run ends by itself");
+    let log = set.proc(realtime).log_text();
+    let (late, late_max, wakes) = tick_figures(&log, "woke after the deadline ");
+    assert!((450..=500).contains(&wakes), "a wake-up per tick of 1 s at 500 Hz: {wakes}");
+    assert!(late <= late_max, "p50 {late} ≤ max {late_max} µs");
+}

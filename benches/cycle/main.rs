@@ -6,7 +6,7 @@
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
 //! [--no-probe] [--trace-misses N] [--platform-only S] [--goals] [--transport T]
-//! [--colocate no|yes|both]`
+//! [--colocate no|yes|both] [--ring-only S]`
 //!
 //! `--goals`: the realtime goals of a 4-task set — p99 State → Command ≤ 600 µs and no
 //! deadline miss in 60 s at 500 Hz, realtime, mesh, with `--rt-compare`/`--cpus` as given —
@@ -80,6 +80,8 @@ struct Opts {
     trace_misses: usize,
     /// Only watch the machine for this many seconds (no sets).
     platform_only: Option<f64>,
+    /// Only measure the lockstep floor (the three-process ring) for this many seconds.
+    ring_only: Option<f64>,
     /// Check the 4-task realtime goals (p99 ≤ 600 µs, no miss) and say whether each is met.
     goals: bool,
     /// Transports to run: `false` plain tcp/, `true` the secure profile (mutual TLS, quic/).
@@ -102,6 +104,7 @@ fn parse_opts() -> Opts {
         probe: true,
         trace_misses: 0,
         platform_only: None,
+        ring_only: None,
         goals: false,
         transports: vec![false],
         colocated: vec![false],
@@ -134,6 +137,10 @@ fn parse_opts() -> Opts {
             "--no-probe" => o.probe = false,
             "--platform-only" => {
                 o.platform_only = Some(next(i).parse().expect("--platform-only SECONDS"));
+                i += 1;
+            }
+            "--ring-only" => {
+                o.ring_only = Some(next(i).parse().expect("--ring-only SECONDS"));
                 i += 1;
             }
             "--trace-misses" => {
@@ -359,6 +366,9 @@ struct RunResult {
     cpu: [(f64, f64); 4],
     /// All the set's CPU per cycle over what the machine has per cycle (cores × tick).
     cpu_demand: f64,
+    /// The hardware's own account of its ticks (its summary line at the end: physics,
+    /// step to State put, wake-up after the deadline or wait for the Command).
+    hardware_ticks: String,
     /// All the set's processes' CPU µs per cycle.
     cpu_total: f64,
 }
@@ -474,16 +484,20 @@ fn run_mode(
     let elapsed = end.duration_since(start).as_secs_f64();
     let cpu_after: Vec<Option<CpuUse>> = pids.iter().map(|&p| CpuUse::of(p)).collect();
     let steal_after = platform::steal_ms();
-    let alive_procs = {
+    let (alive_procs, hardware_ticks) = {
         let mut s = _sim;
         let mut c = _combiner;
         let r = (s.running(), c.running());
         drop(c);
+        // Stopped by SIGTERM, the hardware says where its ticks' time went.
+        s.terminate(Duration::from_secs(5));
+        let text = s.log_text();
+        let ticks = text.lines().find_map(|l| l.strip_prefix("strata lwr-sim: per tick: ")).unwrap_or("—").to_owned();
         drop(s);
-        r
+        (r, ticks)
     };
 
-    let mut res = RunResult { ok: true, states: states.len(), ..Default::default() };
+    let mut res = RunResult { ok: true, states: states.len(), hardware_ticks, ..Default::default() };
     if !alive_procs.0 || !alive_procs.1 {
         res.note = format!("stopped during the run: lwr-sim {}, combiner {}", alive_procs.0, alive_procs.1);
     }
@@ -760,6 +774,149 @@ fn process_floor(seconds: f64, payload: &State, paced: bool) -> (Pcts, f64, f64)
     (pcts(rtts), cpu, switches)
 }
 
+/// Set to `ROLE|LISTEN|CONNECT,CONNECT…` (ROLE `task` or `combiner`; either list may be
+/// empty), this executable is one relay of [`ring_floor`].
+const RING_ENV: &str = "STRATA_BENCH_RING";
+/// Set to `SECONDS|LISTEN|CONNECT,…`, this executable drives the ring and prints its
+/// round trips.
+const RING_DRIVER_ENV: &str = "STRATA_BENCH_RING_DRIVER";
+/// The ring's keys: the hardware's State, a task's answer, the combiner's Command.
+const RING_KEYS: [&str; 3] = ["strata/lwr/bench/ring/state", "strata/lwr/bench/ring/contribution", "strata/lwr/bench/ring/command"];
+
+/// A peer session listening on and connecting to the endpoints of a `|`-separated spec.
+fn ring_session(listen: &str, connect: &str) -> Bus {
+    let list = |s: &str| s.split(',').filter(|e| !e.is_empty()).map(str::to_owned).collect::<Vec<_>>();
+    let options = BusOptions {
+        mode: strata_bus::SessionMode::Peer,
+        listen: list(listen),
+        connect: list(connect),
+        ..BusOptions::new("lwr", strata_bus::SessionMode::Peer)
+    };
+    Bus::open(&options).expect("ring: session")
+}
+
+/// One relay of the ring: the task answers each State from inside its zenoh callback on
+/// the runtime of a task in a process of its own, the combiner each answer on the
+/// runtime the combiner runs. Runs until killed.
+fn ring_relay(spec: &str) {
+    let mut parts = spec.split('|');
+    let (role, listen, connect) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    let (runtime, from, to) = match role {
+        "task" => (strata_bus::ZENOH_RUNTIME_ONE_THREAD, RING_KEYS[0], RING_KEYS[1]),
+        "combiner" => (strata_bus::ZENOH_RUNTIME, RING_KEYS[1], RING_KEYS[2]),
+        other => panic!("{RING_ENV}: role task or combiner, not {other}"),
+    };
+    strata_bus::configure_zenoh_runtime(runtime);
+    let bus = ring_session(listen, connect);
+    let reply = bus.publisher_for::<State>(to, true).expect("ring: publisher");
+    let _relay = bus
+        .subscribe::<State, _>(from, move |r| {
+            if let Ok(m) = r.message {
+                let _ = reply.put(&m);
+            }
+        })
+        .expect("ring: subscriber");
+    loop {
+        std::thread::sleep(Duration::from_secs(3600));
+    }
+}
+
+/// The ring's hardware end, as `strata lwr-sim --lockstep` waits: it puts the State from
+/// its main thread and sleeps on a condition variable until the zenoh callback hands it
+/// the Command. Prints `ring N P50 P99` (µs) once it has gone round for the seconds given.
+fn ring_driver(spec: &str) {
+    let mut parts = spec.split('|');
+    let seconds: f64 = parts.next().and_then(|s| s.parse().ok()).expect("ring driver: seconds");
+    let (listen, connect) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    strata_bus::configure_zenoh_runtime(strata_bus::ZENOH_RUNTIME);
+    let bus = ring_session(listen, connect);
+    let state_pub = bus.publisher_for::<State>(RING_KEYS[0], true).expect("ring: publisher");
+    let inbox = std::sync::Arc::new((std::sync::Mutex::new(None::<u64>), std::sync::Condvar::new()));
+    let queued = inbox.clone();
+    let _answers = bus
+        .subscribe::<State, _>(RING_KEYS[2], move |r| {
+            if let Ok(m) = r.message {
+                *queued.0.lock().expect("inbox") = Some(m.seq);
+                queued.1.notify_one();
+            }
+        })
+        .expect("ring: subscriber");
+    let mut msg = sample_state();
+    let mut round = |seq: u64, wait: Duration| -> Option<f64> {
+        msg.seq = seq;
+        let sent = Instant::now();
+        state_pub.put(&msg).expect("ring: put");
+        let (slot, arrived) = &*inbox;
+        let mut slot = slot.lock().expect("inbox");
+        while *slot != Some(seq) {
+            let left = wait.checked_sub(sent.elapsed())?;
+            slot = arrived.wait_timeout(slot, left).expect("inbox").0;
+        }
+        Some(sent.elapsed().as_secs_f64() * 1e6)
+    };
+    // Until both relays are up and linked.
+    let (up, mut seq) = (Instant::now(), 0);
+    while round(seq, Duration::from_millis(100)).is_none() {
+        assert!(up.elapsed() < Duration::from_secs(20), "the ring never closed");
+        seq += 1;
+    }
+    let (start, mut rounds) = (Instant::now(), Vec::new());
+    while start.elapsed().as_secs_f64() < seconds {
+        seq += 1;
+        if let Some(us) = round(seq, Duration::from_millis(100)) {
+            rounds.push(us);
+        }
+    }
+    let r = pcts(rounds);
+    println!("ring {} {} {}", r.n, r.p50, r.p99);
+}
+
+/// The floor of a lockstep cycle on this machine: three processes linked directly as
+/// zenoh peers (a hardware end, a task, a combiner) pass a State-sized sample round
+/// the ring State → task → combiner → Command back to back, each answering inside its
+/// zenoh callback and the hardware end waiting as `strata lwr-sim --lockstep` does, with
+/// no work in between. A lockstep cycle is that ring plus the physics and the math.
+/// Returns the round trips (µs) and their count per second.
+fn ring_floor(seconds: f64) -> (Pcts, f64) {
+    let set = Set::start_with("bench-ring", &[]);
+    let (hw, comb) = (free_endpoint(false), free_endpoint(false));
+    let exe = std::env::current_exe().expect("this bench");
+    let spawn = |name: &str, var: &str, spec: String, stdout: std::process::Stdio| {
+        let log = set.dir.join(format!("{name}.log"));
+        let child = std::process::Command::new(&exe)
+            .env(var, spec)
+            .stdout(stdout)
+            .stderr(std::fs::File::create(&log).expect("ring log"))
+            .spawn()
+            .expect("a ring process");
+        Proc { child, name: name.into(), log }
+    };
+    let _combiner = spawn("ring-combiner", RING_ENV, format!("combiner|{comb}|{hw}"), std::process::Stdio::null());
+    let _task = spawn("ring-task", RING_ENV, format!("task||{hw},{comb}"), std::process::Stdio::null());
+    let mut driver = spawn("ring-hardware", RING_DRIVER_ENV, format!("{seconds}|{hw}|"), std::process::Stdio::piped());
+    let mut out = String::new();
+    std::io::Read::read_to_string(driver.child.stdout.as_mut().expect("piped"), &mut out).expect("ring driver output");
+    let line = out
+        .lines()
+        .find(|l| l.starts_with("ring "))
+        .unwrap_or_else(|| panic!("the ring driver printed no result: {}", driver.log_text()));
+    let v: Vec<f64> = line.split_whitespace().skip(1).map(|x| x.parse().expect("ring figure")).collect();
+    let p = Pcts { n: v[0] as usize, p50: v[1], p99: v[2], ..Default::default() };
+    (p, v[0] / seconds)
+}
+
+/// The lockstep floor ([`ring_floor`]) measured for `seconds`, as a line.
+fn ring_line(seconds: f64) -> String {
+    let (ring, rings_per_s) = ring_floor(seconds);
+    format!(
+        "lockstep floor: State → task → combiner → Command round three peer processes back to back, no work in between: p50 {} µs, p99 {} µs, {:.0} rounds/s ({:.2}× real time at 500 Hz)",
+        f(ring.p50),
+        f(ring.p99),
+        rings_per_s,
+        rings_per_s / 500.0
+    )
+}
+
 /// A State like the hardware's (7 joints), for a payload of the real size.
 fn sample_state() -> State {
     let m = |r: u32, c: u32| strata_schemas::Matrix { rows: r, cols: c, data: vec![0.1; (r * c) as usize] };
@@ -821,6 +978,12 @@ fn main() {
     if let Ok(endpoint) = std::env::var(ECHO_ENV) {
         return echo(&endpoint);
     }
+    if let Ok(spec) = std::env::var(RING_ENV) {
+        return ring_relay(&spec);
+    }
+    if let Ok(spec) = std::env::var(RING_DRIVER_ENV) {
+        return ring_driver(&spec);
+    }
     let opts = parse_opts();
     // The measuring end runs at the arms' priority in every arm (before any zenoh thread).
     if let Some(p) = opts.arms.iter().flatten().next() {
@@ -833,6 +996,10 @@ fn main() {
     let probe = if opts.probe { StallProbe::start() } else { StallProbe::off() };
     if let Some(seconds) = opts.platform_only {
         platform_only(&probe, seconds);
+        return;
+    }
+    if let Some(seconds) = opts.ring_only {
+        println!("{}", ring_line(seconds));
         return;
     }
     let t0 = Instant::now();
@@ -882,6 +1049,8 @@ fn main() {
         );
         floors.push((how, rtt, cpu, switches));
     }
+    let ring_line = ring_line(opts.seconds.min(10.0));
+    println!("{ring_line}");
 
     let mut rows: Vec<(usize, String, RunResult)> = Vec::new();
     let mut combos: Vec<(usize, Option<u8>, bool, bool, bool)> = Vec::new();
@@ -990,6 +1159,7 @@ fn main() {
                 r.note,
                 t0.elapsed().as_secs_f64()
             );
+            eprintln!("           hardware per tick: {}", r.hardware_ticks);
             eprintln!(
                 "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do)",
                 r.stalls,
@@ -1149,6 +1319,7 @@ fn main() {
             f(rtt.p50)
         );
     }
+    println!("{ring_line}");
     if opts.goals {
         println!();
         for (n, label, r) in rows.iter().filter(|(n, l, _)| *n == 4 && l.starts_with("500 Hz")) {

@@ -27,7 +27,7 @@ use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
 use strata_core::RobotModel;
 use strata_hardware::{RulesConfig, Verdict};
-use strata_runtime::{realtime, stop_flag, BusArgs, Exit, RateLimitedLog};
+use strata_runtime::{realtime, stop_flag, BusArgs, Exit, MicrosHistogram, RateLimitedLog};
 use strata_schemas::{Command, Matrix, Model, Pose, State};
 
 /// What franka-rs requires of the machine.
@@ -139,42 +139,6 @@ impl PeriodStats {
             seen += c;
             if seen >= want {
                 return ms as u64;
-            }
-        }
-        0
-    }
-}
-
-/// Durations in microseconds: a histogram of 10 µs buckets up to 20 ms (the last bucket:
-/// that long or longer), allocated once.
-#[derive(Debug)]
-pub struct MicrosHistogram {
-    counts: Vec<u64>,
-}
-
-impl Default for MicrosHistogram {
-    fn default() -> Self {
-        MicrosHistogram { counts: vec![0; 2001] }
-    }
-}
-
-impl MicrosHistogram {
-    /// One duration.
-    pub fn record(&mut self, d: Duration) {
-        let bucket = (d.as_micros() / 10) as usize;
-        let last = self.counts.len() - 1;
-        self.counts[bucket.min(last)] += 1;
-    }
-
-    /// The upper edge of the bucket holding quantile `p` ∈ [0, 1], µs (0 when empty).
-    pub fn quantile(&self, p: f64) -> u64 {
-        let total: u64 = self.counts.iter().sum();
-        let want = (p * total as f64).ceil().max(1.0) as u64;
-        let mut seen = 0;
-        for (b, c) in self.counts.iter().enumerate() {
-            seen += c;
-            if seen >= want && total > 0 {
-                return (b as u64 + 1) * 10;
             }
         }
         0
@@ -642,16 +606,5 @@ mod tests {
         p.record(30);
         assert_eq!((p.total(), p.late()), (100, 2));
         assert_eq!((p.quantile(0.5), p.quantile(0.98), p.quantile(0.99), p.quantile(1.0)), (1, 1, 2, 20));
-    }
-
-    #[test]
-    fn microsecond_quantiles_are_bucket_edges() {
-        let mut h = MicrosHistogram::default();
-        assert_eq!(h.quantile(0.5), 0);
-        for us in [995, 1000, 1004, 1100] {
-            h.record(Duration::from_micros(us));
-        }
-        h.record(Duration::from_secs(1));
-        assert_eq!((h.quantile(0.2), h.quantile(0.6), h.quantile(0.8), h.quantile(1.0)), (1000, 1010, 1110, 20010));
     }
 }

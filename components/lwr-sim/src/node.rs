@@ -23,7 +23,7 @@ use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
 use strata_core::RobotModel;
 use strata_hardware::{HardwareRules, RulesConfig, TickSchedule};
-use strata_runtime::{stop_flag, BusArgs, Exit};
+use strata_runtime::{stop_flag, BusArgs, Exit, MicrosHistogram};
 use strata_schemas::{Command, ContactTruth, Matrix, Model, ObjectJointTruth, Pose, State, Truth};
 
 pub use crate::config::{NodeConfig, PerJoint, RobotDescription};
@@ -100,6 +100,12 @@ fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, fl
     }
 }
 
+/// The SCHED_FIFO priority of the tick thread under `--rt-priority p`: one above `p`
+/// (99 at most).
+pub fn tick_priority(p: u8) -> u8 {
+    p.saturating_add(1).min(strata_runtime::realtime::MAX_PRIORITY)
+}
+
 /// What the tick loop receives from the zenoh callbacks.
 enum Input {
     Command(Received<Command>),
@@ -167,6 +173,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
         queued.1.notify_one();
     })?;
     let _token = bus.alive_token(Role::Hardware, &args.id)?;
+    // The tick owns time: its thread runs a level above the process's --rt-priority (zenoh's
+    // threads, made at the session's opening, keep that), so that its wake-up at a deadline
+    // preempts the tasks and the combiner answering the State before, not queues behind
+    // them, as the Franka adapter's control thread runs above its publisher.
+    if let Some(p) = args.bus.rt_priority {
+        let tick = tick_priority(p);
+        strata_runtime::realtime::set_fifo_priority(tick).map_err(|e| Exit::Failure(format!("the tick thread at SCHED_FIFO {tick}: {e}")))?;
+        eprintln!("strata lwr-sim: the tick thread runs at SCHED_FIFO {tick}, zenoh's at {p}");
+    }
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
     eprintln!("strata lwr-sim: {mode} at {} Hz on {}, {} joints", sim.config().rate_hz, keys.state(), model.dof());
 
@@ -204,14 +219,20 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mut schedule = TickSchedule::new(Instant::now(), Duration::from_secs_f64(period));
     // Each kind of refusal is logged once, then summed up once a second at most.
     let mut refusals = strata_runtime::RateLimitedLog::new("strata lwr-sim", "refused commands");
+    let mut times = TickTimes::default();
+    let mut tick_started: Option<Instant> = None;
 
-    loop {
+    'ticks: loop {
         if stop.load(Ordering::SeqCst) || ticks_total.is_some_and(|t| rules.seq() >= t) {
             break;
         }
         let header = rules.state_header(&last.saturated, &last.q);
         let state = state_message(&model, &last, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
         state_pub.put(&state)?;
+        let state_put = Instant::now();
+        if let Some(started) = tick_started {
+            times.to_state.record(state_put - started);
+        }
         let truth = truth_message(&sim, header.seq);
         truth_pub.put(&truth)?;
 
@@ -230,6 +251,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 } else {
                     drop(queue);
                     std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
+                    times.woke_late.record(Instant::now().saturating_duration_since(deadline));
                     queue = inbox.0.lock().expect("inbox");
                 }
                 std::mem::take(&mut *queue)
@@ -250,11 +272,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 }
             }
             refusals.flush(Instant::now());
-            if !args.lockstep || rules.has_command() {
+            if !args.lockstep {
+                break;
+            }
+            if rules.has_command() {
+                times.waited.record(state_put.elapsed());
                 break;
             }
             if stop.load(Ordering::SeqCst) {
-                return Ok(());
+                break 'ticks;
             }
             if Instant::now() >= republish {
                 // Truth too: a first Truth put before a subscriber's declaration reached
@@ -275,7 +301,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
         if let Some(event) = applied.watchdog {
             eprintln!("strata lwr-sim: {event}");
         }
+        let started = Instant::now();
         last = sim.step(applied.q_v);
+        times.physics.record(started.elapsed());
+        tick_started = Some(started);
     }
     eprintln!(
         "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; {} ticks with the set point limited{}; the schedule restarted {} times",
@@ -289,5 +318,27 @@ pub fn run(args: Args) -> Result<(), Exit> {
         },
         schedule.restarts()
     );
+    eprintln!("strata lwr-sim: per tick: {}", times.summary(args.lockstep));
     Ok(())
+}
+
+/// Where a tick's wall time went, for the summary at the end: a late State is either the
+/// hardware's own (its physics, its wake-up) or the answer's.
+#[derive(Default)]
+struct TickTimes {
+    /// The physics step: the joint impedance controller and rapier's substeps.
+    physics: MicrosHistogram,
+    /// From the step's start to the State put: the physics, the State's kinematics, the put.
+    to_state: MicrosHistogram,
+    /// Realtime: how long after its deadline the tick's thread woke.
+    woke_late: MicrosHistogram,
+    /// Lockstep: from the State put to the Command answering it.
+    waited: MicrosHistogram,
+}
+
+impl TickTimes {
+    fn summary(&self, lockstep: bool) -> String {
+        let (what, waits) = if lockstep { ("waited for the Command", &self.waited) } else { ("woke after the deadline", &self.woke_late) };
+        format!("physics {}; step to State put {}; {what} {}", self.physics.summary(), self.to_state.summary(), waits.summary())
+    }
 }

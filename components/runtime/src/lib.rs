@@ -27,6 +27,7 @@ pub mod config_values;
 pub mod log;
 pub mod node;
 pub mod realtime;
+pub mod timing;
 pub mod toml_keys;
 
 pub use answered::{Answer, Answered, Older};
@@ -34,6 +35,7 @@ pub use backlog::{Backlog, BacklogFilter};
 pub use log::{clip, RateLimitedLog};
 pub use node::NodeShell;
 pub use strata_security::Identity;
+pub use timing::MicrosHistogram;
 pub use toml_keys::{key_at, key_line};
 
 use std::fmt;
@@ -179,8 +181,9 @@ pub struct BusArgs {
     /// Default: a client of the router, listening nowhere.
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
-    /// Run this process's threads under SCHED_FIFO at PRIO (1–99) for a steadier cycle
-    /// on a busy machine; needs root or CAP_SYS_NICE. Default: ordinary scheduling.
+    /// Run this process's threads under SCHED_FIFO at PRIO (1–99; a simulated hardware's
+    /// tick thread one above) for a steadier cycle on a busy machine; needs root or
+    /// CAP_SYS_NICE. Default: ordinary scheduling.
     #[arg(long, value_name = "PRIO", value_parser = clap::value_parser!(u8).range(1..=99))]
     pub rt_priority: Option<u8>,
     /// Pin this process's threads to these CPUs (e.g. `1` or `0,2-3`). Together with
