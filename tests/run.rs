@@ -71,6 +71,27 @@ fn short_lockstep_run_writes_metrics_and_leaves_nothing_behind() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// The contact force at the run's end (`final_contact_force_n`) is the last Truth at or
+/// before the duration, not whatever Truth came in while the set was being stopped: two
+/// lockstep runs, which stop their sets after different overshoots, give the same bits.
+#[test]
+fn the_final_contact_force_is_the_runs_end_not_its_shutdowns() {
+    let run = |name: &str| -> serde_json::Value {
+        let d = dir(name);
+        let out = d.join("out");
+        let mut run = start_run(&d, &[&surface_tracking(), "--lockstep", "--duration", "1.5", "--record", "off", "--no-plots", "--out", out.to_str().unwrap()]);
+        let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
+        assert_eq!(status.code(), Some(0), "{}", stderr_of(&d));
+        let m = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+        let _ = std::fs::remove_dir_all(&d);
+        m
+    };
+    let (a, b) = (run("end-force-a"), run("end-force-b"));
+    let (fa, fb) = (a["final_contact_force_n"].as_f64().unwrap(), b["final_contact_force_n"].as_f64().unwrap());
+    assert!(fa > 0.5, "the tool presses on the plate at 1.5 s: {fa} N");
+    assert_eq!(fa.to_bits(), fb.to_bits(), "final contact force {fa} N against {fb} N (simulated {} and {} s)", a["simulated_s"], b["simulated_s"]);
+}
+
 #[test]
 fn sigterm_mid_run_stops_everything_with_status_130() {
     let d = dir("sigterm");

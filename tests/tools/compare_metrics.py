@@ -6,14 +6,14 @@ Each DIR holds one run directory per set (`strata run deploy/<set>.toml --lockst
 --out DIR/<set>`). A refactoring must leave every figure identical. Ignored, because they
 differ between two runs of the same build: wall_s and file; combiner_cycles (the last
 Status the launcher saw); recording (Status goes out at a rate of wall time); simulated_s
-and final_contact_force_n (how far a lockstep set runs past its end before it is stopped).
+(how far a lockstep set runs past its end before it is stopped).
 Exit status 1 when any set differs or is missing.
 """
 import json
 import os
 import sys
 
-IGNORED = {"wall_s", "file", "combiner_cycles", "recording", "simulated_s", "final_contact_force_n"}
+IGNORED = {"wall_s", "file", "combiner_cycles", "recording", "simulated_s"}
 
 
 def figures(path):

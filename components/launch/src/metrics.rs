@@ -94,7 +94,7 @@ impl Monitor {
             "force_min_n": if measured { Some(f.min) } else { None },
             "force_max_n": if measured { Some(f.max) } else { None },
             "contact_fraction": if measured { Some(f.positive as f64 / f.n as f64) } else { None },
-            "final_contact_force_n": self.contact_force_x,
+            "final_contact_force_n": self.end_contact_force_x,
             "tasks": tasks,
         }))
     }

@@ -118,8 +118,11 @@ pub struct Monitor {
     pub alive: BTreeSet<String>,
     /// Every task id that ever held a liveliness token (the combiner combines no other).
     pub ever_alive: BTreeSet<String>,
-    /// Contact force along base x of the newest Truth.
+    /// Contact force along base x of the newest Truth (the progress line).
     pub contact_force_x: f64,
+    /// Contact force along base x of the last Truth at or before the duration: the run's
+    /// end (metrics.json `final_contact_force_n`), whenever the set is stopped after it.
+    pub end_contact_force_x: f64,
     pub force: ForceStats,
     /// seq of the first State at or past the end / the settling time.
     pub end_seq: Option<u64>,
@@ -190,6 +193,9 @@ impl Monitor {
         }
         self.last_truth_seq = Some(t.seq);
         self.contact_force_x = f;
+        if t.time <= self.duration + 1e-9 {
+            self.end_contact_force_x = f;
+        }
         if t.time >= self.settle && t.time <= self.duration + 1e-9 {
             self.force.add(f, self.force_target);
         }
@@ -357,6 +363,7 @@ mod tests {
         assert_eq!(s.sum, 15.0);
         assert_eq!(s.sq, 4.0 + 4.0 + 81.0);
         assert_eq!(m.contact_force_x, 70.0, "the newest Truth, also after the end");
+        assert_eq!(m.end_contact_force_x, -1.0, "the run's end: the last Truth at or before the duration");
     }
 
     #[test]
