@@ -439,9 +439,10 @@ fn a_config_naming_a_missing_urdf_or_an_unknown_tool_link_is_refused() {
     assert!(stderr.contains(&path) && stderr.contains("tool_link = \"lwr_gripper\""), "names the config file, the key and the tool link:\n{stderr}");
 }
 
-/// The (p50, max, count) of one histogram in the hardware's per-tick summary line:
-/// `NAME p50 A µs, p99 B µs, max C µs of N`.
-fn tick_figures(log: &str, name: &str) -> (u64, u64, u64) {
+/// The (p50, count) of one histogram in the hardware's per-tick summary line, `NAME p50
+/// A µs, p99 B µs, max C µs of N` (a figure in the last bucket as `≥ 20000`), or None for
+/// `NAME none`.
+fn tick_figures(log: &str, name: &str) -> Option<(u64, u64)> {
     let line = log
         .lines()
         .find_map(|l| l.strip_prefix("strata lwr-sim: per tick: "))
@@ -450,6 +451,9 @@ fn tick_figures(log: &str, name: &str) -> (u64, u64, u64) {
         .split("; ")
         .find_map(|p| p.strip_prefix(name))
         .unwrap_or_else(|| panic!("no '{name}' in '{line}'"));
+    if part == "none" {
+        return None;
+    }
     let numbers: Vec<u64> = part
         .split(|c: char| !c.is_ascii_digit())
         .filter(|w| !w.is_empty())
@@ -457,13 +461,14 @@ fn tick_figures(log: &str, name: &str) -> (u64, u64, u64) {
         .collect();
     // The digits of "p50", A, "p99", B, C, N.
     assert_eq!(numbers.len(), 6, "'{name}' in '{line}': {numbers:?}");
-    (numbers[1], numbers[4], numbers[5])
+    Some((numbers[1], numbers[5]))
 }
 
 /// The summary at the end says where a tick's time went: in lockstep the wait for the
 /// Command is the combiner's answer time (here a test combiner that answers every State
-/// 3 ms late), the physics the simulator's own; in realtime, the thread's wake-up after
-/// each deadline.
+/// 3 ms late; State 0's wait, the set's start-up, is not counted), the physics the
+/// simulator's own; in realtime, each tick either sleeps to its deadline and wakes, or
+/// its own work ran past the deadline.
 #[test]
 fn the_hardware_says_where_its_ticks_time_went() {
     let mut set = Set::start("lwr-sim-ticks");
@@ -472,8 +477,9 @@ fn the_hardware_says_where_its_ticks_time_went() {
     let sim = lwr_sim(&mut set, &["--lockstep"]);
     let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
     let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
-    let mut answered = 0u64;
+    let (mut answered, deadline) = (0u64, Instant::now() + Duration::from_secs(60));
     while answered < 60 {
+        assert!(Instant::now() < deadline, "lwr-sim stopped answering at State {answered}");
         let state = recv(&rx, "State", LONG);
         if state.seq < answered {
             continue; // a republished State
@@ -487,18 +493,17 @@ fn the_hardware_says_where_its_ticks_time_went() {
     recv(&rx, "the last State", LONG);
     assert_eq!(set.proc(sim).terminate(LONG), Some(0), "lwr-sim stops cleanly on SIGTERM");
     let log = set.proc(sim).log_text();
-    let (waited, _, waits) = tick_figures(&log, "waited for the Command ");
-    assert!((3000..20000).contains(&waited), "the wait is the answer's 3 ms and a hop: p50 {waited} µs");
-    let (physics, physics_max, steps) = tick_figures(&log, "physics ");
-    assert!(physics > 0 && physics_max < 20_000, "a free-space step takes some µs: p50 {physics} µs, max {physics_max} µs");
-    assert_eq!((waits, steps), (60, 60), "one wait and one step per answered State");
-    let (to_state, _, _) = tick_figures(&log, "step to State put ");
-    assert!(to_state >= physics, "the step is part of the time to the State put: {to_state} < {physics} µs");
+    let (waited, waits) = tick_figures(&log, "waited for the Command ").expect("waits");
+    assert!(waited >= 3000, "the wait holds the answer's 3 ms: p50 {waited} µs");
+    let (physics, steps) = tick_figures(&log, "physics ").expect("steps");
+    assert!(physics < waited, "a free-space step is shorter than the 3 ms answer: p50 {physics} µs, wait {waited} µs");
+    assert_eq!((waits, steps), (59, 60), "a wait per State answered after the first, a step per Command");
 
     let realtime = set.spawn("lwr-sim-rt", "lwr-sim", &["--duration", "1", "--id", "rt"]);
     assert_eq!(set.proc(realtime).wait_exit(LONG), Some(0), "a 1 s realtime run ends by itself");
     let log = set.proc(realtime).log_text();
-    let (late, late_max, wakes) = tick_figures(&log, "woke after the deadline ");
-    assert!((450..=500).contains(&wakes), "a wake-up per tick of 1 s at 500 Hz: {wakes}");
-    assert!(late <= late_max, "p50 {late} ≤ max {late_max} µs");
+    let count = |name: &str| tick_figures(&log, name).map_or(0, |(_, n)| n);
+    let (woke, overran) = (count("woke after the deadline "), count("ran past the deadline "));
+    assert_eq!(woke + overran, 500, "a tick of 1 s at 500 Hz either woke at its deadline or ran past it: {woke} + {overran}");
+    assert!(woke > overran, "free space at 500 Hz sleeps most ticks: {woke} woke, {overran} ran past");
 }

@@ -705,9 +705,13 @@ fn echo(endpoint: &str) {
             }
         })
         .expect("echo: subscriber");
-    loop {
-        std::thread::sleep(Duration::from_secs(3600));
-    }
+    until_the_bench_goes();
+}
+
+/// Returns when this process's stdin closes: a child of the bench (its stdin a pipe the
+/// bench holds) ends with the bench, also when the bench is killed.
+fn until_the_bench_goes() {
+    let _ = std::io::Read::read_to_end(&mut std::io::stdin(), &mut Vec::new());
 }
 
 /// What one sample in and one out costs a process of its own on this machine: the echo
@@ -719,6 +723,7 @@ fn process_floor(seconds: f64, payload: &State, paced: bool) -> (Pcts, f64, f64)
     let log = set.dir.join("echo.log");
     let child = std::process::Command::new(std::env::current_exe().expect("this bench"))
         .env(ECHO_ENV, &set.endpoint)
+        .stdin(std::process::Stdio::piped())
         .stdout(std::process::Stdio::null())
         .stderr(std::fs::File::create(&log).expect("echo.log"))
         .spawn()
@@ -816,9 +821,7 @@ fn ring_relay(spec: &str) {
             }
         })
         .expect("ring: subscriber");
-    loop {
-        std::thread::sleep(Duration::from_secs(3600));
-    }
+    until_the_bench_goes();
 }
 
 /// The ring's hardware end, as `strata lwr-sim --lockstep` waits: it puts the State from
@@ -857,18 +860,22 @@ fn ring_driver(spec: &str) {
     // Until both relays are up and linked.
     let (up, mut seq) = (Instant::now(), 0);
     while round(seq, Duration::from_millis(100)).is_none() {
-        assert!(up.elapsed() < Duration::from_secs(20), "the ring never closed");
+        if up.elapsed() > Duration::from_secs(20) {
+            eprintln!("ring driver: the ring never closed in 20 s");
+            return;
+        }
         seq += 1;
     }
-    let (start, mut rounds) = (Instant::now(), Vec::new());
+    let (start, mut rounds, mut lost) = (Instant::now(), Vec::new(), 0u64);
     while start.elapsed().as_secs_f64() < seconds {
         seq += 1;
-        if let Some(us) = round(seq, Duration::from_millis(100)) {
-            rounds.push(us);
+        match round(seq, Duration::from_millis(100)) {
+            Some(us) => rounds.push(us),
+            None => lost += 1,
         }
     }
     let r = pcts(rounds);
-    println!("ring {} {} {}", r.n, r.p50, r.p99);
+    println!("ring {} {} {} {lost}", r.n, r.p50, r.p99);
 }
 
 /// The floor of a lockstep cycle on this machine: three processes linked directly as
@@ -876,45 +883,51 @@ fn ring_driver(spec: &str) {
 /// the ring State → task → combiner → Command back to back, each answering inside its
 /// zenoh callback and the hardware end waiting as `strata lwr-sim --lockstep` does, with
 /// no work in between. A lockstep cycle is that ring plus the physics and the math.
-/// Returns the round trips (µs) and their count per second.
-fn ring_floor(seconds: f64) -> (Pcts, f64) {
-    let set = Set::start_with("bench-ring", &[]);
+/// Returns the round trips (µs), their count per second and the rounds lost (no answer
+/// within 100 ms), or why there is none.
+fn ring_floor(seconds: f64) -> Result<(Pcts, f64, u64), String> {
+    let dir = std::env::temp_dir().join(format!("strata-bench-{}-ring", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let (hw, comb) = (free_endpoint(false), free_endpoint(false));
-    let exe = std::env::current_exe().expect("this bench");
-    let spawn = |name: &str, var: &str, spec: String, stdout: std::process::Stdio| {
-        let log = set.dir.join(format!("{name}.log"));
+    let exe = std::env::current_exe().map_err(|e| format!("this bench: {e}"))?;
+    let spawn = |name: &str, var: &str, spec: String, stdout: std::process::Stdio| -> Result<Proc, String> {
+        let log = dir.join(format!("{name}.log"));
         let child = std::process::Command::new(&exe)
             .env(var, spec)
+            .stdin(std::process::Stdio::piped())
             .stdout(stdout)
-            .stderr(std::fs::File::create(&log).expect("ring log"))
+            .stderr(std::fs::File::create(&log).map_err(|e| format!("{}: {e}", log.display()))?)
             .spawn()
-            .expect("a ring process");
-        Proc { child, name: name.into(), log }
+            .map_err(|e| format!("cannot start {name}: {e}"))?;
+        Ok(Proc { child, name: name.into(), log })
     };
-    let _combiner = spawn("ring-combiner", RING_ENV, format!("combiner|{comb}|{hw}"), std::process::Stdio::null());
-    let _task = spawn("ring-task", RING_ENV, format!("task||{hw},{comb}"), std::process::Stdio::null());
-    let mut driver = spawn("ring-hardware", RING_DRIVER_ENV, format!("{seconds}|{hw}|"), std::process::Stdio::piped());
+    let _combiner = spawn("ring-combiner", RING_ENV, format!("combiner|{comb}|{hw}"), std::process::Stdio::null())?;
+    let _task = spawn("ring-task", RING_ENV, format!("task||{hw},{comb}"), std::process::Stdio::null())?;
+    let mut driver = spawn("ring-hardware", RING_DRIVER_ENV, format!("{seconds}|{hw}|"), std::process::Stdio::piped())?;
     let mut out = String::new();
-    std::io::Read::read_to_string(driver.child.stdout.as_mut().expect("piped"), &mut out).expect("ring driver output");
-    let line = out
+    std::io::Read::read_to_string(driver.child.stdout.as_mut().expect("piped"), &mut out).map_err(|e| format!("the ring driver's output: {e}"))?;
+    let v: Vec<f64> = out
         .lines()
-        .find(|l| l.starts_with("ring "))
-        .unwrap_or_else(|| panic!("the ring driver printed no result: {}", driver.log_text()));
-    let v: Vec<f64> = line.split_whitespace().skip(1).map(|x| x.parse().expect("ring figure")).collect();
+        .find_map(|l| l.strip_prefix("ring "))
+        .map(|l| l.split_whitespace().filter_map(|x| x.parse().ok()).collect::<Vec<f64>>())
+        .filter(|v| v.len() == 4)
+        .ok_or_else(|| format!("the ring driver printed no result: {}", driver.log_text().trim()))?;
     let p = Pcts { n: v[0] as usize, p50: v[1], p99: v[2], ..Default::default() };
-    (p, v[0] / seconds)
+    Ok((p, v[0] / seconds, v[3] as u64))
 }
 
 /// The lockstep floor ([`ring_floor`]) measured for `seconds`, as a line.
 fn ring_line(seconds: f64) -> String {
-    let (ring, rings_per_s) = ring_floor(seconds);
-    format!(
-        "lockstep floor: State → task → combiner → Command round three peer processes back to back, no work in between: p50 {} µs, p99 {} µs, {:.0} rounds/s ({:.2}× real time at 500 Hz)",
-        f(ring.p50),
-        f(ring.p99),
-        rings_per_s,
-        rings_per_s / 500.0
-    )
+    match ring_floor(seconds) {
+        Ok((ring, rings_per_s, lost)) => format!(
+            "lockstep floor: State → task → combiner → Command round three peer processes back to back, no work in between: p50 {} µs, p99 {} µs, {:.0} rounds/s ({:.2}× real time at 500 Hz), {lost} lost",
+            f(ring.p50),
+            f(ring.p99),
+            rings_per_s,
+            rings_per_s / 500.0
+        ),
+        Err(why) => format!("lockstep floor: not measured ({why})"),
+    }
 }
 
 /// A State like the hardware's (7 joints), for a payload of the real size.

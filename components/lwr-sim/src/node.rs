@@ -177,10 +177,15 @@ pub fn run(args: Args) -> Result<(), Exit> {
     // threads, made at the session's opening, keep that), so that its wake-up at a deadline
     // preempts the tasks and the combiner answering the State before, not queues behind
     // them, as the Franka adapter's control thread runs above its publisher.
+    // A limit that allows P but not P + 1 (RLIMIT_RTPRIO) leaves the tick at P, said once:
+    // a run that worked at P still does.
     if let Some(p) = args.bus.rt_priority {
         let tick = tick_priority(p);
-        strata_runtime::realtime::set_fifo_priority(tick).map_err(|e| Exit::Failure(format!("the tick thread at SCHED_FIFO {tick}: {e}")))?;
-        eprintln!("strata lwr-sim: the tick thread runs at SCHED_FIFO {tick}, zenoh's at {p}");
+        match strata_runtime::realtime::set_fifo_priority(tick) {
+            Ok(()) if tick > p => eprintln!("strata lwr-sim: the tick thread runs at SCHED_FIFO {tick}, zenoh's at {p}"),
+            Ok(()) => eprintln!("strata lwr-sim: the tick thread runs at SCHED_FIFO {tick} with zenoh's (none is above 99)"),
+            Err(e) => eprintln!("strata lwr-sim: the tick thread stays at SCHED_FIFO {p} with zenoh's: {tick} was refused ({e})"),
+        }
     }
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
     eprintln!("strata lwr-sim: {mode} at {} Hz on {}, {} joints", sim.config().rate_hz, keys.state(), model.dof());
@@ -250,8 +255,14 @@ pub fn run(args: Args) -> Result<(), Exit> {
                     }
                 } else {
                     drop(queue);
-                    std::thread::sleep(deadline.saturating_duration_since(Instant::now()));
-                    times.woke_late.record(Instant::now().saturating_duration_since(deadline));
+                    let now = Instant::now();
+                    if now >= deadline {
+                        // The tick's own work ran past its deadline: no sleep, no wake-up.
+                        times.overran.record(now - deadline);
+                    } else {
+                        std::thread::sleep(deadline - now);
+                        times.woke_late.record(Instant::now().saturating_duration_since(deadline));
+                    }
                     queue = inbox.0.lock().expect("inbox");
                 }
                 std::mem::take(&mut *queue)
@@ -276,7 +287,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 break;
             }
             if rules.has_command() {
-                times.waited.record(state_put.elapsed());
+                // State 0's wait is the set's start-up (the combiner joining), not a cycle.
+                if header.seq > 0 {
+                    times.waited.record(state_put.elapsed());
+                }
                 break;
             }
             if stop.load(Ordering::SeqCst) {
@@ -330,15 +344,21 @@ struct TickTimes {
     physics: MicrosHistogram,
     /// From the step's start to the State put: the physics, the State's kinematics, the put.
     to_state: MicrosHistogram,
-    /// Realtime: how long after its deadline the tick's thread woke.
+    /// Realtime: how long after its deadline the tick's thread woke from its sleep.
     woke_late: MicrosHistogram,
-    /// Lockstep: from the State put to the Command answering it.
+    /// Realtime: how far past its deadline a tick's own work ran (it did not sleep).
+    overran: MicrosHistogram,
+    /// Lockstep: from the State put to the Command answering it (from State 1 on).
     waited: MicrosHistogram,
 }
 
 impl TickTimes {
     fn summary(&self, lockstep: bool) -> String {
-        let (what, waits) = if lockstep { ("waited for the Command", &self.waited) } else { ("woke after the deadline", &self.woke_late) };
-        format!("physics {}; step to State put {}; {what} {}", self.physics.summary(), self.to_state.summary(), waits.summary())
+        let times = format!("physics {}; step to State put {}", self.physics.summary(), self.to_state.summary());
+        if lockstep {
+            format!("{times}; waited for the Command {}", self.waited.summary())
+        } else {
+            format!("{times}; woke after the deadline {}; ran past the deadline {}", self.woke_late.summary(), self.overran.summary())
+        }
     }
 }

@@ -182,8 +182,9 @@ pub struct BusArgs {
     #[arg(long, value_name = "ENDPOINT")]
     pub listen: Vec<String>,
     /// Run this process's threads under SCHED_FIFO at PRIO (1–99; a simulated hardware's
-    /// tick thread one above) for a steadier cycle on a busy machine; needs root or
-    /// CAP_SYS_NICE. Default: ordinary scheduling.
+    /// tick thread one above, 99 at most, where the priority limit allows it) for a
+    /// steadier cycle on a busy machine; needs root or CAP_SYS_NICE. Default: ordinary
+    /// scheduling.
     #[arg(long, value_name = "PRIO", value_parser = clap::value_parser!(u8).range(1..=99))]
     pub rt_priority: Option<u8>,
     /// Pin this process's threads to these CPUs (e.g. `1` or `0,2-3`). Together with

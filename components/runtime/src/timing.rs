@@ -50,12 +50,17 @@ impl MicrosHistogram {
         0
     }
 
-    /// "p50 A µs, p99 B µs, max C µs of N" (bucket edges), or "none" when empty.
+    /// "p50 A µs, p99 B µs, max C µs of N" (bucket edges; a figure in the last bucket as
+    /// "≥ 20000"), or "none" when empty.
     pub fn summary(&self) -> String {
         if self.total() == 0 {
             return "none".into();
         }
-        format!("p50 {} µs, p99 {} µs, max {} µs of {}", self.quantile(0.5), self.quantile(0.99), self.quantile(1.0), self.total())
+        let edge = |p: f64| match self.quantile(p) {
+            q if q >= self.counts.len() as u64 * 10 => format!("≥ {}", (self.counts.len() as u64 - 1) * 10),
+            q => q.to_string(),
+        };
+        format!("p50 {} µs, p99 {} µs, max {} µs of {}", edge(0.5), edge(0.99), edge(1.0), self.total())
     }
 }
 
@@ -75,6 +80,6 @@ mod tests {
         assert_eq!((h.quantile(0.2), h.quantile(0.6), h.quantile(0.8), h.quantile(1.0)), (1000, 1010, 1110, 20010));
         assert_eq!(h.total(), 5);
         assert_eq!((h.at_least(Duration::from_micros(1000)), h.at_least(Duration::from_micros(1100)), h.at_least(Duration::from_secs(5))), (4, 2, 1));
-        assert_eq!(h.summary(), "p50 1010 µs, p99 20010 µs, max 20010 µs of 5");
+        assert_eq!(h.summary(), "p50 1010 µs, p99 ≥ 20000 µs, max ≥ 20000 µs of 5");
     }
 }
