@@ -102,7 +102,7 @@ fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, fl
 
 /// The SCHED_FIFO priority of the tick thread under `--rt-priority p`: one above `p`
 /// (99 at most).
-pub fn tick_priority(p: u8) -> u8 {
+fn tick_priority(p: u8) -> u8 {
     p.saturating_add(1).min(strata_runtime::realtime::MAX_PRIORITY)
 }
 

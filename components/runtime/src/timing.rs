@@ -30,12 +30,6 @@ impl MicrosHistogram {
         self.counts.iter().sum()
     }
 
-    /// Durations of at least `d` (counted by bucket: those in `d`'s bucket and above).
-    pub fn at_least(&self, d: Duration) -> u64 {
-        let bucket = ((d.as_micros() / 10) as usize).min(self.counts.len() - 1);
-        self.counts[bucket..].iter().sum()
-    }
-
     /// The upper edge of the bucket holding quantile `p` ∈ [0, 1], µs (0 when empty).
     pub fn quantile(&self, p: f64) -> u64 {
         let total = self.total();
@@ -79,7 +73,6 @@ mod tests {
         h.record(Duration::from_secs(1));
         assert_eq!((h.quantile(0.2), h.quantile(0.6), h.quantile(0.8), h.quantile(1.0)), (1000, 1010, 1110, 20010));
         assert_eq!(h.total(), 5);
-        assert_eq!((h.at_least(Duration::from_micros(1000)), h.at_least(Duration::from_micros(1100)), h.at_least(Duration::from_secs(5))), (4, 2, 1));
         assert_eq!(h.summary(), "p50 1010 µs, p99 ≥ 20000 µs, max ≥ 20000 µs of 5");
     }
 }
