@@ -33,25 +33,17 @@ fn states(bus: &Bus) -> (strata_bus::Subscription, mpsc::Receiver<State>) {
 /// Drives a lockstep simulator for `ticks` ticks with q_v = q0 + f(seq), returning every
 /// State it published (one per seq).
 fn drive_lockstep(bus: &Bus, rx: &mpsc::Receiver<State>, ticks: u64, f: impl Fn(u64) -> [f64; 7]) -> Vec<State> {
-    drive_lockstep_answering_after(bus, rx, ticks, Duration::ZERO, f)
-}
-
-/// [`drive_lockstep`], each Command put `delay` after its State arrived (a slow combiner).
-fn drive_lockstep_answering_after(bus: &Bus, rx: &mpsc::Receiver<State>, ticks: u64, delay: Duration, f: impl Fn(u64) -> [f64; 7]) -> Vec<State> {
     // The simulator applies the Commands of a live combiner only: this test is one.
     let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
     let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
     let mut out: Vec<State> = Vec::new();
     let mut q0: Option<Vec<f64>> = None;
-    let deadline = Instant::now() + LONG * 3 + delay * ticks as u32;
     while (out.len() as u64) < ticks {
-        assert!(Instant::now() < deadline, "lwr-sim stopped advancing at State {}", out.len());
         let state = recv(rx, "State", LONG);
         if out.last().is_some_and(|s| s.seq == state.seq) {
             continue; // a republished State
         }
         assert_eq!(state.seq, out.len() as u64, "lockstep States come in order, one per tick");
-        std::thread::sleep(delay);
         let base = q0.get_or_insert_with(|| state.q_v.clone()).clone();
         let offset = f(state.seq);
         let q_v: Vec<f64> = base.iter().zip(offset).map(|(a, b)| a + b).collect();
@@ -483,7 +475,21 @@ fn the_hardware_says_where_its_ticks_time_went() {
     let bus = set.client();
     let (_sub, rx) = states(&bus);
     let sim = lwr_sim(&mut set, &["--lockstep"]);
-    drive_lockstep_answering_after(&bus, &rx, 60, Duration::from_millis(3), |_| [0.0; 7]);
+    let _combiner = bus.alive_token(strata_bus::Role::Combiner, "main").unwrap();
+    let publisher = bus.publisher::<Command>(&bus.keys().command()).unwrap();
+    let (mut answered, deadline) = (0u64, Instant::now() + Duration::from_secs(60));
+    while answered < 60 {
+        assert!(Instant::now() < deadline, "lwr-sim stopped answering at State {answered}");
+        let state = recv(&rx, "State", LONG);
+        if state.seq < answered {
+            continue; // a republished State
+        }
+        std::thread::sleep(Duration::from_millis(3));
+        publisher
+            .put(&Command { seq: state.seq, q_v: state.q_v.clone(), qdot_v: vec![0.0; 7], combiner_id: "main".into() })
+            .unwrap();
+        answered = state.seq + 1;
+    }
     recv(&rx, "the last State", LONG);
     assert_eq!(set.proc(sim).terminate(LONG), Some(0), "lwr-sim stops cleanly on SIGTERM");
     let log = set.proc(sim).log_text();
