@@ -338,6 +338,69 @@ fn the_same_lockstep_set_run_twice_gives_bit_identical_command_streams() {
     }
 }
 
+/// The combiner's TaskErrors name every contribution it combined, once, with the error
+/// norm the task sent, up to its last cycle: the entries of the cycles after the last
+/// Status go out as it is stopped (SIGTERM), before its session closes.
+#[test]
+fn task_errors_hold_every_combined_contribution_once_up_to_the_combiners_last_cycle() {
+    let (mut set, rec, _bus, _) = start("task-errors", &[("hold", HOLD.into()), ("mover", mover())], &["--status-hz", "10"]);
+    let combiner = set.procs.len() - 1;
+    #[derive(Default)]
+    struct Seen {
+        /// (task, State seq) → the bits of the error norm it sent, and of each entry logged.
+        sent: BTreeMap<(String, u64), u64>,
+        logged: BTreeMap<(String, u64), Vec<u64>>,
+        commands: Vec<u64>,
+        messages: Vec<u64>,
+    }
+    impl Seen {
+        fn on(&mut self, ev: &Ev) {
+            match ev {
+                Ev::Contribution(id, c) => {
+                    self.sent.entry((id.clone(), c.state_seq)).or_insert(c.error_norm.to_bits());
+                }
+                Ev::Command(c) => self.commands.push(c.seq),
+                Ev::TaskErrors(t) => {
+                    assert!(t.check().is_ok(), "{t:?}");
+                    assert_eq!(t.combiner_id, "main");
+                    self.messages.push(t.seq);
+                    for e in &t.entries {
+                        self.logged
+                            .entry((t.task_ids[e.task as usize].clone(), e.state_seq))
+                            .or_default()
+                            .push(e.error_norm.to_bits());
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    let mut seen = Seen::default();
+    rec.until("300 Commands", LONG, |_, ev| {
+        seen.on(ev);
+        seen.commands.iter().any(|&k| k >= 300).then_some(())
+    });
+    // Stopped mid-run: its last cycles are in no Status-period message yet.
+    assert_eq!(set.proc(combiner).terminate(Duration::from_secs(10)), Some(0), "combiner exit status on SIGTERM");
+    // The hardware repeats its State while it waits: read for a second, not until quiet.
+    let until = Instant::now() + Duration::from_secs(1);
+    while let Ok((_, ev)) = rec.rx.recv_timeout(until.saturating_duration_since(Instant::now())) {
+        seen.on(&ev);
+    }
+    let Seen { sent, logged, commands, messages } = seen;
+    let last = *commands.iter().max().unwrap();
+    assert!(messages.windows(2).all(|w| w[1] == w[0] + 1), "TaskErrors seq {messages:?}");
+    for id in ["hold", "mover"] {
+        for k in 0..=last {
+            let key = (id.to_owned(), k);
+            assert_eq!(logged.get(&key).map(Vec::len), Some(1), "{id}'s contribution to State {k} (the last Command answers {last}): {:?}", logged.get(&key));
+            assert_eq!(logged[&key][0], sent[&key], "{id} at State {k}: the error norm logged is not the one sent");
+        }
+    }
+    assert!(logged.keys().all(|(_, k)| *k <= last), "an entry for a State no Command answered");
+    println!("{} TaskErrors for {} cycles of two tasks, the last entries sent on SIGTERM", messages.len(), last + 1);
+}
+
 #[test]
 fn realtime_mode_drives_a_task_reports_status_at_10_hz_and_stops_cleanly_on_sigterm() {
     let mut set = Set::start("realtime");

@@ -61,6 +61,9 @@ fn short_lockstep_run_writes_metrics_and_leaves_nothing_behind() {
     assert!(m["force_mean_n"].as_f64().unwrap() > 0.5, "no contact force: {m}");
     for id in ["wrench_x", "circle", "joints_zero"] {
         assert!(m["tasks"][id]["rms_error_norm"].as_f64().unwrap().is_finite(), "{id}: {m}");
+        // Every State up to the end has each task's error, the last ones included (the
+        // combiner sends them with its Status; the launcher waits for them).
+        assert_eq!(m["tasks"][id]["samples"], m["cycles"], "{id}: {m}");
     }
     for f in ["hardware.toml", "wrench_x.toml", "circle.toml", "joints_zero.toml"] {
         assert!(out.join("config").join(f).exists(), "{f}");
@@ -90,6 +93,44 @@ fn the_final_contact_force_is_the_runs_end_not_its_shutdowns() {
     let (fa, fb) = (a["final_contact_force_n"].as_f64().unwrap(), b["final_contact_force_n"].as_f64().unwrap());
     assert!(fa > 0.5, "the tool presses on the plate at 1.5 s: {fa} N");
     assert_eq!(fa.to_bits(), fb.to_bits(), "final contact force {fa} N against {fb} N (simulated {} and {} s)", a["simulated_s"], b["simulated_s"]);
+}
+
+/// Lockstep gives the same figures in any process layout: a process per task, the tasks
+/// in one process (`--colocate-tasks`), the tasks in the combiner's process
+/// (`--colocate-combiner`). Only what depends on wall time may differ (as
+/// tests/tools/compare_metrics.py ignores).
+#[test]
+fn a_lockstep_set_gives_the_same_metrics_in_every_process_layout() {
+    let run = |name: &str, layout: &[&str]| -> serde_json::Value {
+        let d = dir(name);
+        let out = d.join("out");
+        let mut args = vec![surface_tracking(), "--lockstep".into(), "--duration".into(), "1.5".into(), "--record".into(), "off".into(), "--no-plots".into()];
+        args.extend(layout.iter().map(|a| a.to_string()));
+        args.extend(["--out".to_owned(), out.to_str().unwrap().to_owned()]);
+        let mut run = start_run(&d, &args.iter().map(String::as_str).collect::<Vec<_>>());
+        let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
+        assert_eq!(status.code(), Some(0), "{}", stderr_of(&d));
+        let names: Vec<String> = children(&out).into_iter().map(|(n, _)| n).collect();
+        let mut m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+        for wall in ["wall_s", "file", "combiner_cycles", "recording", "simulated_s"] {
+            m.as_object_mut().unwrap().remove(wall);
+        }
+        let _ = std::fs::remove_dir_all(&d);
+        m["children"] = serde_json::json!(names.iter().filter(|n| n.starts_with("task") || *n == "combiner").collect::<Vec<_>>());
+        m
+    };
+    let mut apart = run("layout-apart", &[]);
+    let mut tasks = run("layout-tasks", &["--colocate-tasks"]);
+    let mut hosted = run("layout-hosted", &["--colocate-combiner"]);
+    assert_eq!(apart["children"], serde_json::json!(["task-wrench_x", "task-circle", "task-joints_zero", "combiner"]));
+    assert_eq!(tasks["children"], serde_json::json!(["tasks", "combiner"]));
+    assert_eq!(hosted["children"], serde_json::json!(["combiner"]));
+    for m in [&mut apart, &mut tasks, &mut hosted] {
+        m.as_object_mut().unwrap().remove("children");
+    }
+    assert!(apart["tasks"]["circle"]["samples"].as_u64().unwrap() >= 700, "{apart}");
+    assert_eq!(tasks, apart, "--colocate-tasks changed the figures");
+    assert_eq!(hosted, apart, "--colocate-combiner changed the figures");
 }
 
 #[test]

@@ -308,20 +308,23 @@ fn co_located_tasks_give_the_states_of_a_process_each_bit_for_bit() {
 }
 
 /// `strata task` with several `--config` files refuses, before the network, what cannot
-/// be co-located: an `--id` for all of them, two files of one id, a bad file (named).
+/// be co-located: an `--id` for all of them, two files of one id, a bad file (named); so
+/// does `strata combiner` with the `--task`s it would run beside it.
 #[test]
 fn co_located_tasks_refuse_one_id_for_several_files_and_duplicate_ids() {
     let mut set = Set::start("colocate-refusals");
     let a = set.file("a.toml", "id = \"same\"\npriority = 1\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
     let b = set.file("b.toml", "id = \"same\"\npriority = 2\ntype = \"joint_position\"\ngain = 1.0\n[desired]\nbase = \"initial\"\n");
     let bad = set.file("bad.toml", "id = \"other\"\npriority = 0\n");
-    let cases: [(&str, Vec<&str>, String); 3] = [
-        ("one-id", vec!["--config", &a, "--config", &b, "--id", "x"], "--id names one task, and 2 --config files were given".to_owned()),
-        ("same-id", vec!["--config", &a, "--config", &b], format!("{a} and {b}: both are task 'same'")),
-        ("bad-file", vec!["--config", &a, "--config", &bad], "bad.toml:2: priority".to_owned()),
+    let cases: [(&str, &str, Vec<&str>, String); 5] = [
+        ("one-id", "task", vec!["--config", &a, "--config", &b, "--id", "x"], "--id names one task, and 2 --config files were given".to_owned()),
+        ("same-id", "task", vec!["--config", &a, "--config", &b], format!("{a} and {b}: both are task 'same'")),
+        ("bad-file", "task", vec!["--config", &a, "--config", &bad], "bad.toml:2: priority".to_owned()),
+        ("hosted-same-id", "combiner", vec!["--task", &a, "--task", &b], format!("{a} and {b}: both are task 'same'")),
+        ("hosted-bad-file", "combiner", vec!["--task", &bad], "bad.toml:2: priority".to_owned()),
     ];
-    for (name, args, expected) in cases {
-        let i = set.spawn(name, "task", &args);
+    for (name, role, args, expected) in cases {
+        let i = set.spawn(name, role, &args);
         assert_eq!(set.proc(i).wait_exit(Duration::from_secs(20)), Some(2), "{name}: {}", set.procs[i].log_text());
         let log = set.procs[i].log_text();
         assert!(log.contains(&expected), "{name}: expected «{expected}» in: {log}");

@@ -191,28 +191,25 @@ fn add_task_and_remove_task_change_a_running_lockstep_set() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
-/// `strata run --colocate-tasks`: the set's three tasks in one process (`tasks`), each
-/// still seen and metered as its own; `add-task` starts a process of its own, which
-/// `remove-task` stops; a co-located task cannot be removed alone and says why.
-#[test]
-fn a_co_located_set_adds_and_removes_its_own_tasks_and_refuses_a_co_located_one() {
-    let d = dir("colocated");
+/// A set whose three tasks share a process (`flag`; the process `host`), each still seen
+/// and metered as its own; `add-task` starts a process of its own, which `remove-task`
+/// stops; a co-located task cannot be removed alone and says why (`why`).
+fn a_co_located_set_adds_and_removes_its_own_tasks(test: &str, flag: &str, host: &str, why: &str) {
+    let d = dir(test);
     let out = d.join("out");
     let o = out.to_str().unwrap();
-    let mut run = start_run(
-        &d,
-        &[&repo("deploy/surface_tracking.toml"), "--colocate-tasks", "--lockstep", "--duration", "1000", "--record", "off", "--no-plots", "--out", o],
-    );
+    let mut run =
+        start_run(&d, &[&repo("deploy/surface_tracking.toml"), flag, "--lockstep", "--duration", "1000", "--record", "off", "--no-plots", "--out", o]);
     let at = wait_tasks(&d, 3, 0);
     let names: Vec<String> = children(&out).into_iter().map(|(n, _)| n).collect();
-    assert!(names.contains(&"tasks".to_owned()) && !names.iter().any(|n| n.starts_with("task-")), "children: {names:?}");
+    assert!(names.contains(&host.to_owned()) && !names.iter().any(|n| n.starts_with("task-")), "children: {names:?}");
     let (code, text) = tool(&["add-task", &repo("deploy/tasks/table2_joints.toml"), "--id", "extra", "--run", o]);
     assert_eq!(code, Some(0), "{text}");
     let at = wait_tasks(&d, 4, at);
     assert!(children(&out).iter().any(|(n, _)| n == "task-extra"), "no process of its own for the added task");
     let (code, text) = tool(&["remove-task", "circle", "--run", o]);
     assert_eq!(code, Some(2), "{text}");
-    assert!(text.contains("task 'circle' runs co-located with the set's other tasks"), "{text}");
+    assert!(text.contains(why), "{text}");
     let (code, text) = tool(&["remove-task", "extra", "--run", o]);
     assert_eq!(code, Some(0), "{text}");
     wait_tasks(&d, 3, at);
@@ -222,6 +219,18 @@ fn a_co_located_set_adds_and_removes_its_own_tasks_and_refuses_a_co_located_one(
     }
     assert_eq!(m["tasks_removed"], serde_json::json!(["extra"]));
     let _ = std::fs::remove_dir_all(&d);
+}
+
+/// `strata run --colocate-tasks`: the tasks in one process of their own, `tasks`.
+#[test]
+fn a_co_located_set_adds_and_removes_its_own_tasks_and_refuses_a_co_located_one() {
+    a_co_located_set_adds_and_removes_its_own_tasks("colocated", "--colocate-tasks", "tasks", "task 'circle' runs co-located with the set's other tasks");
+}
+
+/// `strata run --colocate-combiner`: the tasks in the combiner's process.
+#[test]
+fn a_set_in_the_combiners_process_adds_and_removes_its_own_tasks_and_refuses_a_hosted_one() {
+    a_co_located_set_adds_and_removes_its_own_tasks("hosted", "--colocate-combiner", "combiner", "task 'circle' runs in the combiner's process");
 }
 
 #[test]

@@ -36,7 +36,7 @@ __all__ = [
     "SCHEMA_VERSION", "HEADER_LEN", "MAX_BODY_BYTES", "Kind", "ConstraintKind",
     "Matrix", "Pose", "State", "Command", "Contribution", "Constraint", "TaskStatus",
     "Rejection", "Status", "ContactTruth", "ObjectJointTruth", "Truth", "Model",
-    "MESSAGE_TYPES", "DecodeError", "EncodeError", "encode", "decode", "peek_kind",
+    "TaskError", "TaskErrors", "MESSAGE_TYPES", "DecodeError", "EncodeError", "encode", "decode", "peek_kind",
     "from_json", "to_json",
 ]
 
@@ -60,6 +60,7 @@ class Kind(enum.IntEnum):
     Status = 5
     Truth = 6
     Model = 7
+    TaskErrors = 8
 
 
 class ConstraintKind(enum.IntEnum):
@@ -566,9 +567,32 @@ class Model:
     rate_hz: float = _w(_F)
 
 
-#: The seven top-level message types by kind.
+@dataclass
+class TaskError:
+    """One contribution the combiner combined, in a TaskErrors: ``task`` indexes
+    ``TaskErrors.task_ids``."""
+
+    task: int = _w(_U32)
+    priority: int = _w(_U32)
+    state_seq: int = _w(_U64)
+    error_norm: float = _w(_F)
+
+
+@dataclass
+class TaskErrors:
+    """The tasks' error norms as combined (``strata/{robot}/task_errors``)."""
+
+    KIND: ClassVar[Kind] = Kind.TaskErrors
+
+    seq: int = _w(_U64)
+    combiner_id: str = _w(_S)
+    task_ids: List[str] = _w(_Seq(_S))
+    entries: List[TaskError] = _w(_Seq(_Struct(TaskError)))
+
+
+#: The eight top-level message types by kind.
 MESSAGE_TYPES: Dict[Kind, type] = {
-    cls.KIND: cls for cls in (State, Command, Contribution, Constraint, Status, Truth, Model)
+    cls.KIND: cls for cls in (State, Command, Contribution, Constraint, Status, Truth, Model, TaskErrors)
 }
 
 M = TypeVar("M")
@@ -655,14 +679,19 @@ def _default_golden_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "golden"
 
 
+def _snake(name: str) -> str:
+    return "".join("_" + c.lower() if c.isupper() and i else c.lower() for i, c in enumerate(name))
+
+
 def message_type_for_sample(name: str) -> type:
-    """The message type of golden sample ``name``: the part before the first
-    ``_``, e.g. ``constraint_revolute`` → Constraint."""
-    head = name.split("_", 1)[0]
-    for cls in MESSAGE_TYPES.values():
-        if cls.__name__.lower() == head:
-            return cls
-    raise ValueError(f"sample {name!r}: no message type called {head!r}")
+    """The message type of golden sample ``name``: the type's name in snake case,
+    alone or followed by ``_`` and a variant, e.g. ``constraint_revolute`` →
+    Constraint, ``task_errors`` → TaskErrors."""
+    # The longest match: a type's snake name may be a prefix of another's.
+    matches = [cls for cls in MESSAGE_TYPES.values() if name == _snake(cls.__name__) or name.startswith(_snake(cls.__name__) + "_")]
+    if not matches:
+        raise ValueError(f"sample {name!r}: no message type's snake-case name begins it")
+    return max(matches, key=lambda cls: len(cls.__name__))
 
 
 def _encode_samples(out_dir: Path, golden_dir: Path) -> int:

@@ -5,7 +5,7 @@
 
 use std::fmt;
 
-use crate::{Command, Contribution, Matrix};
+use crate::{Command, Contribution, Matrix, TaskErrors};
 
 /// Why a decoded message is structurally unusable. The `Display` text names
 /// the field and the offending value, ready for a log line or a
@@ -43,6 +43,15 @@ pub enum Invalid {
         /// The value found.
         value: f64,
     },
+    /// An index points past the list it indexes.
+    Index {
+        /// Which index, e.g. `"entries[3].task"`.
+        field: String,
+        /// Its value.
+        found: u32,
+        /// The length of the list it indexes.
+        len: usize,
+    },
     /// A size does not fit the wire type (e.g. more than `u32::MAX` rows).
     TooLarge {
         /// Which size.
@@ -68,6 +77,7 @@ impl fmt::Display for Invalid {
                 write!(f, "{field} has {found} numbers, expected {expected}")
             }
             Invalid::NonFinite { field, value } => write!(f, "{field} is {value}"),
+            Invalid::Index { field, found, len } => write!(f, "{field} is {found}, past the end of a list of {len}"),
             Invalid::TooLarge { field, found, max } => {
                 write!(f, "{field} is {found} (at most {max})")
             }
@@ -149,6 +159,26 @@ impl Contribution {
         matrix("a", &self.a)?;
         finite_vec("lambda", &self.lambda)?;
         finite("error_norm", self.error_norm)
+    }
+}
+
+impl TaskErrors {
+    /// Every task id non-empty; every entry's `task` an index into `task_ids`, its
+    /// priority ≥ 1 and its error norm finite.
+    pub fn check(&self) -> Result<(), Invalid> {
+        if self.task_ids.iter().any(String::is_empty) {
+            return Err(Invalid::EmptyTaskId);
+        }
+        for (i, e) in self.entries.iter().enumerate() {
+            if e.task as usize >= self.task_ids.len() {
+                return Err(Invalid::Index { field: format!("entries[{i}].task"), found: e.task, len: self.task_ids.len() });
+            }
+            if e.priority == 0 {
+                return Err(Invalid::ZeroPriority);
+            }
+            finite(&format!("entries[{i}].error_norm"), e.error_norm)?;
+        }
+        Ok(())
     }
 }
 
@@ -249,5 +279,26 @@ mod tests {
         let mut m = Matrix::zeros(6, 7);
         m.data[41] = f64::NAN;
         assert_eq!(m.check().unwrap_err().to_string(), "matrix[5,6] is NaN");
+    }
+
+    #[test]
+    fn task_errors_check() {
+        let entry = |task, priority, error_norm| crate::TaskError { task, priority, state_seq: 3, error_norm };
+        let mut m = TaskErrors {
+            seq: 0,
+            combiner_id: "main".into(),
+            task_ids: vec!["wipe".into(), "posture".into()],
+            entries: vec![entry(0, 1, 0.5), entry(1, 3, 0.0)],
+        };
+        assert_eq!(m.check(), Ok(()));
+        m.entries.push(entry(2, 1, 0.5));
+        assert_eq!(m.check().unwrap_err().to_string(), "entries[2].task is 2, past the end of a list of 2");
+        m.entries[2] = entry(1, 0, 0.5);
+        assert_eq!(m.check(), Err(Invalid::ZeroPriority));
+        m.entries[2] = entry(1, 2, f64::INFINITY);
+        assert_eq!(m.check().unwrap_err().to_string(), "entries[2].error_norm is inf");
+        m.entries.pop();
+        m.task_ids[1].clear();
+        assert_eq!(m.check(), Err(Invalid::EmptyTaskId));
     }
 }

@@ -29,7 +29,8 @@ mod messages;
 pub use check::Invalid;
 pub use codec::{decode, encode, DecodeError, HEADER_LEN, MAX_BODY_BYTES};
 pub use messages::{
-    Command, Constraint, ConstraintKind, ContactTruth, Contribution, Matrix, Model, ObjectJointTruth, Pose, Rejection, State, Status, TaskStatus, Truth,
+    Command, Constraint, ConstraintKind, ContactTruth, Contribution, Matrix, Model, ObjectJointTruth, Pose, Rejection, State, Status, TaskError, TaskErrors,
+    TaskStatus, Truth,
 };
 
 use serde::de::DeserializeOwned;
@@ -64,11 +65,13 @@ pub enum Kind {
     Truth = 6,
     /// [`Model`]: the robot description, served by the hardware node.
     Model = 7,
+    /// [`TaskErrors`]: combiner → observers, the tasks' error norms as combined.
+    TaskErrors = 8,
 }
 
 impl Kind {
     /// Every kind, in discriminant order.
-    pub const ALL: [Kind; 7] = [Kind::State, Kind::Command, Kind::Contribution, Kind::Constraint, Kind::Status, Kind::Truth, Kind::Model];
+    pub const ALL: [Kind; 8] = [Kind::State, Kind::Command, Kind::Contribution, Kind::Constraint, Kind::Status, Kind::Truth, Kind::Model, Kind::TaskErrors];
 
     /// The kind whose header byte is `byte`, if any.
     pub fn from_byte(byte: u8) -> Option<Kind> {
@@ -85,6 +88,7 @@ impl Kind {
             Kind::Status => "Status",
             Kind::Truth => "Truth",
             Kind::Model => "Model",
+            Kind::TaskErrors => "TaskErrors",
         }
     }
 }
@@ -123,6 +127,9 @@ impl Message for Truth {
 impl Message for Model {
     const KIND: Kind = Kind::Model;
 }
+impl Message for TaskErrors {
+    const KIND: Kind = Kind::TaskErrors;
+}
 
 #[cfg(test)]
 mod tests {
@@ -134,7 +141,8 @@ mod tests {
             assert_eq!(Kind::from_byte(k as u8), Some(k));
         }
         assert_eq!(Kind::from_byte(0), None);
-        assert_eq!(Kind::from_byte(8), None);
+        assert_eq!(Kind::from_byte(8), Some(Kind::TaskErrors));
+        assert_eq!(Kind::from_byte(9), None);
         assert_eq!(Kind::Truth.to_string(), "Truth (6)");
     }
 }

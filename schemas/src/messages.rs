@@ -345,6 +345,43 @@ pub struct Status {
     pub rejected: Vec<Rejection>,
 }
 
+/// One contribution the combiner took into a cycle, as it reported its task's error (part
+/// of [`TaskErrors`]).
+#[derive(Serialize, Deserialize, Debug, Clone, Copy, PartialEq)]
+pub struct TaskError {
+    /// The task: an index into [`TaskErrors::task_ids`].
+    pub task: u32,
+    /// The contribution's priority level.
+    pub priority: u32,
+    /// The State the contribution answers.
+    pub state_seq: u64,
+    /// The error norm ‖σ̃_i‖ the task reported with it.
+    pub error_norm: f64,
+}
+
+/// The tasks' error norms as the combiner combined them, published on
+/// `strata/{robot}/task_errors` with every Status (and sooner when many are waiting):
+/// each contribution that entered a cycle, once, in the order combined, since the
+/// message before. A contribution that came too late for its cycle, or that the combiner
+/// refused, is not in it.
+///
+/// One message per Status period instead of every Contribution: an observer that reads
+/// the tasks' errors (the launcher's metrics and plots) is not one more receiver of every
+/// task's sample on the cycle's path (docs/ARCHITECTURE.md §8).
+#[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
+pub struct TaskErrors {
+    /// Counter, increasing by one per message of this combiner.
+    pub seq: u64,
+    /// The id of the combiner's liveliness token.
+    pub combiner_id: String,
+    /// The task ids the entries name, each once.
+    #[serde(deserialize_with = "bounded_vec")]
+    pub task_ids: Vec<String>,
+    /// One per contribution combined, oldest first.
+    #[serde(deserialize_with = "bounded_vec")]
+    pub entries: Vec<TaskError>,
+}
+
 /// The contact wrench on one simulated object (part of [`Truth`]).
 #[derive(Serialize, Deserialize, Debug, Clone, PartialEq)]
 pub struct ContactTruth {

@@ -239,10 +239,12 @@ pub enum Ev {
     Command(CommandMsg),
     Status(Status),
     Contribution(String, Contribution),
+    TaskErrors(strata_schemas::TaskErrors),
     Alive(String, bool),
 }
 
-/// Subscribes to State, Command, Status, every task's contributions and task liveliness.
+/// Subscribes to State, Command, Status, TaskErrors, every task's contributions and task
+/// liveliness.
 pub struct Recorder {
     pub rx: mpsc::Receiver<(Instant, Ev)>,
     _subs: Vec<Subscription>,
@@ -285,6 +287,15 @@ impl Recorder {
             bus.subscribe::<Contribution, _>(&bus.keys().all_tasks(), move |r| {
                 if let (Some(id), Ok(m)) = (keys.task_id_of(&r.key), r.message) {
                     let _ = t.send((Instant::now(), Ev::Contribution(id.to_owned(), m)));
+                }
+            })
+            .unwrap(),
+        );
+        let t = tx.clone();
+        subs.push(
+            bus.subscribe::<strata_schemas::TaskErrors, _>(&bus.keys().task_errors(), move |r| {
+                if let Ok(m) = r.message {
+                    let _ = t.send((Instant::now(), Ev::TaskErrors(m)));
                 }
             })
             .unwrap(),

@@ -94,6 +94,12 @@ impl Keys {
         format!("{}/status", self.root)
     }
 
+    /// `strata/{robot}/task_errors`: combiner → observers, TaskErrors (the tasks' error
+    /// norms as combined, with every Status).
+    pub fn task_errors(&self) -> String {
+        format!("{}/task_errors", self.root)
+    }
+
     /// `strata/{robot}/truth`: simulator ground truth, Truth.
     pub fn truth(&self) -> String {
         format!("{}/truth", self.root)
@@ -161,6 +167,7 @@ mod tests {
         assert_eq!(k.task("wrench_x"), "strata/lwr/tasks/wrench_x");
         assert_eq!(k.constraint("door"), "strata/lwr/constraint/door");
         assert_eq!(k.status(), "strata/lwr/status");
+        assert_eq!(k.task_errors(), "strata/lwr/task_errors");
         assert_eq!(k.truth(), "strata/lwr/truth");
         assert_eq!(k.model(), "strata/lwr/model");
         assert_eq!(k.alive(Role::Task, "a"), "strata/lwr/alive/task/a");

@@ -60,7 +60,7 @@ use nalgebra::DVector;
 use std::collections::BTreeMap;
 use strata_core::hierarchy::{integrate, projected_ranks, LimitHandling, LimitState, StackError, MAX_MAGNITUDE};
 use strata_core::{solve, stack_levels, HierarchyOptions, JointLimits, Method, TaskRows};
-use strata_schemas::{Command, Contribution, Invalid, State, Status, TaskStatus};
+use strata_schemas::{Command, Contribution, Invalid, State, Status, TaskError, TaskErrors, TaskStatus};
 
 /// Settings of the combination.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -184,6 +184,11 @@ struct Entry {
     /// Missed a cycle: not waited for until it answers the newest State again (a task
     /// on a slower path answers older ones, and is never waited for).
     late: bool,
+    /// The State seq of its newest contribution in the error log (each goes in once,
+    /// however many cycles it stands in for).
+    logged: Option<u64>,
+    /// Its index in the error log's task ids, once it has an entry there.
+    log_index: Option<u32>,
 }
 
 impl Entry {
@@ -234,7 +239,13 @@ pub struct Combiner {
     /// Cycles whose q_v the energy bound changed, and of those how many kept level 1.
     energy_capped: u64,
     energy_capped_kept: u64,
+    /// The contributions combined since the last [`Combiner::take_task_errors`].
+    error_log: TaskErrors,
 }
+
+/// How many error-log entries make the node publish TaskErrors from the cycle instead of
+/// waiting for the next Status (64 tasks at 500 Hz fill it in 128 ms).
+pub const TASK_ERRORS_FLUSH: usize = 4096;
 
 /// The most ticks one Command integrates q_v over, when States were skipped (the hardware
 /// coasts for at most its watchdog, 5 ticks by default, then holds and says so).
@@ -250,7 +261,7 @@ fn category(e: &Invalid) -> &'static str {
         Invalid::EmptyTaskId => "malformed",
         Invalid::ZeroPriority => "priority 0",
         Invalid::NonFinite { .. } => "non-finite",
-        Invalid::Shape { .. } | Invalid::Length { .. } | Invalid::TooLarge { .. } => "shape",
+        Invalid::Shape { .. } | Invalid::Length { .. } | Invalid::TooLarge { .. } | Invalid::Index { .. } => "shape",
     }
 }
 
@@ -280,6 +291,7 @@ impl Combiner {
             stiffness: Vec::new(),
             energy_capped: 0,
             energy_capped_kept: 0,
+            error_log: TaskErrors { seq: 0, combiner_id: "main".to_owned(), task_ids: Vec::new(), entries: Vec::new() },
         }
     }
 
@@ -300,6 +312,7 @@ impl Combiner {
     /// which every Command carries.
     pub fn with_id(mut self, id: &str) -> Self {
         self.id = id.to_owned();
+        self.error_log.combiner_id = id.to_owned();
         self
     }
 
@@ -719,6 +732,7 @@ impl Combiner {
                 Some((status, rows))
             })
             .unzip();
+        self.log_task_errors(&set);
         // Forget removed tasks no phase needs any more.
         let needed: Vec<String> = self.phases.iter().flat_map(|p| p.set.iter().map(|(id, _)| id.clone())).collect();
         self.tasks.retain(|id, e| !(e.gone && e.left_at + 1000 < k && !needed.contains(id)));
@@ -727,6 +741,50 @@ impl Combiner {
         self.cycles += 1;
         self.q_v = Some(next.clone());
         Ok(Combined { command: Command { seq: k, q_v: next, qdot_v, combiner_id: self.id.clone() }, live, joined, left, phases: solved, missed })
+    }
+
+    /// Each live task's contribution in this cycle into the error log, unless it is there
+    /// already (it stands in for a later State).
+    fn log_task_errors(&mut self, set: &SetKey) {
+        let log = &mut self.error_log;
+        for (id, _) in set {
+            let Some(entry) = self.tasks.get_mut(id) else { continue };
+            let Some(c) = &entry.latest else { continue };
+            if entry.logged.is_some_and(|seq| c.state_seq <= seq) {
+                continue;
+            }
+            // Looked up once per message; an entry made afresh (the task came back, the
+            // hardware started over) finds its id there again.
+            let task = *entry.log_index.get_or_insert_with(|| match log.task_ids.iter().position(|t| t == id) {
+                Some(i) => i as u32,
+                None => {
+                    log.task_ids.push(id.clone());
+                    (log.task_ids.len() - 1) as u32
+                }
+            });
+            log.entries
+                .push(TaskError { task, priority: c.priority, state_seq: c.state_seq, error_norm: c.error_norm });
+            entry.logged = Some(c.state_seq);
+        }
+    }
+
+    /// How many contributions wait in the error log.
+    pub fn task_errors_waiting(&self) -> usize {
+        self.error_log.entries.len()
+    }
+
+    /// The contributions combined since the last call, each once, oldest first, as the
+    /// TaskErrors message `seq` (None when there are none); the log starts afresh.
+    pub fn take_task_errors(&mut self, seq: u64) -> Option<TaskErrors> {
+        if self.error_log.entries.is_empty() {
+            return None;
+        }
+        for entry in self.tasks.values_mut() {
+            entry.log_index = None;
+        }
+        let fresh = TaskErrors { seq: 0, combiner_id: self.id.clone(), task_ids: Vec::new(), entries: Vec::with_capacity(self.error_log.entries.capacity()) };
+        let log = std::mem::replace(&mut self.error_log, fresh);
+        Some(TaskErrors { seq, ..log })
     }
 
     /// Diagnostics: the tasks of the latest cycle and the refusals so far (per task and

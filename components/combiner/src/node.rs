@@ -17,16 +17,19 @@
 //! while it waits) is answered again with the same Command ([`strata_runtime::Answered`]);
 //! an older one is a hardware that started over, combined anew.
 //!
-//! Status goes out on `strata/{robot}/status` at `--status-hz` (default 20) of wall time.
+//! Status goes out on `strata/{robot}/status` at `--status-hz` (default 20) of wall time,
+//! and with it the contributions combined since the one before on
+//! `strata/{robot}/task_errors` (sooner, after a cycle's Command, once
+//! [`TASK_ERRORS_FLUSH`] wait; the last ones as the node ends).
 //! Refused contributions are logged once per task and category, then summed up in at most
 //! one line a second ([`strata_runtime::RateLimitedLog`]).
 
-use crate::machine::{Combiner, Config};
+use crate::machine::{Combiner, Config, TASK_ERRORS_FLUSH};
 use std::time::{Duration, Instant};
 use strata_bus::{Liveliness, Publisher, Role};
 use strata_core::{LimitHandling, Method, RobotModel};
 use strata_runtime::{stop_flag, Answered, BusArgs, Exit, NodeShell, Older, Problem, RateLimitedLog};
-use strata_schemas::{Command, Contribution, State, Status};
+use strata_schemas::{Command, Contribution, State, Status, TaskErrors};
 
 /// The defaults of the options a deploy file's `[combiner]` may set (the machine's
 /// [`Config::default`] is made of the same constants).
@@ -98,6 +101,14 @@ pub struct Args {
     /// How long to wait for the hardware's Model (s).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
     pub model_timeout: f64,
+    /// Run this subtask (a task config file, as `strata task --config`) in this process,
+    /// beside the combiner: repeatable. Each is still its own task on the bus (its own key,
+    /// liveliness token and State subscription; `--lockstep` and `--model-timeout` apply
+    /// to it too), and in the clear they share the combiner's zenoh session, so their
+    /// contributions reach it inside the process instead of over a link. With `--certs`
+    /// each opens its own session with its own certificate.
+    #[arg(long, value_name = "FILE")]
+    pub task: Vec<std::path::PathBuf>,
 }
 
 fn ns(d: Duration) -> u64 {
@@ -143,16 +154,56 @@ pub fn check_settings(
     Ok((method, limits))
 }
 
-/// Runs the node until SIGINT/SIGTERM.
-pub fn run(args: Args) -> Result<(), Exit> {
-    let (method, limits) = check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
+/// What `run` refuses in its options before it touches the network.
+pub fn check_args(args: &Args) -> Result<(), Exit> {
+    check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
         .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
     if let Some(e) = args.max_spring_energy_j {
         strata_core::energy::check_max_spring_energy(e).map_err(|r| Exit::Input(format!("--max-spring-energy-j: {r}")))?;
     }
-    strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
+    strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))
+}
+
+/// Runs the node until SIGINT/SIGTERM, with the `--task`s beside it.
+pub fn run(args: Args) -> Result<(), Exit> {
+    check_args(&args)?;
+    if !args.task.is_empty() {
+        return run_with_tasks(args);
+    }
     let stop = stop_flag()?;
     let bus = args.bus.open_as(&strata_security::Identity::Combiner)?;
+    run_on(bus, true, args, stop)
+}
+
+/// The combiner and its `--task`s in this process: the tasks as `strata task` runs
+/// co-located ones, the combiner beside them on their session (in the clear) or its own.
+fn run_with_tasks(mut args: Args) -> Result<(), Exit> {
+    let tasks = strata_task::node::Args {
+        bus: args.bus.clone(),
+        config: std::mem::take(&mut args.task),
+        id: None,
+        model_timeout: args.model_timeout,
+        lockstep: args.lockstep,
+        constraint_max_age: strata_task::node::DEFAULT_CONSTRAINT_MAX_AGE,
+        constraint_wait: strata_task::node::DEFAULT_CONSTRAINT_WAIT_S,
+    };
+    strata_task::node::run_with(
+        tasks,
+        Some(Box::new(move |shared, stop| match shared {
+            Some(bus) => run_on(bus, false, args, stop),
+            None => {
+                let bus = args.bus.open_as(&strata_security::Identity::Combiner)?;
+                run_on(bus, true, args, stop)
+            }
+        })),
+    )
+}
+
+/// Runs the node on `bus` until `stop`; `owns_session`: ending it closes the session (not
+/// when other nodes of the process share it).
+pub fn run_on(bus: strata_bus::Bus, owns_session: bool, args: Args, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<(), Exit> {
+    let (method, limits) = check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
+        .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
     let model_msg = strata_runtime::wait_for_model_as(&bus, &format!("strata combiner {}", args.id), args.model_timeout, &stop)?;
     let model = RobotModel::from_urdf_str(&model_msg.urdf, Some(&model_msg.base_link), Some(&model_msg.tool_link))
         .map_err(|e| Exit::Failure(format!("the hardware's URDF: {e}")))?;
@@ -188,6 +239,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let responder = Responder {
         machine,
         commands: bus.publisher_for::<Command>(&bus.keys().command(), args.lockstep)?,
+        task_errors: bus.publisher_for::<TaskErrors>(&bus.keys().task_errors(), args.lockstep)?,
+        task_errors_seq: 0,
         lockstep: args.lockstep,
         expect: args.expect.clone(),
         wait,
@@ -200,7 +253,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         refusals: RateLimitedLog::new("strata combiner", "refused contributions"),
     };
     let n = model.dof();
-    let mut shell = NodeShell::new(bus, stop, responder);
+    let mut shell = if owns_session { NodeShell::new(bus, stop, responder) } else { NodeShell::sharing(bus, stop, responder) };
     shell.watch_alive(Some(Role::Task), |r, l| r.alive(l))?;
     let keys = shell.keys().clone();
     let limit_keys = keys.clone();
@@ -250,32 +303,36 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let status_period = Duration::from_secs_f64(1.0 / args.status_hz);
     let mut next_status = Instant::now();
     let mut status_seq = 0u64;
-    let mut combiner = shell.run_until_stopped(|c| {
-        c.combine_if_due()?;
-        let now = Instant::now();
-        c.refusals.flush(now);
-        if now >= next_status {
-            let mut status = c.machine.status(status_seq);
-            status.latency_ns = c.latency_ns;
-            status.compute_ns = c.compute_ns;
-            status.deadline_misses += c.skipped;
-            statuses.put(&status)?;
-            status_seq += 1;
-            next_status += status_period;
-            if next_status < now {
-                next_status = now + status_period;
+    let mut combiner = shell.run_until_stopped_then(
+        |c| {
+            c.combine_if_due()?;
+            let now = Instant::now();
+            c.refusals.flush(now);
+            if now >= next_status {
+                let mut status = c.machine.status(status_seq);
+                status.latency_ns = c.latency_ns;
+                status.compute_ns = c.compute_ns;
+                status.deadline_misses += c.skipped;
+                statuses.put(&status)?;
+                c.publish_task_errors()?;
+                status_seq += 1;
+                next_status += status_period;
+                if next_status < now {
+                    next_status = now + status_period;
+                }
             }
-        }
-        let wake = match (&c.pending, c.last_arrival) {
-            (Some((_, arrived)), _) if *arrived + wait > now => *arrived + wait,
-            // Past its wait and still pending: the first State, waiting for every
-            // `--expect`ed task; look again in a millisecond.
-            (Some(_), _) => now + Duration::from_millis(1),
-            (None, Some(last)) if now.duration_since(last) < 10 * tick => (last + tick + wait).max(now + tick / 4),
-            (None, _) => now + Duration::from_millis(10),
-        };
-        Ok(wake.min(next_status))
-    })?;
+            let wake = match (&c.pending, c.last_arrival) {
+                (Some((_, arrived)), _) if *arrived + wait > now => *arrived + wait,
+                // Past its wait and still pending: the first State, waiting for every
+                // `--expect`ed task; look again in a millisecond.
+                (Some(_), _) => now + Duration::from_millis(1),
+                (None, Some(last)) if now.duration_since(last) < 10 * tick => (last + tick + wait).max(now + tick / 4),
+                (None, _) => now + Duration::from_millis(10),
+            };
+            Ok(wake.min(next_status))
+        },
+        |c| c.publish_task_errors(),
+    )?;
     combiner.refusals.finish(Instant::now());
     let cycles = combiner.machine.status(0).cycles;
     eprintln!("strata combiner {}: stopped after {cycles} cycles", args.id);
@@ -291,6 +348,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
 struct Responder {
     machine: Combiner,
     commands: Publisher<Command>,
+    task_errors: Publisher<TaskErrors>,
+    task_errors_seq: u64,
     lockstep: bool,
     expect: Vec<String>,
     /// How long after its arrival a State is combined at the latest.
@@ -310,6 +369,13 @@ struct Responder {
 }
 
 impl Responder {
+    /// The contributions combined since the last TaskErrors, if any.
+    fn publish_task_errors(&mut self) -> Result<(), Exit> {
+        let Some(log) = self.machine.take_task_errors(self.task_errors_seq) else { return Ok(()) };
+        self.task_errors_seq += 1;
+        self.task_errors.put(&log).map_err(Exit::from)
+    }
+
     fn state(&mut self, state: Box<State>, arrived: Instant) -> Result<(), Exit> {
         self.last_arrival = Some(arrived);
         for refusal in self.machine.state_arrived(state.seq) {
@@ -373,7 +439,11 @@ impl Responder {
                     eprintln!("strata combiner: task {id} left at State {}", state.seq);
                 }
                 self.answered.record(state.seq, cycle.command);
-                sent.map_err(Exit::from)
+                sent?;
+                if self.machine.task_errors_waiting() >= TASK_ERRORS_FLUSH {
+                    self.publish_task_errors()?;
+                }
+                Ok(())
             }
             Err(e) => {
                 eprintln!("strata combiner: refused {e}");

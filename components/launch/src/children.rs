@@ -79,6 +79,9 @@ pub struct Launch {
     /// `strata run --colocate-tasks`: the set's tasks run in one `strata task` process
     /// ([`COLOCATED_TASKS`]) instead of one process each.
     pub colocate_tasks: bool,
+    /// `strata run --colocate-combiner`: the set's tasks run inside the combiner's process
+    /// (`strata combiner --task …`).
+    pub colocate_combiner: bool,
 }
 
 /// The child name of the process that runs a set's tasks co-located
@@ -121,9 +124,9 @@ pub fn task_spec(launch: &Launch, id: &str, config: &Path, joining: Joining) -> 
 }
 
 /// Whether `strata run` puts the tasks of `set` in one process: asked for, and more than
-/// one task to share it.
+/// one task to share it (or, in the combiner's process, any task).
 pub fn colocates(launch: &Launch, set: &Deploy) -> bool {
-    launch.colocate_tasks && set.tasks.len() > 1
+    (launch.colocate_tasks && set.tasks.len() > 1) || (launch.colocate_combiner && !set.tasks.is_empty())
 }
 
 /// One `strata task` process for the tasks of `configs` (several: co-located), named
@@ -179,7 +182,10 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     sim.extend(launch.scheduling.iter().cloned());
     let mut specs = vec![ChildSpec { name: name.into(), role: ChildRole::Hardware, args: sim }];
     let task_configs: Vec<PathBuf> = set.tasks.iter().map(|t| config_dir.join(format!("{}.toml", t.id))).collect();
-    if colocates(launch, set) {
+    let hosted = launch.colocate_combiner && !set.tasks.is_empty();
+    if hosted {
+        // In the combiner's process, below.
+    } else if colocates(launch, set) {
         specs.push(task_process(launch, &task_configs.iter().map(PathBuf::as_path).collect::<Vec<_>>(), None, Joining::AtStart));
     } else {
         for (t, config) in set.tasks.iter().zip(&task_configs) {
@@ -224,6 +230,11 @@ pub fn specs(set: &Deploy, config_dir: &Path, launch: &Launch) -> Vec<ChildSpec>
     // join one by one, each with a blend, while the first ones act alone.
     for t in &set.tasks {
         comb.extend(["--expect".to_owned(), t.id.clone()]);
+    }
+    if hosted {
+        for config in &task_configs {
+            comb.extend(["--task".to_owned(), config.display().to_string()]);
+        }
     }
     comb.extend(launch.scheduling.iter().cloned());
     specs.push(ChildSpec { name: "combiner".into(), role: ChildRole::Combiner, args: comb });
@@ -381,6 +392,7 @@ mod tests {
             scheduling: vec!["--cpus".into(), "1".into()],
             security: Vec::new(),
             colocate_tasks: false,
+            colocate_combiner: false,
         }
     }
 
@@ -476,6 +488,21 @@ mod tests {
             format!("task {ep} --connect tcp/127.0.0.1:2 --connect tcp/127.0.0.1:3 --config c/a.toml --config c/b.toml --lockstep --cpus 1")
         );
         assert!(line(&s[3]).ends_with("--expect a --expect b --cpus 1"), "{}", line(&s[3]));
+    }
+
+    /// `--colocate-combiner`: no task process; the combiner runs every task of the set
+    /// (`--task` each), still expecting each, and the estimator keeps its own process.
+    #[test]
+    fn the_combiner_hosts_the_sets_tasks() {
+        let mut l = launch(true, true);
+        l.colocate_combiner = true;
+        let s = specs(&set(), Path::new("c"), &l);
+        let names: Vec<_> = s.iter().map(|c| (c.name.as_str(), c.role)).collect();
+        assert_eq!(names, [("lwr-sim", ChildRole::Hardware), ("estimator", ChildRole::Estimator), ("combiner", ChildRole::Combiner)]);
+        assert!(line(&s[2]).ends_with("--expect a --expect b --task c/a.toml --task c/b.toml --cpus 1"), "{}", line(&s[2]));
+        let mut one = set();
+        one.tasks.truncate(1);
+        assert!(colocates(&l, &one), "one task in the combiner's process is co-located too");
     }
 
     /// A set of one task has nothing to co-locate: its process keeps its usual name.

@@ -82,7 +82,15 @@ pub(crate) fn run_points(points: &[Point], duration: Option<f64>, jobs: usize, f
             let p = &points[next];
             let _ = std::fs::create_dir_all(&p.out);
             let mut cmd = Command::new(&exe);
-            cmd.arg("run").arg(&p.file).arg("--lockstep").arg("--out").arg(&p.out).args(["--record", "off"]);
+            // Lockstep gives the same figures whatever the processes; the tasks in the
+            // combiner's process make it the fastest (README, cost per cycle).
+            cmd.arg("run")
+                .arg(&p.file)
+                .arg("--lockstep")
+                .arg("--colocate-combiner")
+                .arg("--out")
+                .arg(&p.out)
+                .args(["--record", "off"]);
             if let Some(d) = duration {
                 cmd.arg("--duration").arg(d.to_string());
             }

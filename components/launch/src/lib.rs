@@ -124,6 +124,13 @@ pub struct Args {
     /// to stop one of them; `strata add-task` still starts a process of its own.
     #[arg(long)]
     pub colocate_tasks: bool,
+    /// Run the set's tasks inside the combiner's process (`strata combiner --task …`;
+    /// each still its own task on the bus, on the combiner's zenoh session): their
+    /// contributions reach the combiner without a hop over a link, the fastest lockstep
+    /// on a host with few cores (README, cost per cycle). `strata remove-task` then refuses
+    /// to stop one of them; `strata add-task` still starts a process of its own.
+    #[arg(long)]
+    pub colocate_combiner: bool,
     /// Show the set to ROS 2 as well: start `strata ros2` (/joint_states, /tf, /wrench,
     /// /robot_description, /diagnostics over rmw_zenoh, docs/ROS2.md) with the set's
     /// `[ros2]` section, or domain 0 and node `strata` when it has none.
@@ -306,11 +313,13 @@ pub fn run(args: Args) -> Result<(), Exit> {
     if !(duration.is_finite() && duration > 0.0) {
         return Err(Exit::Input(format!("--duration: expected a positive number of seconds, found {duration}")));
     }
-    if args.colocate_tasks && set.placement.is_some() {
-        return Err(Exit::Input(format!(
-            "--colocate-tasks: {} places its components on several hosts ([placement]); co-located tasks run on one host, so run this set with a process per task",
-            args.file.display()
-        )));
+    for (asked, option) in [(args.colocate_tasks, "--colocate-tasks"), (args.colocate_combiner, "--colocate-combiner")] {
+        if asked && set.placement.is_some() {
+            return Err(Exit::Input(format!(
+                "{option}: {} places its components on several hosts ([placement]); co-located tasks run on one host, so run this set with a process per task",
+                args.file.display()
+            )));
+        }
     }
     let site = Site::of(&args, &set)?;
     let out = default_out(&set.name);
@@ -376,6 +385,7 @@ fn start_router(run: &Run, listen: &str, security: &[String], children: &mut Vec
         security: security.to_vec(),
         franka: None,
         colocate_tasks: false,
+        colocate_combiner: false,
     };
     children.push(Child::spawn(&run.exe, &children::router_spec(&launch), &run.logs)?);
     children::write_children(&run.out, children);
@@ -639,6 +649,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         security,
         franka: run.franka.map(|f| (f.address.clone(), f.simulated)),
         colocate_tasks: args.colocate_tasks,
+        colocate_combiner: args.colocate_combiner,
     };
     let specs: Vec<children::ChildSpec> = children::specs(set, &run.config_dir, &launch).into_iter().filter(|s| placed_here(run, s)).collect();
     if set.placement.as_ref().is_some_and(|p| !run.site.here(&p.hardware)) {
@@ -783,6 +794,9 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
             }
         }
     };
+    if matches!(code, Ending::Completed) {
+        wait_for_the_last_task_errors(&monitor);
+    }
     // Requests that came too late are answered, not left to time out.
     drop(control_services);
     while let Ok(request) = control_rx.try_recv() {
@@ -796,6 +810,26 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     let recording = recorder.map(|r| r.finish());
     (outcome, code, Some(Collected { collectors, estimator_exits, changes, recording }))
 }
+
+/// The combiner sends the tasks' errors with its Status (TaskErrors, a few times a
+/// second): before the set is stopped, wait for those of the run's last State, so that
+/// metrics.json and the plots hold the whole run, not what came before the last Status.
+/// At most [`LAST_ERRORS_WAIT`]; not at all in a run without tasks.
+fn wait_for_the_last_task_errors(monitor: &Mutex<Monitor>) {
+    let started = Instant::now();
+    loop {
+        let m = monitor.lock().unwrap();
+        let Some(end) = m.end_seq.filter(|_| !m.ever_alive.is_empty()) else { return };
+        if m.newest_error_seq().is_some_and(|newest| newest >= end) || started.elapsed() >= LAST_ERRORS_WAIT {
+            return;
+        }
+        drop(m);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// The longest wait for the combiner's last TaskErrors: its Status comes at 10 Hz at least.
+const LAST_ERRORS_WAIT: Duration = Duration::from_secs(1);
 
 /// Asks the hardware for its Model (a queryable, so the recording's subscription does not
 /// see it) and records the answer on its key; a missing answer is reported, not fatal.
@@ -840,6 +874,9 @@ fn control_request(request: control::Request, run: &Run, launch: &Launch, childr
         control::Request::Remove { id, reply } => {
             let colocated = children::colocates(launch, run.set) && run.set.tasks.iter().any(|t| t.id == id);
             let result = match running(children, &format!("task-{id}")) {
+                None if colocated && launch.colocate_combiner => Err(format!(
+                    "remove-task: task '{id}' runs in the combiner's process (--colocate-combiner), which cannot stop it alone; run the set without --colocate-combiner to remove tasks while it runs"
+                )),
                 None if colocated => Err(format!(
                     "remove-task: task '{id}' runs co-located with the set's other tasks in one process (--colocate-tasks), which cannot stop one of them alone; run the set without --colocate-tasks to remove tasks while it runs"
                 )),

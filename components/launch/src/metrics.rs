@@ -62,7 +62,7 @@ impl Monitor {
         let mut tasks = Map::new();
         for t in &set.tasks {
             let empty = (t.priority, BTreeMap::new());
-            let (priority, samples) = self.contributions.get(&t.id).unwrap_or(&empty);
+            let (priority, samples) = self.errors.get(&t.id).unwrap_or(&empty);
             // A run shorter than settle_s has nothing after settling.
             let over = |from: u64| if from > end { task_rms([]) } else { task_rms(samples.range(from..=end).map(|(_, e)| e)) };
             let (all, n) = over(0);
@@ -71,7 +71,7 @@ impl Monitor {
         }
         // A task the set did not start counts if it held a token (added with `strata
         // add-task`); contributions under ids that never did were refused by the combiner.
-        for (id, (priority, samples)) in &self.contributions {
+        for (id, (priority, samples)) in &self.errors {
             if !tasks.contains_key(id) && self.ever_alive.contains(id) {
                 let (rms, n) = task_rms(samples.values());
                 tasks.insert(id.clone(), json!({"priority": priority, "rms_error_norm": rms, "samples": n, "added": true}));
@@ -174,9 +174,9 @@ mod tests {
         let mut m = Monitor::new(1.0, 0.5, None);
         m.end_seq = Some(3);
         m.settle_seq = Some(2);
-        m.contributions.insert("a".into(), (1, BTreeMap::from([(1, 1.0), (2, 2.0), (3, 2.0), (4, 100.0)])));
-        m.contributions.insert("x".into(), (4, BTreeMap::from([(7, 3.0), (8, 4.0)])));
-        m.contributions.insert("stray".into(), (1, BTreeMap::from([(7, 3.0)])));
+        m.errors.insert("a".into(), (1, BTreeMap::from([(1, 1.0), (2, 2.0), (3, 2.0), (4, 100.0)])));
+        m.errors.insert("x".into(), (4, BTreeMap::from([(7, 3.0), (8, 4.0)])));
+        m.errors.insert("stray".into(), (1, BTreeMap::from([(7, 3.0)])));
         m.ever_alive.insert("x".into());
         let out = m.metrics(&set);
         let a = &out["tasks"]["a"];

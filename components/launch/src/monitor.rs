@@ -1,6 +1,6 @@
 //! What the launcher sees of the bus ([`crate::observe`]): the progress line's time,
 //! cycles, tasks and contact force; the States (run length, settling, refused commands);
-//! the combiner's Status; the task contributions' error norms; the force statistics;
+//! the combiner's Status; the tasks' error norms (its TaskErrors); the force statistics;
 //! whether the hardware applies the Commands it is sent ([`Applying`]). The bus callback
 //! only forwards into [`Monitor`], whose methods do the arithmetic.
 
@@ -8,7 +8,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use strata_bus::{Bus, BusError, Role, Subscription};
-use strata_schemas::{Contribution, State, Status, Truth};
+use strata_schemas::{State, Status, TaskErrors, Truth};
 
 /// The contact force along base x of a Truth: the sum over the scene's objects of the
 /// force on each (the `force_*` metrics, the progress line, first contact).
@@ -100,9 +100,9 @@ impl Applying {
     }
 }
 
-/// Per task: its priority and the error norm of every contribution, by the seq of the
-/// State it answers.
-pub type TaskErrors = BTreeMap<String, (u32, BTreeMap<u64, f64>)>;
+/// Per task: its priority and the error norm of every contribution combined, by the seq of
+/// the State it answers.
+pub type ErrorsByTask = BTreeMap<String, (u32, BTreeMap<u64, f64>)>;
 
 /// What the launcher saw of the bus.
 #[derive(Debug, Default)]
@@ -129,7 +129,8 @@ pub struct Monitor {
     pub settle_seq: Option<u64>,
     /// States with time ≤ duration.
     pub ticks: u64,
-    pub contributions: TaskErrors,
+    /// The combiner's TaskErrors, by task.
+    pub errors: ErrorsByTask,
     /// Tasks the newest Status lists with no freedom (rank after projection 0).
     pub without_freedom: BTreeSet<String>,
     /// Warnings not yet printed: a task that joined (or came to be) with no freedom.
@@ -206,15 +207,24 @@ impl Monitor {
         self.applying.on_command(now);
     }
 
-    pub fn on_contribution(&mut self, c: &Contribution) {
-        // Ids that never held a token take no part (a stray or hostile publisher): kept only
-        // while few, so that made-up ids cannot grow the launcher.
-        if !self.ever_alive.contains(&c.task_id) && !self.contributions.contains_key(&c.task_id) && self.contributions.len() >= MAX_UNTOKENED {
-            return;
+    /// A TaskErrors: each entry's error norm under its task and State seq.
+    pub fn on_task_errors(&mut self, t: &TaskErrors) {
+        for e in &t.entries {
+            let Some(id) = t.task_ids.get(e.task as usize) else { continue };
+            // Ids that never held a token take no part (a stray or hostile publisher): kept
+            // only while few, so that made-up ids cannot grow the launcher.
+            if !self.ever_alive.contains(id) && !self.errors.contains_key(id) && self.errors.len() >= MAX_UNTOKENED {
+                continue;
+            }
+            let by_seq = self.errors.entry(id.clone()).or_insert((e.priority, BTreeMap::new()));
+            by_seq.0 = e.priority;
+            by_seq.1.insert(e.state_seq, e.error_norm);
         }
-        let e = self.contributions.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
-        e.0 = c.priority;
-        e.1.insert(c.state_seq, c.error_norm);
+    }
+
+    /// The newest State seq any task's combined error is known for.
+    pub fn newest_error_seq(&self) -> Option<u64> {
+        self.errors.values().filter_map(|(_, by_seq)| by_seq.last_key_value().map(|(seq, _)| *seq)).max()
     }
 
     pub fn on_alive(&mut self, id: String, alive: bool) {
@@ -248,7 +258,7 @@ impl Monitor {
     }
 }
 
-/// How many task ids' contributions are kept before one is seen holding a token.
+/// How many task ids' errors are kept before one is seen holding a token.
 const MAX_UNTOKENED: usize = 64;
 
 /// Watches the tasks' liveliness for `monitor` (its samples come through

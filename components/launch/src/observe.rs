@@ -1,11 +1,17 @@
-//! The launcher's one view of the set's bus: a single subscription on `strata/{robot}/**`
-//! whose every sample is decoded once, as the message its key carries, and handed to each
-//! collector that reads it (monitor, accuracy, series, door/drawer tracker), its bytes to
-//! the recorder first.
+//! The launcher's one view of the set's bus: every sample is decoded once, as the message
+//! its key carries, and handed to each collector that reads it (monitor, accuracy, series,
+//! door/drawer tracker), its bytes to the recorder first.
 //!
-//! A Contribution or Constraint counts only when the id in it is its key's, as the
-//! combiner and the tasks also require: a publisher cannot speak for another task or
-//! estimator through its own key.
+//! Recording, the launcher subscribes to `strata/{robot}/**` (the recording holds every
+//! message). Not recording, it subscribes only to the keys the collectors read. Neither
+//! way do the collectors read the tasks' Contributions: the tasks' errors come from the
+//! combiner's TaskErrors, a message per Status period. A launcher subscribed to every
+//! Contribution is one more receiver of every task's sample on the cycle's path, which
+//! cost a lockstep cycle 60–80 µs (README, cost per cycle).
+//!
+//! A Constraint counts only when the id in it is its key's, as the tasks also require: a
+//! publisher cannot speak for an estimator through another's key. A TaskErrors counts only
+//! when its own check passes.
 //!
 //! Before, each collector subscribed to each key it reads (a State was decoded three or
 //! four times, one zenoh callback apiece); the launcher's CPU did not change measurably
@@ -15,7 +21,7 @@ use crate::{accuracy::Accuracy, mechanism::Tracker, monitor::Monitor, series::Ru
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 use strata_bus::{Bus, BusError, Keys, Subscription};
-use strata_schemas::{decode, Command, Constraint, Contribution, State, Status, Truth};
+use strata_schemas::{decode, Command, Constraint, State, Status, TaskErrors, Truth};
 
 /// The collectors while the run goes on, each behind its own lock: the launcher's loop
 /// reads the monitor while samples arrive.
@@ -34,9 +40,9 @@ pub enum Topic<'k> {
     Truth,
     Command,
     Status,
-    Contribution {
-        task_id: &'k str,
-    },
+    TaskErrors,
+    /// A task's Contribution: recorded only (the combiner's TaskErrors give the errors).
+    Contribution,
     Constraint {
         estimator_id: &'k str,
     },
@@ -54,20 +60,21 @@ pub enum Observed {
     Truth(Truth),
     Command(Command),
     Status(Status),
-    Contribution(Contribution),
+    TaskErrors(TaskErrors),
     Constraint(Constraint),
 }
 
 impl Observed {
-    /// `payload` as the message of `topic`; None when it is not one, or names another id
-    /// than its key does.
+    /// `payload` as the message of `topic`; None when it is not one, names another id than
+    /// its key does, fails its check (TaskErrors), or is read by no collector.
     pub fn decode(topic: Topic<'_>, payload: &[u8]) -> Option<Observed> {
         Some(match topic {
             Topic::State => Observed::State(decode(payload).ok()?),
             Topic::Truth => Observed::Truth(decode(payload).ok()?),
             Topic::Command => Observed::Command(decode(payload).ok()?),
             Topic::Status => Observed::Status(decode(payload).ok()?),
-            Topic::Contribution { task_id } => Observed::Contribution(decode::<Contribution>(payload).ok().filter(|c| c.task_id == task_id)?),
+            Topic::TaskErrors => Observed::TaskErrors(decode::<TaskErrors>(payload).ok().filter(|t| t.check().is_ok())?),
+            Topic::Contribution => return None,
             Topic::Constraint { estimator_id } => Observed::Constraint(decode::<Constraint>(payload).ok().filter(|c| c.estimator_id == estimator_id)?),
             Topic::Other => return None,
         })
@@ -81,6 +88,7 @@ pub struct Routes {
     truth: String,
     command: String,
     status: String,
+    task_errors: String,
     constraint_prefix: String,
 }
 
@@ -92,6 +100,7 @@ impl Routes {
             truth: keys.truth(),
             command: keys.command(),
             status: keys.status(),
+            task_errors: keys.task_errors(),
             constraint_prefix: keys.constraint(""),
         }
     }
@@ -106,8 +115,10 @@ impl Routes {
             Topic::Command
         } else if key == self.status {
             Topic::Status
-        } else if let Some(task_id) = self.keys.task_id_of(key) {
-            Topic::Contribution { task_id }
+        } else if key == self.task_errors {
+            Topic::TaskErrors
+        } else if self.keys.task_id_of(key).is_some() {
+            Topic::Contribution
         } else if let Some(estimator_id) = key.strip_prefix(&self.constraint_prefix).filter(|id| !id.is_empty() && !id.contains('/')) {
             Topic::Constraint { estimator_id }
         } else {
@@ -143,10 +154,10 @@ impl Collectors {
                 self.series.lock().unwrap().on_command(&c);
             }
             Observed::Status(s) => self.monitor.lock().unwrap().on_status(s),
-            Observed::Contribution(c) => {
-                self.monitor.lock().unwrap().on_contribution(&c);
-                self.accuracy.lock().unwrap().on_contribution(&c);
-                self.series.lock().unwrap().on_contribution(&c);
+            Observed::TaskErrors(t) => {
+                self.monitor.lock().unwrap().on_task_errors(&t);
+                self.accuracy.lock().unwrap().on_task_errors(&t);
+                self.series.lock().unwrap().on_task_errors(&t);
             }
             Observed::Constraint(c) => {
                 if let Some(m) = &self.mechanism {
@@ -157,25 +168,48 @@ impl Collectors {
     }
 }
 
-/// The one subscription: every sample on `strata/{robot}/**` to the recorder (when
-/// recording: its sink, which never blocks), then, decoded, to the collectors; a collector
-/// that fails cannot cost the recording a sample.
+/// The keys the collectors read, when nothing is recorded: the cycle's State and Command,
+/// Truth, Status, TaskErrors and (a door or drawer set) the estimators' Constraints.
+pub fn collected_keys(keys: &Keys, mechanism: bool) -> Vec<String> {
+    let mut collected = vec![keys.state(), keys.truth(), keys.command(), keys.status(), keys.task_errors()];
+    if mechanism {
+        collected.push(keys.constraint("*"));
+    }
+    collected
+}
+
+/// The subscriptions: recording, one on `strata/{robot}/**`, every sample to the recorder
+/// (its sink, which never blocks) and then, decoded, to the collectors (a collector that
+/// fails cannot cost the recording a sample); not recording, one per
+/// [`collected_keys`].
 pub fn subscribe(
     bus: &Bus,
     collectors: &Arc<Collectors>,
     record: Option<impl Fn(&str, Vec<u8>, u64) + Send + Sync + 'static>,
-) -> Result<Subscription, BusError> {
-    let routes = Routes::new(bus.keys());
+) -> Result<Vec<Subscription>, BusError> {
+    let routes = Arc::new(Routes::new(bus.keys()));
+    let Some(record) = record else {
+        return collected_keys(bus.keys(), collectors.mechanism.is_some())
+            .iter()
+            .map(|key| {
+                let (routes, c) = (routes.clone(), collectors.clone());
+                bus.subscribe_raw(key, move |key, payload, _| {
+                    if let Some(m) = Observed::decode(routes.topic(key), &payload) {
+                        c.on_message(m);
+                    }
+                })
+            })
+            .collect();
+    };
     let c = collectors.clone();
-    bus.subscribe_raw(&bus.keys().all(), move |key, payload, log_time| {
+    let all = bus.subscribe_raw(&bus.keys().all(), move |key, payload, log_time| {
         let message = Observed::decode(routes.topic(key), &payload);
-        if let Some(record) = &record {
-            record(key, payload, log_time);
-        }
+        record(key, payload, log_time);
         if let Some(m) = message {
             c.on_message(m);
         }
-    })
+    })?;
+    Ok(vec![all])
 }
 
 #[cfg(test)]
@@ -190,7 +224,8 @@ mod tests {
         assert_eq!(r.topic(&keys.truth()), Topic::Truth);
         assert_eq!(r.topic(&keys.command()), Topic::Command);
         assert_eq!(r.topic(&keys.status()), Topic::Status);
-        assert_eq!(r.topic(&keys.task("wipe")), Topic::Contribution { task_id: "wipe" });
+        assert_eq!(r.topic(&keys.task_errors()), Topic::TaskErrors);
+        assert_eq!(r.topic(&keys.task("wipe")), Topic::Contribution);
         assert_eq!(r.topic(&keys.constraint("door")), Topic::Constraint { estimator_id: "door" });
         assert_eq!(r.topic(&keys.model()), Topic::Other);
         assert_eq!(r.topic(&keys.alive(strata_bus::Role::Task, "wipe")), Topic::Other);
@@ -201,8 +236,8 @@ mod tests {
         assert_eq!(r.topic(&keys.constraint("")), Topic::Other);
     }
 
-    fn contribution(task_id: &str) -> Contribution {
-        Contribution {
+    fn contribution(task_id: &str) -> strata_schemas::Contribution {
+        strata_schemas::Contribution {
             task_id: task_id.into(),
             priority: 1,
             state_seq: 7,
@@ -226,17 +261,27 @@ mod tests {
         }
     }
 
-    /// A Contribution or Constraint counts only under its own id's key; a payload that is
-    /// not the key's message counts nowhere.
+    /// A Constraint counts only under its own id's key, a TaskErrors only when it passes its
+    /// check; a Contribution is for the recording only; a payload that is not the key's
+    /// message counts nowhere.
     #[test]
     fn a_sample_is_its_keys_message_with_its_keys_id_or_nothing() {
-        use strata_schemas::encode;
+        use strata_schemas::{encode, TaskError};
         let keys = Keys::new("lwr");
         let r = Routes::new(&keys);
         let on = |key: &str, payload: &[u8]| Observed::decode(r.topic(key), payload);
         let wipe = encode(&contribution("wipe"));
-        assert_eq!(on(&keys.task("wipe"), &wipe), Some(Observed::Contribution(contribution("wipe"))));
-        assert_eq!(on(&keys.task("hold"), &wipe), None, "another task's key");
+        assert_eq!(on(&keys.task("wipe"), &wipe), None, "the collectors read no Contribution");
+        let errors = TaskErrors {
+            seq: 1,
+            combiner_id: "main".into(),
+            task_ids: vec!["wipe".into()],
+            entries: vec![TaskError { task: 0, priority: 1, state_seq: 7, error_norm: 0.25 }],
+        };
+        assert_eq!(on(&keys.task_errors(), &encode(&errors)), Some(Observed::TaskErrors(errors.clone())));
+        let mut bad = errors;
+        bad.entries[0].task = 1;
+        assert_eq!(on(&keys.task_errors(), &encode(&bad)), None, "an entry naming no task id");
         let door = encode(&constraint("door"));
         assert_eq!(on(&keys.constraint("door"), &door), Some(Observed::Constraint(constraint("door"))));
         assert_eq!(on(&keys.constraint("drawer"), &door), None, "another estimator's key");
@@ -245,5 +290,21 @@ mod tests {
         assert_eq!(on(&keys.command(), &door), None);
         assert_eq!(on(&keys.truth(), b"\x03\x00garbage"), None);
         assert_eq!(on(&format!("{}/x", keys.state()), &wipe), None);
+    }
+
+    /// Not recording, no subscription of the launcher covers a task's key: it would be one
+    /// more receiver of every Contribution.
+    #[test]
+    fn not_recording_the_launcher_subscribes_to_no_tasks_key() {
+        let keys = Keys::new("lwr");
+        for mechanism in [false, true] {
+            let collected = collected_keys(&keys, mechanism);
+            assert!(collected.iter().all(|k| !k.contains("tasks") && !k.contains("**")), "{collected:?}");
+            let r = Routes::new(&keys);
+            let topics: Vec<Topic> = collected.iter().map(|k| r.topic(k)).collect();
+            assert_eq!(topics[..5], [Topic::State, Topic::Truth, Topic::Command, Topic::Status, Topic::TaskErrors]);
+            assert_eq!(collected.len(), if mechanism { 6 } else { 5 }, "{collected:?}");
+        }
+        assert_eq!(collected_keys(&keys, true)[5], "strata/lwr/constraint/*");
     }
 }

@@ -150,6 +150,7 @@ pub fn json_of(payload: &[u8]) -> Option<(Kind, Vec<u8>)> {
         Kind::Status => to_json::<Status>(payload),
         Kind::Truth => to_json::<Truth>(payload),
         Kind::Model => to_json::<Model>(payload),
+        Kind::TaskErrors => to_json::<TaskErrors>(payload),
     }?;
     Some((kind, json))
 }
@@ -247,6 +248,7 @@ fn own_key(kind: Kind) -> &'static str {
         Kind::Model => "model",
         Kind::Command => "command",
         Kind::Status => "status",
+        Kind::TaskErrors => "task_errors",
         // Keyed by their ids; no derived channel takes them.
         Kind::Contribution | Kind::Constraint => "",
     }

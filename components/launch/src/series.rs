@@ -1,17 +1,17 @@
 //! The time series `strata run` keeps for its plots (`DIR/*.png`), from what it sees of
 //! the bus ([`crate::observe`]): contact force (Truth) against σ_d, each task's error norm
-//! (Contribution), ‖q̇_v‖ (Command) and the joint positions against their limits (State).
+//! (the combiner's TaskErrors), ‖q̇_v‖ (Command) and the joint positions against their limits (State).
 
 use crate::plot::{hline, write_png, Chart, Line, SIZE};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use strata_schemas::{Command, Contribution, State, Truth};
+use strata_schemas::{Command, State, TaskErrors, Truth};
 
 /// Every series of one run, in simulated time.
 #[derive(Default)]
 pub struct RunSeries {
     duration_s: f64,
-    /// State seq → time (Commands and Contributions carry only the seq).
+    /// State seq → time (Commands and TaskErrors carry only the seq).
     times: BTreeMap<u64, f64>,
     /// Σ contact normal force along base x (Truth), N.
     pub force: Vec<(f64, f64)>,
@@ -51,11 +51,14 @@ impl RunSeries {
         self.qdot_v.insert(c.seq, c.qdot_v.iter().map(|v| v * v).sum::<f64>().sqrt());
     }
 
-    /// A Contribution: its task's priority and error norm by State seq.
-    pub fn on_contribution(&mut self, c: &Contribution) {
-        let e = self.errors.entry(c.task_id.clone()).or_insert((c.priority, BTreeMap::new()));
-        e.0 = c.priority;
-        e.1.insert(c.state_seq, c.error_norm);
+    /// A TaskErrors: each entry's priority and error norm under its task, by State seq.
+    pub fn on_task_errors(&mut self, t: &TaskErrors) {
+        for e in &t.entries {
+            let Some(id) = t.task_ids.get(e.task as usize) else { continue };
+            let by_seq = self.errors.entry(id.clone()).or_insert((e.priority, BTreeMap::new()));
+            by_seq.0 = e.priority;
+            by_seq.1.insert(e.state_seq, e.error_norm);
+        }
     }
 
     fn timed(&self, by_seq: &BTreeMap<u64, f64>) -> Vec<(f64, f64)> {

@@ -121,7 +121,19 @@ impl<S: Send + 'static> NodeShell<S> {
     /// the stop flag is set; `timed` returns when it is due again. Ends the node cleanly
     /// (see the module docs) and returns its state; or the first failure, of `timed` or of
     /// a callback, after ending the node the same way.
-    pub fn run_until_stopped(self, mut timed: impl FnMut(&mut S) -> Result<Instant, Exit>) -> Result<S, Exit> {
+    pub fn run_until_stopped(self, timed: impl FnMut(&mut S) -> Result<Instant, Exit>) -> Result<S, Exit> {
+        self.run_until_stopped_then(timed, |_| Ok(()))
+    }
+
+    /// [`NodeShell::run_until_stopped`], with `last(state)` run once the inputs are
+    /// undeclared and the answer under way has finished, while the token and the session
+    /// still stand: what the node still has to say (the combiner's last TaskErrors). A
+    /// failure of `last` is logged; the node ends all the same.
+    pub fn run_until_stopped_then(
+        self,
+        mut timed: impl FnMut(&mut S) -> Result<Instant, Exit>,
+        last: impl FnOnce(&mut S) -> Result<(), Exit>,
+    ) -> Result<S, Exit> {
         let ended = loop {
             if self.stop.load(Ordering::SeqCst) {
                 break Ok(());
@@ -138,16 +150,19 @@ impl<S: Send + 'static> NodeShell<S> {
             };
             std::thread::sleep(wake.saturating_duration_since(Instant::now()));
         };
-        let state = self.end();
+        let state = self.end(last);
         ended.map(|()| state)
     }
 
     /// Inputs undeclared; the answer under way finished (the lock) and no other one begun
-    /// (the state taken); then the token withdrawn and the session closed (when this node
-    /// owns it).
-    fn end(mut self) -> S {
+    /// (the state taken); `last` said; then the token withdrawn and the session closed
+    /// (when this node owns it).
+    fn end(mut self, last: impl FnOnce(&mut S) -> Result<(), Exit>) -> S {
         self.inputs.clear();
-        let state = self.shared.lock().expect("node state").state.take().expect("ended once");
+        let mut state = self.shared.lock().expect("node state").state.take().expect("ended once");
+        if let Err(e) = last(&mut state) {
+            eprintln!("strata: ending the node: {e}");
+        }
         drop(self.token.take());
         if !self.owns_session {
             return state;
@@ -280,6 +295,47 @@ mod tests {
             }
         });
         assert_eq!(ended.map(|_| ()), Err(Exit::Failure("Status not sent".into())));
+    }
+
+    #[test]
+    fn the_last_word_is_said_after_the_inputs_are_gone_and_before_the_session_closes() {
+        let bus = lone_bus("runtime-test-last");
+        let (in_key, out_key) = ("strata/runtime-test-last/test/in".to_owned(), "strata/runtime-test-last/test/out".to_owned());
+        let input = bus.publisher::<Command>(&in_key).unwrap();
+        let (tx, rx) = mpsc::channel();
+        let _said = bus.subscribe::<Command, _>(&out_key, move |r| tx.send(r.message.unwrap().seq).unwrap()).unwrap();
+        let out = bus.publisher::<Command>(&out_key).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut shell = NodeShell::new(bus, stop.clone(), (0u64, out));
+        shell
+            .subscribe::<Command, _>(&in_key, |(seen, _), _| {
+                *seen += 1;
+                Ok(())
+            })
+            .unwrap();
+        let done = Arc::new(AtomicBool::new(false));
+        let feeder = feed(input, done.clone());
+        let mut inputs_at_the_end = None;
+        let (seen, _) = shell
+            .run_until_stopped_then(
+                |(seen, _)| {
+                    if *seen >= 3 {
+                        stop.store(true, Ordering::SeqCst);
+                    }
+                    Ok(Instant::now() + Duration::from_millis(5))
+                },
+                |(seen, out)| {
+                    inputs_at_the_end = Some(*seen);
+                    // The feeder goes on: an input still declared would be counted now.
+                    std::thread::sleep(Duration::from_millis(50));
+                    out.put(&command(*seen + 1000)).map_err(Exit::from)
+                },
+            )
+            .expect("a clean stop");
+        done.store(true, Ordering::SeqCst);
+        feeder.join().unwrap();
+        assert_eq!(Some(seen), inputs_at_the_end, "no input after the last word began");
+        assert_eq!(rx.recv_timeout(Duration::from_secs(5)), Ok(seen + 1000), "the last word went out");
     }
 
     #[test]

@@ -64,7 +64,7 @@ fn grants(identity: &Identity, keys: &Keys) -> Vec<(Vec<&'static str>, Vec<Strin
             g.push((vec![QUERYABLE, REPLY], vec![keys.model(), keys.hardware("*")]));
         }
         Identity::Combiner => {
-            g.push((vec![PUT], vec![keys.command(), keys.status()]));
+            g.push((vec![PUT], vec![keys.command(), keys.status(), keys.task_errors()]));
             g.push((vec![SUBSCRIBE], vec![keys.state(), keys.all_tasks()]));
             g.push((vec![TOKEN], vec![keys.alive(Role::Combiner, "*")]));
         }
@@ -192,6 +192,9 @@ mod tests {
             (&Identity::Combiner, PUT, "strata/lwr/command", true),
             (&task, PUT, "strata/lwr/command", false),
             (&Identity::Launcher, PUT, "strata/lwr/command", false),
+            (&Identity::Combiner, PUT, "strata/lwr/task_errors", true),
+            (&task, PUT, "strata/lwr/task_errors", false),
+            (&Identity::Launcher, SUBSCRIBE, "strata/lwr/task_errors", true),
             (&task, PUT, "strata/lwr/tasks/circle", true),
             (&task, PUT, "strata/lwr/tasks/wrench_x", false),
             (&task, TOKEN, "strata/lwr/alive/task/circle", true),

@@ -63,14 +63,19 @@ pub struct Args {
     pub lockstep: bool,
     /// With from_constraint: a Constraint more than N cycles older than the State counts
     /// as stale, and the task falls back to σ_d = 0.
-    #[arg(long, default_value_t = 25, value_name = "N")]
+    #[arg(long, default_value_t = DEFAULT_CONSTRAINT_MAX_AGE, value_name = "N")]
     pub constraint_max_age: u64,
     /// With from_constraint and --lockstep: how long to wait for the Constraint of a State
     /// before falling back to σ_d = 0 (s; at startup, before the estimator was ever
     /// seen, 30 times as long).
-    #[arg(long, default_value_t = 2.0, value_name = "S")]
+    #[arg(long, default_value_t = DEFAULT_CONSTRAINT_WAIT_S, value_name = "S")]
     pub constraint_wait: f64,
 }
+
+/// `--constraint-max-age` unless told otherwise.
+pub const DEFAULT_CONSTRAINT_MAX_AGE: u64 = 25;
+/// `--constraint-wait` unless told otherwise (s).
+pub const DEFAULT_CONSTRAINT_WAIT_S: f64 = 2.0;
 
 /// Where σ_d of a from_constraint task stands.
 #[derive(Debug, Clone, PartialEq)]
@@ -389,6 +394,17 @@ impl Responder {
 /// Runs the task, or the co-located tasks, until SIGINT/SIGTERM. Every file is read
 /// before the network is touched (a syntax error exits 2 naming its file).
 pub fn run(args: Args) -> Result<(), Exit> {
+    run_with(args, None)
+}
+
+/// Another node of this process beside its tasks (the combiner of `strata combiner
+/// --task`), started with them on a thread of its own and stopped with them: given the
+/// tasks' shared session, or None when each opens its own (`--certs`).
+pub type Beside = Box<dyn FnOnce(Option<strata_bus::Bus>, std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<(), Exit> + Send>;
+
+/// [`run`], with `beside` in the same process: the tasks then run as co-located tasks do,
+/// one as well as several.
+pub fn run_with(args: Args, beside: Option<Beside>) -> Result<(), Exit> {
     let raws = args.config.iter().map(|path| config::read(path)).collect::<Result<Vec<_>, _>>()?;
     if let Some(id) = &args.id {
         strata_bus::keys::check_id(id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
@@ -408,12 +424,12 @@ pub fn run(args: Args) -> Result<(), Exit> {
     }
     let stop = stop_flag()?;
     let options = TaskOptions::of(&args);
-    if raws.len() == 1 {
+    if raws.len() == 1 && beside.is_none() {
         let (raw, id) = (raws.into_iter().next().expect("one"), ids.into_iter().next().expect("one"));
         let bus = args.bus.open_as(&strata_security::Identity::Task(id.clone()))?;
         return run_task(bus, Session::Own, raw, &id, options, stop);
     }
-    run_colocated(&args, raws, ids, options, stop)
+    run_colocated(&args, raws, ids, options, stop, beside)
 }
 
 /// The options of `strata task` every co-located task shares.
@@ -458,6 +474,7 @@ fn run_colocated(
     ids: Vec<String>,
     options: TaskOptions,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    beside: Option<Beside>,
 ) -> Result<(), Exit> {
     let secure = args.bus.security.certs.is_some();
     let shared = if secure { None } else { Some(args.bus.open_as(&strata_security::Identity::Task(ids[0].clone()))?) };
@@ -468,6 +485,17 @@ fn run_colocated(
         if secure { "each with its own session and certificate" } else { "sharing one zenoh session" }
     );
     let mut threads = Vec::new();
+    if let Some(beside) = beside {
+        let (bus, stop) = (shared.clone(), stop.clone());
+        let thread = std::thread::Builder::new().name("beside-tasks".into()).spawn(move || {
+            let result = beside(bus, stop.clone());
+            if result.is_err() {
+                stop.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
+            result
+        });
+        threads.push(thread.map_err(|e| Exit::Failure(format!("cannot start a thread: {e}")))?);
+    }
     for (raw, id) in raws.into_iter().zip(ids) {
         let (bus, session) = match &shared {
             Some(bus) => (bus.clone(), Session::Shared),

@@ -7,10 +7,10 @@ use std::f64::consts::FRAC_1_SQRT_2;
 
 use strata_schemas::{
     decode, encode, Command, Constraint, ConstraintKind, ContactTruth, Contribution, DecodeError, Kind, Matrix, Model, ObjectJointTruth, Pose, Rejection,
-    State, Status, TaskStatus, Truth,
+    State, Status, TaskError, TaskErrors, TaskStatus, Truth,
 };
 
-/// Any one of the seven top-level messages.
+/// Any one of the eight top-level messages.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Sample {
     State(State),
@@ -20,6 +20,7 @@ pub enum Sample {
     Status(Status),
     Truth(Truth),
     Model(Model),
+    TaskErrors(TaskErrors),
 }
 
 /// Runs `$body` with `$m` bound to the inner message, whatever its type.
@@ -33,6 +34,7 @@ macro_rules! with_inner {
             Sample::Status($m) => $body,
             Sample::Truth($m) => $body,
             Sample::Model($m) => $body,
+            Sample::TaskErrors($m) => $body,
         }
     };
 }
@@ -47,6 +49,7 @@ impl Sample {
             Sample::Status(_) => Kind::Status,
             Sample::Truth(_) => Kind::Truth,
             Sample::Model(_) => Kind::Model,
+            Sample::TaskErrors(_) => Kind::TaskErrors,
         }
     }
 
@@ -69,6 +72,7 @@ impl Sample {
             Sample::Status(_) => Sample::Status(serde_json::from_str(text)?),
             Sample::Truth(_) => Sample::Truth(serde_json::from_str(text)?),
             Sample::Model(_) => Sample::Model(serde_json::from_str(text)?),
+            Sample::TaskErrors(_) => Sample::TaskErrors(serde_json::from_str(text)?),
         })
     }
 }
@@ -83,6 +87,7 @@ pub fn decode_as(kind: Kind, bytes: &[u8]) -> Result<Sample, DecodeError> {
         Kind::Status => Sample::Status(decode(bytes)?),
         Kind::Truth => Sample::Truth(decode(bytes)?),
         Kind::Model => Sample::Model(decode(bytes)?),
+        Kind::TaskErrors => Sample::TaskErrors(decode(bytes)?),
     })
 }
 
@@ -98,7 +103,8 @@ fn jacobian(n: u32, offset: f64) -> Matrix {
 }
 
 /// Every sample, named as its golden file (`<name>.bin` / `<name>.json`). The
-/// part of the name before the first `_` is the message type in lower case.
+/// name is the message type in snake case (`TaskErrors` → `task_errors`), then
+/// optionally `_` and a variant (`state_initial`).
 pub fn all() -> Vec<(&'static str, Sample)> {
     let tool_pose = Pose { position: [0.45, -0.1, 0.62], orientation: [0.0, 1.0, 0.0, 0.0] };
     let tool_pose_virtual = Pose { position: [0.452, -0.0975, 0.6183], orientation: [0.6, 0.0, -0.8, 0.0] };
@@ -218,6 +224,20 @@ pub fn all() -> Vec<(&'static str, Sample)> {
             "status_idle",
             Sample::Status(Status { seq: 0, cycles: 0, latency_ns: 0, compute_ns: 0, deadline_misses: 0, tasks: vec![], rejected_total: 0, rejected: vec![] }),
         ),
+        (
+            "task_errors",
+            Sample::TaskErrors(TaskErrors {
+                seq: 7,
+                combiner_id: "main".into(),
+                task_ids: vec!["tool-pose".into(), "Türgriff-λ".into()],
+                entries: vec![
+                    TaskError { task: 0, priority: 1, state_seq: 1233, error_norm: 0.004 },
+                    TaskError { task: 1, priority: 2, state_seq: 1233, error_norm: 0.0123 },
+                    TaskError { task: 0, priority: 1, state_seq: 1234, error_norm: -0.0 },
+                ],
+            }),
+        ),
+        ("task_errors_idle", Sample::TaskErrors(TaskErrors { seq: 0, combiner_id: String::new(), task_ids: vec![], entries: vec![] })),
         (
             "truth",
             Sample::Truth(Truth {
