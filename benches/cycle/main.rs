@@ -6,7 +6,7 @@
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
 //! [--no-probe] [--trace-misses N] [--platform-only S] [--goals] [--transport T]
-//! [--colocate no|yes|both] [--ring-only S]`
+//! [--colocate no|yes|combiner|both|all] [--ring-only S]`
 //!
 //! `--goals`: the realtime goals of a 4-task set — p99 State → Command ≤ 600 µs and no
 //! deadline miss in 60 s at 500 Hz, realtime, mesh, with `--rt-compare`/`--cpus` as given —
@@ -28,10 +28,13 @@
 //! over `quic/` on every link, the set's access control at every node — and `both` runs
 //! every set over tcp and then over quic in the same invocation, to compare the two. The
 //! baseline round trip is measured over each transport given.
-//! `--colocate no|yes|both` (default no): `yes` runs a set's tasks in one `strata task`
-//! process with a `--config` each (what `strata run --colocate-tasks` does), `both` runs
-//! every set with a process per task and then co-located; the task CPU column is then per
-//! task (the task processes' CPU divided by the task count).
+//! `--colocate no|yes|combiner|both|all` (default no): `yes` runs a set's tasks in one
+//! `strata task` process with a `--config` each (what `strata run --colocate-tasks` does),
+//! `combiner` in the combiner's process with a `--task` each (`strata run
+//! --colocate-combiner`; the tasks then start anew with the combiner in every mode), `both`
+//! runs every set with a process per task and then co-located, `all` all three; the task
+//! CPU column is then per task (the task processes' CPU divided by the task count; in the
+//! combiner's process it is the combiner's).
 //!
 //! Cycle latency is measured **at an observer**: this process subscribes to State and
 //! Command through the same router and takes, per seq, arrival(Command k) − arrival(State k).
@@ -42,7 +45,9 @@
 //!
 //! Beside every run (see `platform.rs`): a stall probe per CPU, which tells the machine's
 //! own stalls from the software's misses, and each role's CPU time and context switches
-//! per cycle. `STRATA_BENCH_BIN=PATH` runs the sets with another build of `strata`, for
+//! per cycle. A miss outside every stall is then put down to the hardware when it put that
+//! State over 1.5 ticks after the one before (by its own clock, `State.sent_ns`: its tick
+//! was late, however fast the answer), else to a late answer. `STRATA_BENCH_BIN=PATH` runs the sets with another build of `strata`, for
 //! an A/B comparison on the same machine at (nearly) the same time.
 //!
 //! Every process is a guard that is killed and reaped on drop, also on panic.
@@ -88,7 +93,7 @@ struct Opts {
     transports: Vec<bool>,
     /// How the tasks run: `false` a process each, `true` co-located in one process
     /// (`strata task --config A --config B …`).
-    colocated: Vec<bool>,
+    colocated: Vec<Layout>,
 }
 
 fn parse_opts() -> Opts {
@@ -107,7 +112,7 @@ fn parse_opts() -> Opts {
         ring_only: None,
         goals: false,
         transports: vec![false],
-        colocated: vec![false],
+        colocated: vec![Layout::Apart],
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -167,7 +172,14 @@ fn parse_opts() -> Opts {
                 i += 1;
             }
             "--colocate" => {
-                o.colocated = one_or_both("--colocate", &next(i), ["no", "yes"]);
+                o.colocated = match next(i).as_str() {
+                    "no" => vec![Layout::Apart],
+                    "yes" => vec![Layout::Tasks],
+                    "combiner" => vec![Layout::Combiner],
+                    "both" => vec![Layout::Apart, Layout::Tasks],
+                    "all" => vec![Layout::Apart, Layout::Tasks, Layout::Combiner],
+                    other => panic!("--colocate no|yes|combiner|both|all, not {other}"),
+                };
                 i += 1;
             }
             "--bench" => {} // added by cargo bench
@@ -330,6 +342,16 @@ impl Observer {
     fn drain(&self) {
         while self.rx.try_recv().is_ok() {}
     }
+
+    /// Reads events until a Status lists `n` tasks (true) or `deadline` passes (false).
+    fn drain_until_status_lists(&self, n: usize, deadline: Instant) -> bool {
+        while let Ok(ev) = self.rx.recv_timeout(deadline.saturating_duration_since(Instant::now())) {
+            if matches!(&ev, Ev::Status(s, _) if s.tasks.len() >= n) {
+                return true;
+            }
+        }
+        false
+    }
 }
 
 #[derive(Default, Clone)]
@@ -360,6 +382,9 @@ struct RunResult {
     steal_ms: f64,
     /// Observer misses whose cycle overlaps a platform stall.
     obs_miss_in_stall: usize,
+    /// Of the other observer misses: those whose State the hardware itself put late (over
+    /// 1.5 ticks after the one before, by its own clock), and the rest (a late answer).
+    obs_miss_hardware_late: usize,
     /// Fraction of all cycles of the window that overlap a platform stall.
     cycles_in_stall: f64,
     /// CPU µs and context switches per cycle: router, hardware, combiner, mean task.
@@ -388,6 +413,7 @@ fn run_mode(
     alive: &mpsc::Receiver<(String, bool)>,
     rt: &[&str],
     mesh: Option<&(String, String)>,
+    hosted: Option<&[String]>,
 ) -> RunResult {
     let tag = format!("{}-{}{}{}", n_tasks, rate as u64, if lockstep { "-ls" } else { "" }, if rt.is_empty() { "" } else { "-rt" });
     let sim_file = set.file(&format!("lwr-sim-{tag}.toml"), &format!("q0 = {}\n[controller]\nrate_hz = {rate:?}\n", list(&Q0)));
@@ -400,8 +426,9 @@ fn run_mode(
         sim_args.extend(["--listen", hw.as_str()]);
     }
     let _sim = Proc::spawn(&set.dir, &format!("lwr-sim-{tag}"), &sim_args);
-    // Tasks wait for the Model; all tokens must be there before the combiner starts.
-    {
+    // Tasks wait for the Model; all tokens must be there before the combiner starts (the
+    // combiner's own tasks come with it).
+    if hosted.is_none() {
         let deadline = Instant::now() + Duration::from_secs(180);
         let mut seen: std::collections::BTreeSet<String> = std::collections::BTreeSet::new();
         while seen.len() < ids.len() {
@@ -432,7 +459,19 @@ fn run_mode(
     if let Some((hw, comb)) = mesh {
         comb_args.extend(["--listen", comb.as_str(), "--connect", hw.as_str()]);
     }
+    for file in hosted.unwrap_or_default() {
+        comb_args.extend(["--task", file.as_str()]);
+    }
     let _combiner = Proc::spawn(&set.dir, &format!("combiner-{tag}"), &comb_args);
+    if hosted.is_some() {
+        // Every task in the Status before measuring, as with tasks of their own.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !obs.drain_until_status_lists(ids.len(), deadline) {
+            if Instant::now() > deadline {
+                return RunResult { note: format!("the combiner's {} tasks not all combined within 60 s", ids.len()), ..Default::default() };
+            }
+        }
+    }
 
     // Wait for the first Command, then settle.
     obs.drain();
@@ -527,6 +566,11 @@ fn run_mode(
         if miss {
             missed += 1;
             missed_in_stall += stalled as usize;
+            let put_late = match (sent_ns.get(&k.wrapping_sub(1)), sent_ns.get(k)) {
+                (Some(before), Some(this)) => this.saturating_sub(*before) as f64 > 1.5e9 / rate,
+                _ => false,
+            };
+            res.obs_miss_hardware_late += (!stalled && put_late) as usize;
             if missed <= opts.trace_misses {
                 let us =
                     |t: Instant| format!("{:+.0}", (t.saturating_duration_since(s_at).as_secs_f64() - s_at.saturating_duration_since(t).as_secs_f64()) * 1e6);
@@ -572,9 +616,9 @@ fn run_mode(
         _ => (f64::NAN, f64::NAN),
     };
     // Per task: the task processes' CPU over the task count (one process each, or the
-    // co-located process carrying all of them).
+    // co-located process carrying all of them; in the combiner's, the combiner's).
     let task_uses: Vec<(f64, f64)> = (3..pids.len()).map(use_of).collect();
-    let mean = |f: fn(&(f64, f64)) -> f64| task_uses.iter().map(f).sum::<f64>() / n_tasks.max(1) as f64;
+    let mean = |f: fn(&(f64, f64)) -> f64| if task_uses.is_empty() { f64::NAN } else { task_uses.iter().map(f).sum::<f64>() / n_tasks.max(1) as f64 };
     res.cpu = [use_of(0), use_of(1), use_of(2), (mean(|u| u.0), mean(|u| u.1))];
     let cores = std::thread::available_parallelism().map_or(1, |c| c.get()) as f64;
     let total_us: f64 = (0..pids.len()).map(|i| use_of(i).0).filter(|u| u.is_finite()).sum();
@@ -679,6 +723,17 @@ fn baseline(seconds: f64, payload: State, router_args: &[&str], secure: bool) ->
 
 /// The arms of a two-way option (`--topology router|mesh|both` and the like): `[false]`
 /// for the first name, `[true]` for the second, both for `both`.
+/// Where a set's tasks run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    /// A process each.
+    Apart,
+    /// One `strata task` process.
+    Tasks,
+    /// The combiner's process (`strata combiner --task`).
+    Combiner,
+}
+
 fn one_or_both(flag: &str, value: &str, names: [&str; 2]) -> Vec<bool> {
     match value {
         v if v == names[0] => vec![false],
@@ -1066,7 +1121,7 @@ fn main() {
     println!("{ring_line}");
 
     let mut rows: Vec<(usize, String, RunResult)> = Vec::new();
-    let mut combos: Vec<(usize, Option<u8>, bool, bool, bool)> = Vec::new();
+    let mut combos: Vec<(usize, Option<u8>, bool, bool, Layout)> = Vec::new();
     for &n in &opts.tasks {
         for &a in &opts.arms {
             for &m in &opts.topologies {
@@ -1092,7 +1147,11 @@ fn main() {
             if arm.is_some() { "-rt" } else { "" },
             if meshed { "-mesh" } else { "" },
             if secure { "-quic" } else { "" },
-            if colocated { "-co" } else { "" }
+            match colocated {
+                Layout::Apart => "",
+                Layout::Tasks => "-co",
+                Layout::Combiner => "-host",
+            }
         );
         let certs = secure.then(|| bench_certs(&format!("{n}{tag}"), n));
         let set = match &certs {
@@ -1134,7 +1193,12 @@ fn main() {
             ids.push(id);
         }
         // A process per task, or all of them in one (`--config` repeated).
-        let groups: Vec<Vec<String>> = if colocated { vec![files] } else { files.into_iter().map(|f| vec![f]).collect() };
+        let groups: Vec<Vec<String>> = match colocated {
+            Layout::Apart => files.iter().map(|f| vec![f.clone()]).collect(),
+            Layout::Tasks => vec![files.clone()],
+            Layout::Combiner => Vec::new(),
+        };
+        let hosted = (colocated == Layout::Combiner).then_some(files.as_slice());
         for (g, group) in groups.iter().enumerate() {
             let mut task_args: Vec<&str> = group.iter().flat_map(|f| ["--config", f.as_str()]).collect();
             task_args.extend(["--model-timeout", "180"]);
@@ -1142,7 +1206,7 @@ fn main() {
             if let Some((hw, comb)) = &mesh {
                 task_args.extend(["--connect", hw.as_str(), "--connect", comb.as_str()]);
             }
-            let name = if colocated { "tasks".to_owned() } else { format!("task-{}", ids[g]) };
+            let name = if colocated == Layout::Tasks { "tasks".to_owned() } else { format!("task-{}", ids[g]) };
             set.spawn(&name, "task", &task_args);
         }
         let mut modes: Vec<(f64, bool)> = opts.rates.iter().map(|&r| (r, false)).collect();
@@ -1150,14 +1214,18 @@ fn main() {
             modes.push((500.0, true));
         }
         for (rate, lockstep) in modes {
-            let r = run_mode(&set, &obs, &probe, n, rate, lockstep, &opts, &ids, &arx, &rt, mesh.as_ref());
+            let r = run_mode(&set, &obs, &probe, n, rate, lockstep, &opts, &ids, &arx, &rt, mesh.as_ref(), hosted);
             let label = format!(
                 "{}{}{}{}",
                 if lockstep { "lockstep".to_string() } else { format!("{} Hz", rate as u64) },
                 if meshed { " mesh" } else { " router" },
                 if secure { " quic" } else { "" },
                 if arm.is_some() { " FIFO" } else { "" },
-            ) + if colocated { " co-located" } else { "" };
+            ) + match colocated {
+                Layout::Apart => "",
+                Layout::Tasks => " co-located",
+                Layout::Combiner => " in the combiner",
+            };
             eprintln!(
                 "  {n:>2} tasks {label:>8}: obs p50 {} p99 {} p99.9 {} µs; combiner lat p50 {} compute p50 {} µs; misses {}/{} (status) {} (obs); {:.0} cmd/s {}  [{:.0} s]",
                 f(r.obs.p50),
@@ -1174,7 +1242,7 @@ fn main() {
             );
             eprintln!("           hardware per tick: {}", r.hardware_ticks);
             eprintln!(
-                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do)",
+                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do); of the {} others, the hardware put the State late in {} (its own tick), the answer came late in {}",
                 r.stalls,
                 platform::STALL_THRESHOLD.as_micros(),
                 r.stalls_per_cpu,
@@ -1182,7 +1250,10 @@ fn main() {
                 r.steal_ms,
                 r.obs_miss_in_stall,
                 r.obs_miss_n,
-                100.0 * r.cycles_in_stall
+                100.0 * r.cycles_in_stall,
+                r.obs_miss_n - r.obs_miss_in_stall,
+                r.obs_miss_hardware_late,
+                r.obs_miss_n - r.obs_miss_in_stall - r.obs_miss_hardware_late
             );
             rows.push((n, label, r));
         }
