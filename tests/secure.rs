@@ -122,12 +122,15 @@ fn plain_tcp_to_another_host_is_refused() {
 
 /// Lockstep is deterministic: the secure profile (mutual TLS on every link, access
 /// control at every node) gives exactly the figures of the plain run, and so do the
-/// set's tasks co-located in one process, each with its own session and certificate.
+/// set's tasks co-located in one process or in the combiner's, each with its own session
+/// and certificate.
 #[test]
 fn a_secure_lockstep_run_gives_the_plain_figures() {
     let d = dir("lockstep");
-    let (plain, secure, colocated) = (d.join("plain"), d.join("secure"), d.join("colocated"));
-    for (out, extra) in [(&plain, vec![]), (&secure, vec!["--secure"]), (&colocated, vec!["--secure", "--colocate-tasks"])] {
+    let (plain, secure, colocated, hosted) = (d.join("plain"), d.join("secure"), d.join("colocated"), d.join("hosted"));
+    for (out, extra) in
+        [(&plain, vec![]), (&secure, vec!["--secure"]), (&colocated, vec!["--secure", "--colocate-tasks"]), (&hosted, vec!["--secure", "--colocate-combiner"])]
+    {
         let mut args = vec![
             set("surface_tracking.toml"),
             "--lockstep".into(),
@@ -145,11 +148,17 @@ fn a_secure_lockstep_run_gives_the_plain_figures() {
         let status = wait_or_kill(&mut run, Duration::from_secs(120)).expect("strata run did not finish");
         assert!(status.success(), "{}", std::fs::read_to_string(d.join("run.err")).unwrap_or_default());
     }
-    let (a, b, c) = (metrics(&plain), metrics(&secure), metrics(&colocated));
-    for k in ["cycles", "force_rms_error_n", "force_max_n", "position_rms_error_m", "orientation_rms_error_rad"] {
+    let (a, b, c, h) = (metrics(&plain), metrics(&secure), metrics(&colocated), metrics(&hosted));
+    for k in ["cycles", "force_rms_error_n", "force_max_n", "position_rms_error_m", "orientation_rms_error_rad", "tasks"] {
         assert_eq!(a[k], b[k], "{k}: plain {} vs secure {}", a[k], b[k]);
         assert_eq!(a[k], c[k], "{k}: plain {} vs secure co-located {}", a[k], c[k]);
+        assert_eq!(a[k], h[k], "{k}: plain {} vs secure in the combiner's process {}", a[k], h[k]);
     }
+    let log = std::fs::read_to_string(hosted.join("logs/combiner.log")).unwrap();
+    assert!(log.contains("3 tasks co-located in this process (wrench_x, circle, joints_zero), each with its own session and certificate"), "{log}");
+    assert!(!log.contains("cannot listen") && !log.contains("Address already in use"), "a task session took the combiner's port:\n{log}");
+    let log = std::fs::read_to_string(hosted.join("logs/lwr-sim.log")).unwrap();
+    assert!(!log.contains("access control refused"), "the hosted tasks' traffic was refused:\n{log}");
     let log = std::fs::read_to_string(colocated.join("logs/tasks.log")).unwrap();
     assert!(log.contains("3 tasks co-located in this process (wrench_x, circle, joints_zero), each with its own session and certificate"), "{log}");
     let log = std::fs::read_to_string(colocated.join("logs/lwr-sim.log")).unwrap();

@@ -203,6 +203,7 @@ fn a_co_located_set_adds_and_removes_its_own_tasks(test: &str, flag: &str, host:
     let at = wait_tasks(&d, 3, 0);
     let names: Vec<String> = children(&out).into_iter().map(|(n, _)| n).collect();
     assert!(names.contains(&host.to_owned()) && !names.iter().any(|n| n.starts_with("task-")), "children: {names:?}");
+    assert_eq!(names.iter().any(|n| n == "tasks"), host == "tasks", "a process of the tasks' own: {names:?}");
     let (code, text) = tool(&["add-task", &repo("deploy/tasks/table2_joints.toml"), "--id", "extra", "--run", o]);
     assert_eq!(code, Some(0), "{text}");
     let at = wait_tasks(&d, 4, at);

@@ -34,7 +34,7 @@
 //! --colocate-combiner`; the tasks then start anew with the combiner in every mode), `both`
 //! runs every set with a process per task and then co-located, `all` all three; the task
 //! CPU column is then per task (the task processes' CPU divided by the task count; in the
-//! combiner's process it is the combiner's).
+//! combiner's process it is "—", the combiner's column holding the tasks' CPU too).
 //!
 //! Cycle latency is measured **at an observer**: this process subscribes to State and
 //! Command through the same router and takes, per seq, arrival(Command k) − arrival(State k).
@@ -91,8 +91,7 @@ struct Opts {
     goals: bool,
     /// Transports to run: `false` plain tcp/, `true` the secure profile (mutual TLS, quic/).
     transports: Vec<bool>,
-    /// How the tasks run: `false` a process each, `true` co-located in one process
-    /// (`strata task --config A --config B …`).
+    /// Where the tasks run, one set each.
     colocated: Vec<Layout>,
 }
 
@@ -385,6 +384,11 @@ struct RunResult {
     /// Of the other observer misses: those whose State the hardware itself put late (over
     /// 1.5 ticks after the one before, by its own clock), and the rest (a late answer).
     obs_miss_hardware_late: usize,
+    /// Of those two kinds, how many overlap a shorter stall (≥ 150 µs) of the probe, and
+    /// how many of all cycles do (counted, then made a fraction of all cycles).
+    obs_miss_hardware_late_near_short: usize,
+    obs_miss_answer_late_near_short: usize,
+    cycles_near_short_stall: usize,
     /// Fraction of all cycles of the window that overlap a platform stall.
     cycles_in_stall: f64,
     /// CPU µs and context switches per cycle: router, hardware, combiner, mean task.
@@ -466,10 +470,8 @@ fn run_mode(
     if hosted.is_some() {
         // Every task in the Status before measuring, as with tasks of their own.
         let deadline = Instant::now() + Duration::from_secs(60);
-        while !obs.drain_until_status_lists(ids.len(), deadline) {
-            if Instant::now() > deadline {
-                return RunResult { note: format!("the combiner's {} tasks not all combined within 60 s", ids.len()), ..Default::default() };
-            }
+        if !obs.drain_until_status_lists(ids.len(), deadline) {
+            return RunResult { note: format!("the combiner's {} tasks not all combined within 60 s", ids.len()), ..Default::default() };
         }
     }
 
@@ -545,7 +547,9 @@ fn run_mode(
     let keys: Vec<u64> = states.keys().copied().collect();
     // A cycle "overlaps a stall" when a probe stall touches [State k − 1 ms, State k + one
     // tick]: the State itself may have come late from it, or the answer.
-    let stalls = probe.between(start - Duration::from_millis(5), end + Duration::from_millis(5));
+    let short_stalls = probe.between(start - Duration::from_millis(5), end + Duration::from_millis(5));
+    let stalls: Vec<platform::Stall> = short_stalls.iter().filter(|s| s.length >= platform::STALL_THRESHOLD).copied().collect();
+    let near_short = |s_at: Instant| platform::overlaps(&short_stalls, s_at - Duration::from_millis(1), s_at + Duration::from_secs_f64(1.0 / rate));
     let tick = Duration::from_secs_f64(1.0 / rate);
     let in_stall = |s_at: Instant| platform::overlaps(&stalls, s_at - Duration::from_millis(1), s_at + tick);
     let (mut missed_in_stall, mut cycles_in_stall) = (0usize, 0usize);
@@ -553,6 +557,8 @@ fn run_mode(
         let s_at = states[k];
         let stalled = in_stall(s_at);
         cycles_in_stall += stalled as usize;
+        let short = near_short(s_at);
+        res.cycles_near_short_stall += short as usize;
         let next_state = keys.get(i + 1).filter(|n| **n == k + 1).map(|n| states[n]);
         let miss = match cmds.get(k) {
             Some(c_at) => {
@@ -571,6 +577,10 @@ fn run_mode(
                 _ => false,
             };
             res.obs_miss_hardware_late += (!stalled && put_late) as usize;
+            if !stalled {
+                let near = if put_late { &mut res.obs_miss_hardware_late_near_short } else { &mut res.obs_miss_answer_late_near_short };
+                *near += short as usize;
+            }
             if missed <= opts.trace_misses {
                 let us =
                     |t: Instant| format!("{:+.0}", (t.saturating_duration_since(s_at).as_secs_f64() - s_at.saturating_duration_since(t).as_secs_f64()) * 1e6);
@@ -721,8 +731,6 @@ fn baseline(seconds: f64, payload: State, router_args: &[&str], secure: bool) ->
     (pcts(rtts), lost)
 }
 
-/// The arms of a two-way option (`--topology router|mesh|both` and the like): `[false]`
-/// for the first name, `[true]` for the second, both for `both`.
 /// Where a set's tasks run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Layout {
@@ -734,6 +742,8 @@ enum Layout {
     Combiner,
 }
 
+/// The arms of a two-way option (`--topology router|mesh|both` and the like): `[false]`
+/// for the first name, `[true]` for the second, both for `both`.
 fn one_or_both(flag: &str, value: &str, names: [&str; 2]) -> Vec<bool> {
     match value {
         v if v == names[0] => vec![false],
@@ -1023,7 +1033,11 @@ fn platform_only(probe: &StallProbe, seconds: f64) {
     let start = Instant::now();
     std::thread::sleep(Duration::from_secs_f64(seconds));
     let end = Instant::now();
-    let stalls: Vec<_> = probe.between(start, end).into_iter().filter(|s| s.from >= start).collect();
+    let stalls: Vec<_> = probe
+        .between(start, end)
+        .into_iter()
+        .filter(|s| s.from >= start && s.length >= platform::STALL_THRESHOLD)
+        .collect();
     let over = |ms: f64| stalls.iter().filter(|s| s.length.as_secs_f64() * 1e3 >= ms).count();
     println!(
         "platform, {seconds} s with nothing else of this bench running: probe threads SCHED_FIFO 99 {}; {} stalls ≥ {} µs ({}), {} ≥ 1 ms, {} ≥ 2 ms, {} ≥ 5 ms, longest {:.1} ms; steal {:.0} ms",
@@ -1242,7 +1256,7 @@ fn main() {
             );
             eprintln!("           hardware per tick: {}", r.hardware_ticks);
             eprintln!(
-                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do); of the {} others, the hardware put the State late in {} (its own tick), the answer came late in {}",
+                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do); of the {} others, the hardware put the State late in {} (its own tick; {} beside a shorter stall ≥ {} µs), the answer came late in {} ({} beside a shorter stall; {:.2} % of all cycles are beside one)",
                 r.stalls,
                 platform::STALL_THRESHOLD.as_micros(),
                 r.stalls_per_cpu,
@@ -1253,7 +1267,11 @@ fn main() {
                 100.0 * r.cycles_in_stall,
                 r.obs_miss_n - r.obs_miss_in_stall,
                 r.obs_miss_hardware_late,
-                r.obs_miss_n - r.obs_miss_in_stall - r.obs_miss_hardware_late
+                r.obs_miss_hardware_late_near_short,
+                platform::SHORT_STALL_THRESHOLD.as_micros(),
+                r.obs_miss_n - r.obs_miss_in_stall - r.obs_miss_hardware_late,
+                r.obs_miss_answer_late_near_short,
+                100.0 * r.cycles_near_short_stall as f64 / r.states.max(1) as f64
             );
             rows.push((n, label, r));
         }

@@ -4,7 +4,7 @@
 //! SCHED_FIFO at 99, sleeping [`PROBE_PERIOD`] in a loop. Such a thread can only wake late
 //! when its CPU was not running the guest at all (the hypervisor gave the vCPU away) or
 //! was in interrupt context; every late wake-up of at least [`STALL_THRESHOLD`] is kept as
-//! a [`Stall`]. A deadline miss of the set that overlaps a stall is then the platform's,
+//! a [`Stall`] (the shorter ones from [`SHORT_STALL_THRESHOLD`] on, apart). A deadline miss of the set that overlaps a stall is then the platform's,
 //! not the software's — and the fraction of *all* cycles that overlap one says how often
 //! that happens by chance.
 //!
@@ -20,6 +20,11 @@ use std::time::{Duration, Instant};
 pub const PROBE_PERIOD: Duration = Duration::from_micros(500);
 /// A wake-up at least this late (beyond the sleep) is a stall.
 pub const STALL_THRESHOLD: Duration = Duration::from_micros(500);
+/// A wake-up at least this late is kept too, as a shorter stall: a stall that begins
+/// while a probe thread sleeps delays its wake-up by less than its length, so with the
+/// 500 µs sleep only those of 1 ms or more are sure to show as ≥ 500 µs, while every one
+/// of 650 µs or more shows as ≥ 150 µs.
+pub const SHORT_STALL_THRESHOLD: Duration = Duration::from_micros(150);
 
 /// One late wake-up of a probe thread.
 #[derive(Debug, Clone, Copy)]
@@ -69,7 +74,7 @@ impl StallProbe {
                         let before = Instant::now();
                         std::thread::sleep(PROBE_PERIOD);
                         let late = before.elapsed().saturating_sub(PROBE_PERIOD);
-                        if late >= STALL_THRESHOLD {
+                        if late >= SHORT_STALL_THRESHOLD {
                             stalls.lock().unwrap().push(Stall { cpu, from: before + PROBE_PERIOD, length: late });
                         }
                     }
@@ -80,7 +85,8 @@ impl StallProbe {
         StallProbe { stalls, stop, threads, fifo }
     }
 
-    /// The stalls that overlap `[from, to]`.
+    /// The stalls (≥ [`SHORT_STALL_THRESHOLD`]) that overlap `[from, to]`; those of
+    /// [`STALL_THRESHOLD`] or more are what the bench calls stalls.
     pub fn between(&self, from: Instant, to: Instant) -> Vec<Stall> {
         self.stalls.lock().unwrap().iter().filter(|s| s.until() >= from && s.from <= to).copied().collect()
     }

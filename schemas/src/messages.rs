@@ -362,8 +362,9 @@ pub struct TaskError {
 /// The tasks' error norms as the combiner combined them, published on
 /// `strata/{robot}/task_errors` with every Status (and sooner when many are waiting):
 /// each contribution that entered a cycle, once, in the order combined, since the
-/// message before. A contribution that came too late for its cycle, or that the combiner
-/// refused, is not in it.
+/// message before. A contribution no cycle took (refused, replaced by the task's next one
+/// before a cycle used it, too old for the live set) is not in it; one late for its own
+/// cycle that stood in for a later one is, under the State it answers.
 ///
 /// One message per Status period instead of every Contribution: an observer that reads
 /// the tasks' errors (the launcher's metrics and plots) is not one more receiver of every

@@ -426,15 +426,29 @@ impl Bus {
     }
 
     fn declare_publisher<M: Message>(&self, key: &str, congestion: CongestionControl) -> Result<Publisher<M>, BusError> {
+        self.declare_publisher_at(key, congestion, Priority::RealTime, true)
+    }
+
+    fn declare_publisher_at<M: Message>(&self, key: &str, congestion: CongestionControl, priority: Priority, express: bool) -> Result<Publisher<M>, BusError> {
         let inner = self
             .session
             .declare_publisher(key.to_owned())
-            .express(true)
-            .priority(Priority::RealTime)
+            .express(express)
+            .priority(priority)
             .congestion_control(congestion)
             .wait()
             .map_err(zenoh_error)?;
         Ok(Publisher { inner, _message: PhantomData })
+    }
+
+    /// A publisher for a report off the cycle (the combiner's TaskErrors): zenoh's data
+    /// priority and batching, so that a large report does not queue on the real-time lane
+    /// beside the Commands; lossless in lockstep, dropping when congested in realtime (a
+    /// stalled observer must not hold up the one who reports; a receiver tells a lost one
+    /// from the report's counter).
+    pub fn report_publisher_for<M: Message>(&self, key: &str, lockstep: bool) -> Result<Publisher<M>, BusError> {
+        let congestion = if lockstep { CongestionControl::Block } else { CongestionControl::Drop };
+        self.declare_publisher_at(key, congestion, Priority::Data, false)
     }
 
     /// [`Bus::publisher_lossless`] in lockstep, [`Bus::publisher`] in realtime.

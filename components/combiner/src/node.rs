@@ -34,6 +34,8 @@ use strata_schemas::{Command, Contribution, State, Status, TaskErrors};
 /// The defaults of the options a deploy file's `[combiner]` may set (the machine's
 /// [`Config::default`] is made of the same constants).
 pub use crate::machine::{DEFAULT_BLEND_S, DEFAULT_DAMPING, DEFAULT_LIMIT_BAND_RAD, DEFAULT_MAX_AGE, DEFAULT_MAX_STALL};
+/// The id of a combiner unless told otherwise (`strata run` starts it so).
+pub const DEFAULT_ID: &str = "main";
 /// Status messages per second unless told otherwise.
 pub const DEFAULT_STATUS_HZ: f64 = 20.0;
 
@@ -96,7 +98,7 @@ pub struct Args {
     #[arg(long, default_value_t = DEFAULT_STATUS_HZ)]
     pub status_hz: f64,
     /// Id of this combiner in its liveliness token.
-    #[arg(long, default_value = "main")]
+    #[arg(long, default_value = DEFAULT_ID)]
     pub id: String,
     /// How long to wait for the hardware's Model (s).
     #[arg(long, default_value_t = 30.0, value_name = "S")]
@@ -104,9 +106,10 @@ pub struct Args {
     /// Run this subtask (a task config file, as `strata task --config`) in this process,
     /// beside the combiner: repeatable. Each is still its own task on the bus (its own key,
     /// liveliness token and State subscription; `--lockstep` and `--model-timeout` apply
-    /// to it too), and in the clear they share the combiner's zenoh session, so their
-    /// contributions reach it inside the process instead of over a link. With `--certs`
-    /// each opens its own session with its own certificate.
+    /// to it too, `strata task`'s other options keep their defaults), and in the clear
+    /// they share the combiner's zenoh session, so their contributions reach it inside the
+    /// process instead of over a link. With `--certs` each opens its own session with its
+    /// own certificate (and only the combiner's listens on `--listen`).
     #[arg(long, value_name = "FILE")]
     pub task: Vec<std::path::PathBuf>,
 }
@@ -178,8 +181,13 @@ pub fn run(args: Args) -> Result<(), Exit> {
 /// The combiner and its `--task`s in this process: the tasks as `strata task` runs
 /// co-located ones, the combiner beside them on their session (in the clear) or its own.
 fn run_with_tasks(mut args: Args) -> Result<(), Exit> {
+    let mut bus = args.bus.clone();
+    if bus.security.certs.is_some() {
+        // Each task then opens a session of its own: the combiner's alone listens.
+        bus.listen.clear();
+    }
     let tasks = strata_task::node::Args {
-        bus: args.bus.clone(),
+        bus,
         config: std::mem::take(&mut args.task),
         id: None,
         model_timeout: args.model_timeout,
@@ -239,7 +247,7 @@ pub fn run_on(bus: strata_bus::Bus, owns_session: bool, args: Args, stop: std::s
     let responder = Responder {
         machine,
         commands: bus.publisher_for::<Command>(&bus.keys().command(), args.lockstep)?,
-        task_errors: bus.publisher_for::<TaskErrors>(&bus.keys().task_errors(), args.lockstep)?,
+        task_errors: bus.report_publisher_for::<TaskErrors>(&bus.keys().task_errors(), args.lockstep)?,
         task_errors_seq: 0,
         lockstep: args.lockstep,
         expect: args.expect.clone(),

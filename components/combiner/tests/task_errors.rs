@@ -88,3 +88,26 @@ fn a_task_that_leaves_and_comes_back_keeps_one_id_in_the_message() {
     assert_eq!(log.task_ids, ["a", "b"]);
     assert_eq!(log.entries, [entry(0, 1, 0, 1.0), entry(1, 2, 0, 2.0), entry(0, 1, 1, 3.0), entry(1, 2, 1, 4.0)]);
 }
+
+/// The hardware starting over (a lower State seq) forgets every contribution: the new
+/// ones are logged again, under the same id of the message.
+#[test]
+fn after_the_hardware_starts_over_its_new_contributions_are_logged_again() {
+    let mut c = combiner();
+    for k in [5, 6] {
+        c.state_arrived(k);
+        c.contribution("a", Ok(joint("a", 1, 0, k, k as f64))).unwrap();
+        c.contribution("b", Ok(joint("b", 2, 1, k, 10.0 + k as f64))).unwrap();
+        c.cycle(&state(k)).unwrap();
+    }
+    // State 0 starts the machine over (nothing to log: every contribution forgotten).
+    c.state_arrived(0);
+    c.cycle(&state(0)).unwrap();
+    c.state_arrived(1);
+    c.contribution("a", Ok(joint("a", 1, 0, 1, 0.25))).unwrap();
+    c.contribution("b", Ok(joint("b", 2, 1, 1, 0.5))).unwrap();
+    c.cycle(&state(1)).unwrap();
+    let log = c.take_task_errors(0).unwrap();
+    assert_eq!(log.task_ids, ["a", "b"]);
+    assert_eq!(log.entries, [entry(0, 1, 5, 5.0), entry(1, 2, 5, 15.0), entry(0, 1, 6, 6.0), entry(1, 2, 6, 16.0), entry(0, 1, 1, 0.25), entry(1, 2, 1, 0.5)]);
+}

@@ -51,7 +51,7 @@ use serde_json::json;
 use std::sync::Arc;
 use strata_core::tasks::pose_error;
 use strata_core::{JointLimits, RobotModel, RobotState, TaskKind, TaskSpec};
-use strata_schemas::{Command, State, TaskErrors, Truth};
+use strata_schemas::{Command, Contribution, State, Truth};
 
 use crate::deploy::Deploy;
 
@@ -135,9 +135,8 @@ impl ObstacleWindows {
 struct PoseReference {
     id: String,
     spec: TaskSpec,
-    /// σ_init and t0: the pose and time of the State its first combined Contribution
-    /// answers (as the task process starts its trajectory; in realtime that need not be the
-    /// first State).
+    /// σ_init and t0: the pose and time of the State its first Contribution answers (as
+    /// the task process starts its trajectory; in realtime that need not be the first State).
     start: Option<(nalgebra::DVector<f64>, f64)>,
     /// Until then, (seq, pose value, time) of the recent States.
     recent: std::collections::VecDeque<(u64, nalgebra::DVector<f64>, f64)>,
@@ -342,16 +341,20 @@ impl Accuracy {
         }
     }
 
-    /// The combiner's TaskErrors: the first contribution of the reference pose task in
-    /// them fixes σ_init and t0.
-    pub fn on_task_errors(&mut self, t: &TaskErrors) {
+    /// The id of the reference pose task, while its first Contribution is still awaited.
+    pub fn awaits_reference(&self) -> Option<&str> {
+        self.reference.as_ref().filter(|r| r.start.is_none()).map(|r| r.id.as_str())
+    }
+
+    /// A Contribution of the reference pose task: its first fixes σ_init and t0 (the first
+    /// the task sent, as the task starts its trajectory there, not the first combined: in
+    /// realtime the first cycle waits for the whole set).
+    pub fn on_contribution(&mut self, c: &Contribution) {
         let Some(r) = &mut self.reference else { return };
-        if r.start.is_some() {
+        if r.start.is_some() || c.task_id != r.id {
             return;
         }
-        let Some(task) = t.task_ids.iter().position(|id| *id == r.id) else { return };
-        let Some(first) = t.entries.iter().find(|e| e.task as usize == task) else { return };
-        if let Some((_, value, time)) = r.recent.iter().find(|(seq, _, _)| *seq == first.state_seq) {
+        if let Some((_, value, time)) = r.recent.iter().find(|(seq, _, _)| *seq == c.state_seq) {
             r.start = Some((value.clone(), *time));
             r.recent.clear();
         }
@@ -616,11 +619,8 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         }
     }
 
-    /// The combiner's TaskErrors with `task`'s contribution to State `state_seq` (after
-    /// another task's to the same State).
-    fn answer(task: &str, state_seq: u64) -> TaskErrors {
-        let entry = |task| strata_schemas::TaskError { task, priority: 2, state_seq, error_norm: 0.0 };
-        TaskErrors { seq: 0, combiner_id: "main".into(), task_ids: vec!["other".into(), task.into()], entries: vec![entry(0), entry(1)] }
+    fn answer(task: &str, state_seq: u64) -> Contribution {
+        Contribution { task_id: task.into(), priority: 2, state_seq, a: Matrix { rows: 0, cols: 7, data: vec![] }, lambda: vec![], error_norm: 0.0 }
     }
 
     /// In realtime a task may first answer a later State, after the robot moved: σ_init
@@ -632,9 +632,11 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         let moved = [Q0[0] + 0.2, Q0[1], Q0[2], Q0[3], Q0[4], Q0[5], Q0[6]];
         a.on_state(&state(0, 0.002, Q0));
         a.on_state(&state(1, 0.004, moved));
-        a.on_task_errors(&answer("joints", 0));
+        a.on_contribution(&answer("joints", 0));
         assert!(a.reference.as_ref().unwrap().start.is_none(), "another task's answer does not start the reference");
-        a.on_task_errors(&answer("circle", 1));
+        assert_eq!(a.awaits_reference(), Some("circle"));
+        a.on_contribution(&answer("circle", 1));
+        assert_eq!(a.awaits_reference(), None, "started: the launcher may drop the subscription");
         let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap();
         let moved_pose = frame_pose(&model, &forward_kinematics(&model, &moved), model.tip);
         let (initial, t0) = a.reference.as_ref().unwrap().start.clone().unwrap();
@@ -651,7 +653,7 @@ terms = [{ circle = { axes = [1, 2], radius = 0.05, frequency_hz = 0.1 } }]
         let model = RobotModel::from_urdf_str(KUKA_LWR4_URDF, None, Some(KUKA_LWR4_TOOL)).unwrap();
         let start = frame_pose(&model, &forward_kinematics(&model, &Q0), model.tip);
         a.on_state(&state(0, 0.002, Q0));
-        a.on_task_errors(&answer("circle", 0));
+        a.on_contribution(&answer("circle", 0));
         let errors = [(0.5, 0.0, 0.3, 0.0, 0.0, 0.0), (1.5, 0.01, 0.003, 0.004, 0.0, 0.2), (2.5, -0.02, 0.0, -0.005, 2.0f64.to_radians(), 0.0)];
         for (seq, (t, dx, dy, dz, rz, rx)) in (1..).zip(errors) {
             // σ_d(t) by hand: the circle from the start, t counted from the first State.

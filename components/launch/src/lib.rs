@@ -125,11 +125,12 @@ pub struct Args {
     #[arg(long)]
     pub colocate_tasks: bool,
     /// Run the set's tasks inside the combiner's process (`strata combiner --task …`;
-    /// each still its own task on the bus, on the combiner's zenoh session): their
-    /// contributions reach the combiner without a hop over a link, the fastest lockstep
-    /// on a host with few cores (README, cost per cycle). `strata remove-task` then refuses
-    /// to stop one of them; `strata add-task` still starts a process of its own.
-    #[arg(long)]
+    /// each still its own task on the bus): in the clear on the combiner's zenoh session,
+    /// so that their contributions reach it without a hop over a link, the fastest
+    /// lockstep on a host with few cores (README, cost per cycle); with `--secure` each
+    /// on a session of its own. `strata remove-task` then refuses to stop one of them;
+    /// `strata add-task` still starts a process of its own.
+    #[arg(long, conflicts_with = "colocate_tasks")]
     pub colocate_combiner: bool,
     /// Show the set to ROS 2 as well: start `strata ros2` (/joint_states, /tf, /wrench,
     /// /robot_description, /diagnostics over rmw_zenoh, docs/ROS2.md) with the set's
@@ -667,13 +668,13 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
         Ok(v) => v,
         Err(e) => return failed(format!("cannot declare the control queryables: {e}")),
     };
-    // The collectors and the recorder on one subscription, before anything publishes, so
-    // that the recording holds every message from the first State on.
+    // The collectors and the recorder subscribed before anything publishes, so that the
+    // recording holds every message from the first State on (observe::subscribe).
     let collectors = match empty_collectors(run) {
         Ok(c) => Arc::new(c),
         Err(e) => return failed(e),
     };
-    let samples = match observe::subscribe(&bus, &collectors, recorder.as_ref().map(|r| r.sink())) {
+    let mut samples = match observe::subscribe(&bus, &collectors, recorder.as_ref().map(|r| r.sink())) {
         Ok(s) => s,
         Err(e) => return failed(format!("cannot subscribe: {e}")),
     };
@@ -718,6 +719,7 @@ fn drive(run: &Run, stop: &AtomicBool, children: &mut Vec<Child>) -> Ended {
     let mut retired: BTreeSet<usize> = BTreeSet::new();
     let (outcome, code) = loop {
         std::thread::sleep(Duration::from_millis(20));
+        samples.drop_reference_when_started(&collectors);
         while let Ok(request) = control_rx.try_recv() {
             control_request(request, run, &launch, children, &mut retired, &mut changes);
         }
@@ -820,7 +822,14 @@ fn wait_for_the_last_task_errors(monitor: &Mutex<Monitor>) {
     loop {
         let m = monitor.lock().unwrap();
         let Some(end) = m.end_seq.filter(|_| !m.ever_alive.is_empty()) else { return };
-        if m.newest_error_seq().is_some_and(|newest| newest >= end) || started.elapsed() >= LAST_ERRORS_WAIT {
+        if m.newest_error_seq().is_some_and(|newest| newest >= end) {
+            return;
+        }
+        if started.elapsed() >= LAST_ERRORS_WAIT {
+            eprintln!(
+                "strata run: no TaskErrors of the combiner for State {end} within {LAST_ERRORS_WAIT:?}; the tasks' errors in metrics.json end at {}",
+                m.newest_error_seq().map_or("none".into(), |s| format!("State {s}"))
+            );
             return;
         }
         drop(m);

@@ -140,6 +140,8 @@ pub struct Monitor {
     /// Newest State and Truth seq seen (a repeated seq is counted once).
     last_state_seq: Option<u64>,
     last_truth_seq: Option<u64>,
+    /// The counter of the newest TaskErrors.
+    last_task_errors_seq: Option<u64>,
 }
 
 impl Monitor {
@@ -207,8 +209,16 @@ impl Monitor {
         self.applying.on_command(now);
     }
 
-    /// A TaskErrors: each entry's error norm under its task and State seq.
-    pub fn on_task_errors(&mut self, t: &TaskErrors) {
+    /// A TaskErrors (the set's combiner's): each entry's error norm under its task and
+    /// State seq; gives back the entries kept, for the series. A gap in its counter (a
+    /// realtime report dropped on a congested link) is said once per gap.
+    pub fn on_task_errors(&mut self, t: &TaskErrors) -> TaskErrors {
+        if let Some(last) = self.last_task_errors_seq.filter(|last| t.seq > last + 1) {
+            self.warnings
+                .push(format!("the combiner's TaskErrors {}..{} were lost: metrics.json and the plots lack those tasks' errors", last + 1, t.seq - 1));
+        }
+        self.last_task_errors_seq = Some(self.last_task_errors_seq.map_or(t.seq, |last| last.max(t.seq)));
+        let mut kept = TaskErrors { entries: Vec::with_capacity(t.entries.len()), ..t.clone() };
         for e in &t.entries {
             let Some(id) = t.task_ids.get(e.task as usize) else { continue };
             // Ids that never held a token take no part (a stray or hostile publisher): kept
@@ -219,7 +229,9 @@ impl Monitor {
             let by_seq = self.errors.entry(id.clone()).or_insert((e.priority, BTreeMap::new()));
             by_seq.0 = e.priority;
             by_seq.1.insert(e.state_seq, e.error_norm);
+            kept.entries.push(*e);
         }
+        kept
     }
 
     /// The newest State seq any task's combined error is known for.
@@ -402,5 +414,31 @@ mod tests {
         assert_eq!((m.states, m.ticks, m.settle_seq, m.end_seq, m.hardware_rejected), (5, 3, Some(2), Some(3), 1));
         assert_eq!(m.time, 1.25);
         assert!(m.progress_line().starts_with("t   1.00/1.00 s  cycles 0  tasks 0"), "{}", m.progress_line());
+    }
+
+    /// TaskErrors: every entry of a token-holding task is kept; made-up ids are kept only
+    /// while few, and what is dropped does not reach the series either; a gap in the
+    /// counter is said once.
+    #[test]
+    fn task_errors_keep_the_tasks_errors_bound_made_up_ids_and_say_when_some_were_lost() {
+        use strata_schemas::{TaskError, TaskErrors};
+        let mut m = Monitor::new(1.0, 0.5, None);
+        m.on_alive("wipe".into(), true);
+        let message = |seq: u64, ids: Vec<String>| {
+            let entries = (0..ids.len() as u32)
+                .map(|task| TaskError { task, priority: 1, state_seq: seq, error_norm: seq as f64 })
+                .collect();
+            TaskErrors { seq, combiner_id: "main".into(), task_ids: ids, entries }
+        };
+        let made_up: Vec<String> = (0..100).map(|i| format!("ghost{i}")).collect();
+        let kept = m.on_task_errors(&message(0, made_up));
+        assert_eq!((m.errors.len(), kept.entries.len()), (MAX_UNTOKENED, MAX_UNTOKENED), "made-up ids bounded");
+        let kept = m.on_task_errors(&message(1, vec!["wipe".into(), "ghost99".into()]));
+        assert_eq!(kept.entries.len(), 1, "the task with a token is kept, a further made-up id is not");
+        assert_eq!(m.errors["wipe"].1, BTreeMap::from([(1, 1.0)]));
+        assert!(m.warnings.is_empty(), "{:?}", m.warnings);
+        m.on_task_errors(&message(4, vec!["wipe".into()]));
+        assert_eq!(m.warnings, ["the combiner's TaskErrors 2..3 were lost: metrics.json and the plots lack those tasks' errors"]);
+        assert_eq!(m.newest_error_seq(), Some(4));
     }
 }

@@ -3,15 +3,17 @@
 //! door/drawer tracker), its bytes to the recorder first.
 //!
 //! Recording, the launcher subscribes to `strata/{robot}/**` (the recording holds every
-//! message). Not recording, it subscribes only to the keys the collectors read. Neither
-//! way do the collectors read the tasks' Contributions: the tasks' errors come from the
-//! combiner's TaskErrors, a message per Status period. A launcher subscribed to every
-//! Contribution is one more receiver of every task's sample on the cycle's path, which
-//! cost a lockstep cycle 60–80 µs (README, cost per cycle).
+//! message). Not recording, it subscribes only to the keys the collectors read. The tasks'
+//! errors come from the combiner's TaskErrors, a message per Status period, not from
+//! every Contribution: a launcher subscribed to every Contribution is one more receiver of
+//! every task's sample on the cycle's path. The one Contribution read is the reference pose
+//! task's first (σ_init and t0 of the accuracy metrics): not recording, its key has a
+//! subscription of its own, which the launcher drops once that Contribution is in.
 //!
-//! A Constraint counts only when the id in it is its key's, as the tasks also require: a
-//! publisher cannot speak for an estimator through another's key. A TaskErrors counts only
-//! when its own check passes.
+//! A Contribution or Constraint counts only when the id in it is its key's, as the
+//! combiner and the tasks also require: a publisher cannot speak for another task or
+//! estimator through its own key. A TaskErrors counts only when it is the set's combiner's
+//! ([`SET_COMBINER`]) and its own check passes.
 //!
 //! Before, each collector subscribed to each key it reads (a State was decoded three or
 //! four times, one zenoh callback apiece); the launcher's CPU did not change measurably
@@ -21,7 +23,7 @@ use crate::{accuracy::Accuracy, mechanism::Tracker, monitor::Monitor, series::Ru
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 use strata_bus::{Bus, BusError, Keys, Subscription};
-use strata_schemas::{decode, Command, Constraint, State, Status, TaskErrors, Truth};
+use strata_schemas::{decode, Command, Constraint, Contribution, State, Status, TaskErrors, Truth};
 
 /// The collectors while the run goes on, each behind its own lock: the launcher's loop
 /// reads the monitor while samples arrive.
@@ -41,8 +43,11 @@ pub enum Topic<'k> {
     Command,
     Status,
     TaskErrors,
-    /// A task's Contribution: recorded only (the combiner's TaskErrors give the errors).
-    Contribution,
+    /// A task's Contribution: decoded for the reference pose task only (the combiner's
+    /// TaskErrors give the errors).
+    Contribution {
+        task_id: &'k str,
+    },
     Constraint {
         estimator_id: &'k str,
     },
@@ -61,20 +66,25 @@ pub enum Observed {
     Command(Command),
     Status(Status),
     TaskErrors(TaskErrors),
+    Contribution(Contribution),
     Constraint(Constraint),
 }
 
 impl Observed {
     /// `payload` as the message of `topic`; None when it is not one, names another id than
-    /// its key does, fails its check (TaskErrors), or is read by no collector.
-    pub fn decode(topic: Topic<'_>, payload: &[u8]) -> Option<Observed> {
+    /// its key does, is another combiner's or fails its check (TaskErrors), or is read by
+    /// no collector (a Contribution of any task but `reference`).
+    pub fn decode(topic: Topic<'_>, payload: &[u8], reference: Option<&str>) -> Option<Observed> {
         Some(match topic {
             Topic::State => Observed::State(decode(payload).ok()?),
             Topic::Truth => Observed::Truth(decode(payload).ok()?),
             Topic::Command => Observed::Command(decode(payload).ok()?),
             Topic::Status => Observed::Status(decode(payload).ok()?),
-            Topic::TaskErrors => Observed::TaskErrors(decode::<TaskErrors>(payload).ok().filter(|t| t.check().is_ok())?),
-            Topic::Contribution => return None,
+            Topic::TaskErrors => Observed::TaskErrors(decode::<TaskErrors>(payload).ok().filter(|t| t.combiner_id == SET_COMBINER && t.check().is_ok())?),
+            Topic::Contribution { task_id } if reference == Some(task_id) => {
+                Observed::Contribution(decode::<Contribution>(payload).ok().filter(|c| c.task_id == task_id)?)
+            }
+            Topic::Contribution { .. } => return None,
             Topic::Constraint { estimator_id } => Observed::Constraint(decode::<Constraint>(payload).ok().filter(|c| c.estimator_id == estimator_id)?),
             Topic::Other => return None,
         })
@@ -117,8 +127,8 @@ impl Routes {
             Topic::Status
         } else if key == self.task_errors {
             Topic::TaskErrors
-        } else if self.keys.task_id_of(key).is_some() {
-            Topic::Contribution
+        } else if let Some(task_id) = self.keys.task_id_of(key) {
+            Topic::Contribution { task_id }
         } else if let Some(estimator_id) = key.strip_prefix(&self.constraint_prefix).filter(|id| !id.is_empty() && !id.contains('/')) {
             Topic::Constraint { estimator_id }
         } else {
@@ -155,10 +165,11 @@ impl Collectors {
             }
             Observed::Status(s) => self.monitor.lock().unwrap().on_status(s),
             Observed::TaskErrors(t) => {
-                self.monitor.lock().unwrap().on_task_errors(&t);
-                self.accuracy.lock().unwrap().on_task_errors(&t);
-                self.series.lock().unwrap().on_task_errors(&t);
+                // The series takes what the monitor keeps: made-up ids stay bounded.
+                let kept = self.monitor.lock().unwrap().on_task_errors(&t);
+                self.series.lock().unwrap().on_task_errors(&kept);
             }
+            Observed::Contribution(c) => self.accuracy.lock().unwrap().on_contribution(&c),
             Observed::Constraint(c) => {
                 if let Some(m) = &self.mechanism {
                     m.lock().unwrap().on_constraint(&c);
@@ -178,38 +189,66 @@ pub fn collected_keys(keys: &Keys, mechanism: bool) -> Vec<String> {
     collected
 }
 
+/// The id of the combiner `strata run` starts (its default): the TaskErrors the
+/// collectors read.
+pub const SET_COMBINER: &str = strata_combiner::node::DEFAULT_ID;
+
+/// The launcher's subscriptions while the set runs.
+pub struct Subscriptions {
+    _kept: Vec<Subscription>,
+    /// The reference pose task's key, until its first Contribution is in (not recording).
+    reference: Option<Subscription>,
+}
+
+impl Subscriptions {
+    /// Drops the reference task's subscription once the accuracy metrics have what they
+    /// need from it (called from the launcher's loop, not from a callback).
+    pub fn drop_reference_when_started(&mut self, collectors: &Collectors) {
+        if self.reference.is_some() && collectors.accuracy.lock().unwrap().awaits_reference().is_none() {
+            self.reference = None;
+        }
+    }
+}
+
 /// The subscriptions: recording, one on `strata/{robot}/**`, every sample to the recorder
 /// (its sink, which never blocks) and then, decoded, to the collectors (a collector that
 /// fails cannot cost the recording a sample); not recording, one per
-/// [`collected_keys`].
+/// [`collected_keys`], and one on the reference pose task's key until its first
+/// Contribution.
 pub fn subscribe(
     bus: &Bus,
     collectors: &Arc<Collectors>,
     record: Option<impl Fn(&str, Vec<u8>, u64) + Send + Sync + 'static>,
-) -> Result<Vec<Subscription>, BusError> {
+) -> Result<Subscriptions, BusError> {
     let routes = Arc::new(Routes::new(bus.keys()));
+    let reference: Option<String> = collectors.accuracy.lock().unwrap().awaits_reference().map(str::to_owned);
+    let observe = move |routes: Arc<Routes>, reference: Option<String>, c: Arc<Collectors>| {
+        move |key: &str, payload: Vec<u8>, _: u64| {
+            if let Some(m) = Observed::decode(routes.topic(key), &payload, reference.as_deref()) {
+                c.on_message(m);
+            }
+        }
+    };
     let Some(record) = record else {
-        return collected_keys(bus.keys(), collectors.mechanism.is_some())
+        let kept = collected_keys(bus.keys(), collectors.mechanism.is_some())
             .iter()
-            .map(|key| {
-                let (routes, c) = (routes.clone(), collectors.clone());
-                bus.subscribe_raw(key, move |key, payload, _| {
-                    if let Some(m) = Observed::decode(routes.topic(key), &payload) {
-                        c.on_message(m);
-                    }
-                })
-            })
-            .collect();
+            .map(|key| bus.subscribe_raw(key, observe(routes.clone(), None, collectors.clone())))
+            .collect::<Result<Vec<_>, _>>()?;
+        let reference = match &reference {
+            Some(id) => Some(bus.subscribe_raw(&bus.keys().task(id), observe(routes, reference.clone(), collectors.clone()))?),
+            None => None,
+        };
+        return Ok(Subscriptions { _kept: kept, reference });
     };
     let c = collectors.clone();
     let all = bus.subscribe_raw(&bus.keys().all(), move |key, payload, log_time| {
-        let message = Observed::decode(routes.topic(key), &payload);
+        let message = Observed::decode(routes.topic(key), &payload, reference.as_deref());
         record(key, payload, log_time);
         if let Some(m) = message {
             c.on_message(m);
         }
     })?;
-    Ok(vec![all])
+    Ok(Subscriptions { _kept: vec![all], reference: None })
 }
 
 #[cfg(test)]
@@ -225,7 +264,7 @@ mod tests {
         assert_eq!(r.topic(&keys.command()), Topic::Command);
         assert_eq!(r.topic(&keys.status()), Topic::Status);
         assert_eq!(r.topic(&keys.task_errors()), Topic::TaskErrors);
-        assert_eq!(r.topic(&keys.task("wipe")), Topic::Contribution);
+        assert_eq!(r.topic(&keys.task("wipe")), Topic::Contribution { task_id: "wipe" });
         assert_eq!(r.topic(&keys.constraint("door")), Topic::Constraint { estimator_id: "door" });
         assert_eq!(r.topic(&keys.model()), Topic::Other);
         assert_eq!(r.topic(&keys.alive(strata_bus::Role::Task, "wipe")), Topic::Other);
@@ -261,17 +300,20 @@ mod tests {
         }
     }
 
-    /// A Constraint counts only under its own id's key, a TaskErrors only when it passes its
-    /// check; a Contribution is for the recording only; a payload that is not the key's
-    /// message counts nowhere.
+    /// A Contribution or Constraint counts only under its own id's key, a Contribution only
+    /// the reference task's, a TaskErrors only the set's combiner's and when it passes its
+    /// check; a payload that is not the key's message counts nowhere.
     #[test]
     fn a_sample_is_its_keys_message_with_its_keys_id_or_nothing() {
         use strata_schemas::{encode, TaskError};
         let keys = Keys::new("lwr");
         let r = Routes::new(&keys);
-        let on = |key: &str, payload: &[u8]| Observed::decode(r.topic(key), payload);
+        let on = |key: &str, payload: &[u8]| Observed::decode(r.topic(key), payload, Some("wipe"));
         let wipe = encode(&contribution("wipe"));
-        assert_eq!(on(&keys.task("wipe"), &wipe), None, "the collectors read no Contribution");
+        assert_eq!(on(&keys.task("wipe"), &wipe), Some(Observed::Contribution(contribution("wipe"))), "the reference task's");
+        assert_eq!(on(&keys.task("hold"), &wipe), None, "another task's key");
+        let hold = encode(&contribution("hold"));
+        assert_eq!(on(&keys.task("hold"), &hold), None, "the collectors read no other task's Contribution");
         let errors = TaskErrors {
             seq: 1,
             combiner_id: "main".into(),
@@ -279,9 +321,11 @@ mod tests {
             entries: vec![TaskError { task: 0, priority: 1, state_seq: 7, error_norm: 0.25 }],
         };
         assert_eq!(on(&keys.task_errors(), &encode(&errors)), Some(Observed::TaskErrors(errors.clone())));
-        let mut bad = errors;
+        let mut bad = errors.clone();
         bad.entries[0].task = 1;
         assert_eq!(on(&keys.task_errors(), &encode(&bad)), None, "an entry naming no task id");
+        let other = TaskErrors { combiner_id: "standby".into(), ..errors };
+        assert_eq!(on(&keys.task_errors(), &encode(&other)), None, "another combiner's");
         let door = encode(&constraint("door"));
         assert_eq!(on(&keys.constraint("door"), &door), Some(Observed::Constraint(constraint("door"))));
         assert_eq!(on(&keys.constraint("drawer"), &door), None, "another estimator's key");

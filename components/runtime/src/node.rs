@@ -297,45 +297,31 @@ mod tests {
         assert_eq!(ended.map(|_| ()), Err(Exit::Failure("Status not sent".into())));
     }
 
+    /// `last` runs once, on the node's state, after the timed work has stopped, and what it
+    /// publishes goes out: the session still stands.
     #[test]
-    fn the_last_word_is_said_after_the_inputs_are_gone_and_before_the_session_closes() {
+    fn the_last_word_goes_out_before_the_session_closes() {
         let bus = lone_bus("runtime-test-last");
-        let (in_key, out_key) = ("strata/runtime-test-last/test/in".to_owned(), "strata/runtime-test-last/test/out".to_owned());
-        let input = bus.publisher::<Command>(&in_key).unwrap();
+        let out_key = "strata/runtime-test-last/test/out".to_owned();
         let (tx, rx) = mpsc::channel();
         let _said = bus.subscribe::<Command, _>(&out_key, move |r| tx.send(r.message.unwrap().seq).unwrap()).unwrap();
         let out = bus.publisher::<Command>(&out_key).unwrap();
         let stop = Arc::new(AtomicBool::new(false));
-        let mut shell = NodeShell::new(bus, stop.clone(), (0u64, out));
-        shell
-            .subscribe::<Command, _>(&in_key, |(seen, _), _| {
-                *seen += 1;
-                Ok(())
-            })
-            .unwrap();
-        let done = Arc::new(AtomicBool::new(false));
-        let feeder = feed(input, done.clone());
-        let mut inputs_at_the_end = None;
-        let (seen, _) = shell
+        let shell = NodeShell::new(bus, stop.clone(), (0u64, out));
+        let (turns, _) = shell
             .run_until_stopped_then(
-                |(seen, _)| {
-                    if *seen >= 3 {
+                |(turns, _)| {
+                    *turns += 1;
+                    if *turns == 3 {
                         stop.store(true, Ordering::SeqCst);
                     }
                     Ok(Instant::now() + Duration::from_millis(5))
                 },
-                |(seen, out)| {
-                    inputs_at_the_end = Some(*seen);
-                    // The feeder goes on: an input still declared would be counted now.
-                    std::thread::sleep(Duration::from_millis(50));
-                    out.put(&command(*seen + 1000)).map_err(Exit::from)
-                },
+                |(turns, out)| out.put(&command(*turns + 1000)).map_err(Exit::from),
             )
             .expect("a clean stop");
-        done.store(true, Ordering::SeqCst);
-        feeder.join().unwrap();
-        assert_eq!(Some(seen), inputs_at_the_end, "no input after the last word began");
-        assert_eq!(rx.recv_timeout(Duration::from_secs(5)), Ok(seen + 1000), "the last word went out");
+        assert_eq!(turns, 3, "the timed work ran until the stop");
+        assert_eq!(rx.recv_timeout(Duration::from_secs(5)), Ok(1003), "the last word went out, after the timed work");
     }
 
     #[test]

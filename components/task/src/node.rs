@@ -479,22 +479,16 @@ fn run_colocated(
     let secure = args.bus.security.certs.is_some();
     let shared = if secure { None } else { Some(args.bus.open_as(&strata_security::Identity::Task(ids[0].clone()))?) };
     eprintln!(
-        "strata task: {} tasks co-located in this process ({}), {}",
+        "strata task: {} task{} co-located in this process ({}), {}",
         ids.len(),
+        if ids.len() == 1 { "" } else { "s" },
         ids.join(", "),
         if secure { "each with its own session and certificate" } else { "sharing one zenoh session" }
     );
-    let mut threads = Vec::new();
+    let mut threads: Vec<(String, std::thread::JoinHandle<Result<(), Exit>>)> = Vec::new();
     if let Some(beside) = beside {
-        let (bus, stop) = (shared.clone(), stop.clone());
-        let thread = std::thread::Builder::new().name("beside-tasks".into()).spawn(move || {
-            let result = beside(bus, stop.clone());
-            if result.is_err() {
-                stop.store(true, std::sync::atomic::Ordering::SeqCst);
-            }
-            result
-        });
-        threads.push(thread.map_err(|e| Exit::Failure(format!("cannot start a thread: {e}")))?);
+        let bus = shared.clone();
+        threads.push(spawn_node("beside-tasks", &stop, move |stop| beside(bus, stop))?);
     }
     for (raw, id) in raws.into_iter().zip(ids) {
         let (bus, session) = match &shared {
@@ -503,25 +497,17 @@ fn run_colocated(
                 Ok(bus) => (bus, Session::Own),
                 Err(e) => {
                     stop.store(true, std::sync::atomic::Ordering::SeqCst);
-                    threads.into_iter().for_each(|t: std::thread::JoinHandle<Result<(), Exit>>| drop(t.join()));
+                    threads.into_iter().for_each(|(_, t)| drop(t.join()));
                     return Err(e);
                 }
             },
         };
-        let stop = stop.clone();
-        let thread = std::thread::Builder::new().name(format!("task-{id}")).spawn(move || {
-            let result = run_task(bus, session, raw, &id, options, stop.clone());
-            if result.is_err() {
-                // One failed task ends the process: the others stop cleanly first.
-                stop.store(true, std::sync::atomic::Ordering::SeqCst);
-            }
-            result
-        });
-        threads.push(thread.map_err(|e| Exit::Failure(format!("cannot start a thread: {e}")))?);
+        let name = format!("task-{id}");
+        threads.push(spawn_node(&name, &stop, move |stop| run_task(bus, session, raw, &id, options, stop))?);
     }
     let mut first = Ok(());
-    for t in threads {
-        let result = t.join().unwrap_or_else(|_| Err(Exit::Failure("a task's thread panicked".into())));
+    for (name, t) in threads {
+        let result = t.join().unwrap_or_else(|_| Err(Exit::Failure(format!("the thread {name} panicked"))));
         if first.is_ok() {
             first = result;
         }
@@ -532,6 +518,35 @@ fn run_colocated(
         }
     }
     first
+}
+
+/// Runs `node` on a thread of its own named `name`. One that fails or panics ends the
+/// process: `stop` is set, so the others stop cleanly first (a panicking one would
+/// otherwise leave them, and their tokens, running).
+fn spawn_node(
+    name: &str,
+    stop: &std::sync::Arc<std::sync::atomic::AtomicBool>,
+    node: impl FnOnce(std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<(), Exit> + Send + 'static,
+) -> Result<(String, std::thread::JoinHandle<Result<(), Exit>>), Exit> {
+    /// Sets the flag as it is dropped by a panic.
+    struct StopOnPanic(std::sync::Arc<std::sync::atomic::AtomicBool>);
+    impl Drop for StopOnPanic {
+        fn drop(&mut self) {
+            if std::thread::panicking() {
+                self.0.store(true, std::sync::atomic::Ordering::SeqCst);
+            }
+        }
+    }
+    let stop = stop.clone();
+    let thread = std::thread::Builder::new().name(name.to_owned()).spawn(move || {
+        let _guard = StopOnPanic(stop.clone());
+        let result = node(stop.clone());
+        if result.is_err() {
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        result
+    });
+    Ok((name.to_owned(), thread.map_err(|e| Exit::Failure(format!("cannot start a thread: {e}")))?))
 }
 
 /// Runs one task on `bus` until `stop`: its Model, its spec, its inputs and token, then
