@@ -157,14 +157,16 @@ pub fn check_settings(
     Ok((method, limits))
 }
 
-/// What `run` refuses in its options before it touches the network.
-pub fn check_args(args: &Args) -> Result<(), Exit> {
-    check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
+/// What `run` refuses in its options before it touches the network; gives the method and
+/// the joint-limit handling.
+pub fn check_args(args: &Args) -> Result<(Method, LimitHandling), Exit> {
+    let settings = check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
         .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
     if let Some(e) = args.max_spring_energy_j {
         strata_core::energy::check_max_spring_energy(e).map_err(|r| Exit::Input(format!("--max-spring-energy-j: {r}")))?;
     }
-    strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))
+    strata_bus::keys::check_id(&args.id).map_err(|e| Exit::Input(format!("--id: {e}")))?;
+    Ok(settings)
 }
 
 /// Runs the node until SIGINT/SIGTERM, with the `--task`s beside it.
@@ -210,8 +212,7 @@ fn run_with_tasks(mut args: Args) -> Result<(), Exit> {
 /// Runs the node on `bus` until `stop`; `owns_session`: ending it closes the session (not
 /// when other nodes of the process share it).
 pub fn run_on(bus: strata_bus::Bus, owns_session: bool, args: Args, stop: std::sync::Arc<std::sync::atomic::AtomicBool>) -> Result<(), Exit> {
-    let (method, limits) = check_settings(&args.method, args.blend_s, args.damping, args.status_hz, &args.limits, args.limit_band_rad)
-        .map_err(|p| Exit::Input(format!("--{}: {}", p.key.replace('_', "-"), p.reason)))?;
+    let (method, limits) = check_args(&args)?;
     let model_msg = strata_runtime::wait_for_model_as(&bus, &format!("strata combiner {}", args.id), args.model_timeout, &stop)?;
     let model = RobotModel::from_urdf_str(&model_msg.urdf, Some(&model_msg.base_link), Some(&model_msg.tool_link))
         .map_err(|e| Exit::Failure(format!("the hardware's URDF: {e}")))?;

@@ -104,6 +104,14 @@ impl Applying {
 /// the State it answers.
 pub type ErrorsByTask = BTreeMap<String, (u32, BTreeMap<u64, f64>)>;
 
+/// One TaskErrors entry of task `id` into `errors`: its priority now, its error norm at
+/// its State seq.
+pub fn add_task_error(errors: &mut ErrorsByTask, id: &str, e: &strata_schemas::TaskError) {
+    let by_seq = errors.entry(id.to_owned()).or_insert((e.priority, BTreeMap::new()));
+    by_seq.0 = e.priority;
+    by_seq.1.insert(e.state_seq, e.error_norm);
+}
+
 /// What the launcher saw of the bus.
 #[derive(Debug, Default)]
 pub struct Monitor {
@@ -226,9 +234,7 @@ impl Monitor {
             if !self.ever_alive.contains(id) && !self.errors.contains_key(id) && self.errors.len() >= MAX_UNTOKENED {
                 continue;
             }
-            let by_seq = self.errors.entry(id.clone()).or_insert((e.priority, BTreeMap::new()));
-            by_seq.0 = e.priority;
-            by_seq.1.insert(e.state_seq, e.error_norm);
+            add_task_error(&mut self.errors, id, e);
             kept.entries.push(*e);
         }
         kept

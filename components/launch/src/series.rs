@@ -20,7 +20,7 @@ pub struct RunSeries {
     /// Joint positions q (State), rad.
     pub q: Vec<(f64, Vec<f64>)>,
     /// Per task: priority and error norm by State seq.
-    errors: BTreeMap<String, (u32, BTreeMap<u64, f64>)>,
+    errors: crate::monitor::ErrorsByTask,
 }
 
 impl RunSeries {
@@ -55,9 +55,7 @@ impl RunSeries {
     pub fn on_task_errors(&mut self, t: &TaskErrors) {
         for e in &t.entries {
             let Some(id) = t.task_ids.get(e.task as usize) else { continue };
-            let by_seq = self.errors.entry(id.clone()).or_insert((e.priority, BTreeMap::new()));
-            by_seq.0 = e.priority;
-            by_seq.1.insert(e.state_seq, e.error_norm);
+            crate::monitor::add_task_error(&mut self.errors, id, e);
         }
     }
 
