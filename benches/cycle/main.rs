@@ -5,7 +5,7 @@
 //!
 //! `cargo bench --bench cycle -- [--seconds S] [--quick] [--tasks 1,4] [--rates 500,1000|none]
 //! [--no-lockstep] [--rt-priority P | --rt-compare P] [--cpus LIST] [--topology T]
-//! [--no-probe] [--trace-misses N] [--platform-only S] [--goals] [--transport T]
+//! [--no-probe] [--probe-period US] [--trace-misses N] [--platform-only S] [--goals] [--transport T]
 //! [--colocate no|yes|combiner|both|all] [--ring-only S]`
 //!
 //! `--goals`: the realtime goals of a 4-task set — p99 State → Command ≤ 600 µs and no
@@ -81,7 +81,9 @@ struct Opts {
     topologies: Vec<bool>,
     /// Run the platform stall probe beside the sets.
     probe: bool,
-    /// Print the timeline of the first N missed cycles of every run.
+    /// How long each probe thread sleeps per round (`--probe-period US`).
+    probe_period: Duration,
+    /// Print the timeline of the first N missed cycles outside a stall of every run.
     trace_misses: usize,
     /// Only watch the machine for this many seconds (no sets).
     platform_only: Option<f64>,
@@ -106,6 +108,7 @@ fn parse_opts() -> Opts {
         cpus: None,
         topologies: vec![false, true],
         probe: true,
+        probe_period: platform::PROBE_PERIOD,
         trace_misses: 0,
         platform_only: None,
         ring_only: None,
@@ -139,6 +142,12 @@ fn parse_opts() -> Opts {
             }
             "--no-lockstep" => o.lockstep = false,
             "--no-probe" => o.probe = false,
+            "--probe-period" => {
+                let us: u64 = next(i).parse().expect("--probe-period MICROSECONDS");
+                assert!((50..=500).contains(&us), "--probe-period {us}: 50 to 500 µs");
+                o.probe_period = Duration::from_micros(us);
+                i += 1;
+            }
             "--platform-only" => {
                 o.platform_only = Some(next(i).parse().expect("--platform-only SECONDS"));
                 i += 1;
@@ -396,7 +405,7 @@ struct RunResult {
     /// All the set's CPU per cycle over what the machine has per cycle (cores × tick).
     cpu_demand: f64,
     /// The hardware's own account of its ticks (its summary line at the end: physics,
-    /// step to State put, wake-up after the deadline or wait for the Command).
+    /// tick start to State put, wake-up after the deadline or wait for the Command).
     hardware_ticks: String,
     /// All the set's processes' CPU µs per cycle.
     cpu_total: f64,
@@ -553,6 +562,8 @@ fn run_mode(
     let tick = Duration::from_secs_f64(1.0 / rate);
     let in_stall = |s_at: Instant| platform::overlaps(&stalls, s_at - Duration::from_millis(1), s_at + tick);
     let (mut missed_in_stall, mut cycles_in_stall) = (0usize, 0usize);
+    // `--trace-misses N`: the first N misses outside a stall, the ones a stall does not explain.
+    let mut traced = 0usize;
     for (i, k) in keys.iter().enumerate() {
         let s_at = states[k];
         let stalled = in_stall(s_at);
@@ -581,13 +592,14 @@ fn run_mode(
                 let near = if put_late { &mut res.obs_miss_hardware_late_near_short } else { &mut res.obs_miss_answer_late_near_short };
                 *near += short as usize;
             }
-            if missed <= opts.trace_misses {
+            if !stalled && traced < opts.trace_misses {
+                traced += 1;
                 let us =
                     |t: Instant| format!("{:+.0}", (t.saturating_duration_since(s_at).as_secs_f64() - s_at.saturating_duration_since(t).as_secs_f64()) * 1e6);
                 let tasks: Vec<String> = contributions
                     .get(k)
                     .map_or(Vec::new(), |c| c.iter().map(|(id, at)| format!("{id} {}", us(*at))).collect());
-                let near: Vec<String> = stalls
+                let near: Vec<String> = short_stalls
                     .iter()
                     .filter(|st| st.from + st.length + Duration::from_millis(3) >= s_at && st.from <= s_at + Duration::from_millis(3))
                     .map(|st| format!("cpu{} {} for {:.0}", st.cpu, us(st.from), st.length.as_secs_f64() * 1e6))
@@ -600,11 +612,12 @@ fn run_mode(
                     _ => "—".into(),
                 };
                 eprintln!(
-                    "           miss at State {k}: contributions [{}], Command {}, next State {}, stalls nearby [{}] (µs from State {k}); the hardware put it {put_gap} µs",
+                    "           miss outside a stall at State {k}: contributions [{}], Command {}, next State {}, probe stalls ≥ 150 µs nearby [{}] (µs from State {k}); the hardware put it {put_gap} µs, at {} s (unix, its clock)",
                     tasks.join(", "),
                     cmds.get(k).map_or("never".into(), |c| us(*c)),
                     next_state.map_or("—".into(), us),
-                    near.join(", ")
+                    near.join(", "),
+                    sent_ns.get(k).map_or("—".into(), |ns| format!("{}.{:09}", ns / 1_000_000_000, ns % 1_000_000_000))
                 );
             }
         }
@@ -1075,7 +1088,7 @@ fn main() {
         }
         strata_runtime::realtime::set_fifo_priority(*p).unwrap_or_else(|e| panic!("--rt-priority {p}: {e}"));
     }
-    let probe = if opts.probe { StallProbe::start() } else { StallProbe::off() };
+    let probe = if opts.probe { StallProbe::start(opts.probe_period) } else { StallProbe::off() };
     if let Some(seconds) = opts.platform_only {
         platform_only(&probe, seconds);
         return;
@@ -1349,7 +1362,7 @@ fn main() {
             (true, true) => "",
             (true, false) => " (FIFO refused here: ordinary priority, so stalls include the guest's own scheduling)",
         },
-        platform::PROBE_PERIOD.as_micros(),
+        opts.probe_period.as_micros(),
         platform::STALL_THRESHOLD.as_micros()
     );
     println!("CPU per cycle: utime + stime of the process over the window ÷ cycles (µs), and context switches per cycle; task = mean over the set's tasks.");

@@ -16,7 +16,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// How long each probe thread sleeps per round.
+/// How long each probe thread sleeps per round, unless `--probe-period` says otherwise.
 pub const PROBE_PERIOD: Duration = Duration::from_micros(500);
 /// A wake-up at least this late (beyond the sleep) is a stall.
 pub const STALL_THRESHOLD: Duration = Duration::from_micros(500);
@@ -58,7 +58,10 @@ impl StallProbe {
         StallProbe { stalls: Default::default(), stop: Default::default(), threads: Vec::new(), fifo: false }
     }
 
-    pub fn start() -> StallProbe {
+    /// Probe threads sleeping `period` per round: a stall of length L that begins while
+    /// one sleeps delays its wake-up by between L − `period` and L, so the shorter the
+    /// period, the surer a stall shows at its length (at `period`'s cost in wake-ups).
+    pub fn start(period: Duration) -> StallProbe {
         let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
         let stalls = Arc::new(Mutex::new(Vec::new()));
         let stop = Arc::new(AtomicBool::new(false));
@@ -72,10 +75,10 @@ impl StallProbe {
                     let _ = tx.send(pinned && fifo);
                     while !stop.load(Ordering::Relaxed) {
                         let before = Instant::now();
-                        std::thread::sleep(PROBE_PERIOD);
-                        let late = before.elapsed().saturating_sub(PROBE_PERIOD);
+                        std::thread::sleep(period);
+                        let late = before.elapsed().saturating_sub(period);
                         if late >= SHORT_STALL_THRESHOLD {
-                            stalls.lock().unwrap().push(Stall { cpu, from: before + PROBE_PERIOD, length: late });
+                            stalls.lock().unwrap().push(Stall { cpu, from: before + period, length: late });
                         }
                     }
                 })
