@@ -47,7 +47,9 @@
 //! own stalls from the software's misses, and each role's CPU time and context switches
 //! per cycle. A miss outside every stall is then put down to the hardware when it put that
 //! State over 1.5 ticks after the one before (by its own clock, `State.sent_ns`: its tick
-//! was late, however fast the answer), else to a late answer. `STRATA_BENCH_BIN=PATH` runs the sets with another build of `strata`, for
+//! was late, however fast the answer), to the way when the State put on time reached the
+//! observer over half a tick after its put (the hardware's clock and this process's are
+//! one machine's), else to a late answer. `STRATA_BENCH_BIN=PATH` runs the sets with another build of `strata`, for
 //! an A/B comparison on the same machine at (nearly) the same time.
 //!
 //! Every process is a guard that is killed and reaped on drop, also on panic.
@@ -391,11 +393,15 @@ struct RunResult {
     /// Observer misses whose cycle overlaps a platform stall.
     obs_miss_in_stall: usize,
     /// Of the other observer misses: those whose State the hardware itself put late (over
-    /// 1.5 ticks after the one before, by its own clock), and the rest (a late answer).
+    /// 1.5 ticks after the one before, by its own clock), those put on time that reached
+    /// the observer over half a tick after the put (late on the way), and the rest (a late
+    /// answer).
     obs_miss_hardware_late: usize,
-    /// Of those two kinds, how many overlap a shorter stall (≥ 150 µs) of the probe, and
+    obs_miss_delivered_late: usize,
+    /// Of those three kinds, how many overlap a shorter stall (≥ 150 µs) of the probe, and
     /// how many of all cycles do (counted, then made a fraction of all cycles).
     obs_miss_hardware_late_near_short: usize,
+    obs_miss_delivered_late_near_short: usize,
     obs_miss_answer_late_near_short: usize,
     cycles_near_short_stall: usize,
     /// Fraction of all cycles of the window that overlap a platform stall.
@@ -562,6 +568,10 @@ fn run_mode(
     let tick = Duration::from_secs_f64(1.0 / rate);
     let in_stall = |s_at: Instant| platform::overlaps(&stalls, s_at - Duration::from_millis(1), s_at + tick);
     let (mut missed_in_stall, mut cycles_in_stall) = (0usize, 0usize);
+    // The hardware's clock (unix time, `sent_ns`) on this process's Instant line, by their
+    // offset now: how long a State took from its put to the observer.
+    let (unix_now, instant_now) = (strata_bus::unix_time_ns(), Instant::now());
+    let put_at = |ns: u64| instant_now.checked_sub(Duration::from_nanos(unix_now.saturating_sub(ns)));
     // `--trace-misses N`: the first N misses outside a stall, the ones a stall does not explain.
     let mut traced = 0usize;
     for (i, k) in keys.iter().enumerate() {
@@ -588,8 +598,21 @@ fn run_mode(
                 _ => false,
             };
             res.obs_miss_hardware_late += (!stalled && put_late) as usize;
+            // Put on time, but it reached the observer over half a tick after its put.
+            let delivered_late = !put_late
+                && sent_ns
+                    .get(k)
+                    .and_then(|ns| put_at(*ns))
+                    .is_some_and(|put| s_at.saturating_duration_since(put) > tick / 2);
+            res.obs_miss_delivered_late += (!stalled && delivered_late) as usize;
             if !stalled {
-                let near = if put_late { &mut res.obs_miss_hardware_late_near_short } else { &mut res.obs_miss_answer_late_near_short };
+                let near = if put_late {
+                    &mut res.obs_miss_hardware_late_near_short
+                } else if delivered_late {
+                    &mut res.obs_miss_delivered_late_near_short
+                } else {
+                    &mut res.obs_miss_answer_late_near_short
+                };
                 *near += short as usize;
             }
             if !stalled && traced < opts.trace_misses {
@@ -1269,7 +1292,7 @@ fn main() {
             );
             eprintln!("           hardware per tick: {}", r.hardware_ticks);
             eprintln!(
-                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do); of the {} others, the hardware put the State late in {} (its own tick; {} beside a shorter stall ≥ {} µs), the answer came late in {} ({} beside a shorter stall; {:.2} % of all cycles are beside one)",
+                "           platform: {} stalls ≥ {} µs ({}; longest {:.1} ms), steal {:.0} ms; {} of {} observer misses overlap a stall ({:.2} % of all cycles do); of the {} others, the hardware put the State late in {} (its own tick; {} beside a shorter stall ≥ {} µs), the State reached the observer over half a tick after its put in {} ({} beside a shorter stall), the answer came late in {} ({} beside a shorter stall; {:.2} % of all cycles are beside one)",
                 r.stalls,
                 platform::STALL_THRESHOLD.as_micros(),
                 r.stalls_per_cpu,
@@ -1282,7 +1305,9 @@ fn main() {
                 r.obs_miss_hardware_late,
                 r.obs_miss_hardware_late_near_short,
                 platform::SHORT_STALL_THRESHOLD.as_micros(),
-                r.obs_miss_n - r.obs_miss_in_stall - r.obs_miss_hardware_late,
+                r.obs_miss_delivered_late,
+                r.obs_miss_delivered_late_near_short,
+                r.obs_miss_n - r.obs_miss_in_stall - r.obs_miss_hardware_late - r.obs_miss_delivered_late,
                 r.obs_miss_answer_late_near_short,
                 100.0 * r.cycles_near_short_stall as f64 / r.states.max(1) as f64
             );
