@@ -31,6 +31,15 @@ fn combiner() -> Combiner {
     c
 }
 
+/// State `seq` answered by a (priority 1, joint 0) and b (priority 2, joint 1) with these
+/// error norms, and combined.
+fn cycle_with_both(c: &mut Combiner, seq: u64, a_error: f64, b_error: f64) {
+    c.state_arrived(seq);
+    c.contribution("a", Ok(joint("a", 1, 0, seq, a_error))).unwrap();
+    c.contribution("b", Ok(joint("b", 2, 1, seq, b_error))).unwrap();
+    c.cycle(&state(seq)).unwrap();
+}
+
 fn entry(task: u32, priority: u32, state_seq: u64, error_norm: f64) -> TaskError {
     TaskError { task, priority, state_seq, error_norm }
 }
@@ -73,17 +82,11 @@ fn each_combined_contribution_is_logged_once_and_nothing_else() {
 #[test]
 fn a_task_that_leaves_and_comes_back_keeps_one_id_in_the_message() {
     let mut c = combiner();
-    c.state_arrived(0);
-    c.contribution("a", Ok(joint("a", 1, 0, 0, 1.0))).unwrap();
-    c.contribution("b", Ok(joint("b", 2, 1, 0, 2.0))).unwrap();
-    c.cycle(&state(0)).unwrap();
+    cycle_with_both(&mut c, 0, 1.0, 2.0);
     // a restarts (its entry in the machine is made afresh) within the same message.
     c.alive("a", false);
     c.alive("a", true);
-    c.state_arrived(1);
-    c.contribution("a", Ok(joint("a", 1, 0, 1, 3.0))).unwrap();
-    c.contribution("b", Ok(joint("b", 2, 1, 1, 4.0))).unwrap();
-    c.cycle(&state(1)).unwrap();
+    cycle_with_both(&mut c, 1, 3.0, 4.0);
     let log = c.take_task_errors(0).unwrap();
     assert_eq!(log.task_ids, ["a", "b"]);
     assert_eq!(log.entries, [entry(0, 1, 0, 1.0), entry(1, 2, 0, 2.0), entry(0, 1, 1, 3.0), entry(1, 2, 1, 4.0)]);
@@ -95,18 +98,12 @@ fn a_task_that_leaves_and_comes_back_keeps_one_id_in_the_message() {
 fn after_the_hardware_starts_over_its_new_contributions_are_logged_again() {
     let mut c = combiner();
     for k in [5, 6] {
-        c.state_arrived(k);
-        c.contribution("a", Ok(joint("a", 1, 0, k, k as f64))).unwrap();
-        c.contribution("b", Ok(joint("b", 2, 1, k, 10.0 + k as f64))).unwrap();
-        c.cycle(&state(k)).unwrap();
+        cycle_with_both(&mut c, k, k as f64, 10.0 + k as f64);
     }
     // State 0 starts the machine over (nothing to log: every contribution forgotten).
     c.state_arrived(0);
     c.cycle(&state(0)).unwrap();
-    c.state_arrived(1);
-    c.contribution("a", Ok(joint("a", 1, 0, 1, 0.25))).unwrap();
-    c.contribution("b", Ok(joint("b", 2, 1, 1, 0.5))).unwrap();
-    c.cycle(&state(1)).unwrap();
+    cycle_with_both(&mut c, 1, 0.25, 0.5);
     let log = c.take_task_errors(0).unwrap();
     assert_eq!(log.task_ids, ["a", "b"]);
     assert_eq!(log.entries, [entry(0, 1, 5, 5.0), entry(1, 2, 5, 15.0), entry(0, 1, 6, 6.0), entry(1, 2, 6, 16.0), entry(0, 1, 1, 0.25), entry(1, 2, 1, 0.5)]);
