@@ -497,7 +497,9 @@ fn the_hardware_says_where_its_ticks_time_went() {
     assert!(waited >= 3000, "the wait holds the answer's 3 ms: p50 {waited} µs");
     let (physics, steps) = tick_figures(&log, "physics ").expect("steps");
     assert!(physics < waited, "a free-space step is shorter than the 3 ms answer: p50 {physics} µs, wait {waited} µs");
-    assert_eq!((waits, steps), (59, 60), "a wait per State answered after the first, a step per Command");
+    // States 0–60 went out, each followed by its tick's physics; the run stopped waiting
+    // for Command(60).
+    assert_eq!((waits, steps), (59, 61), "a wait per State answered after the first, a step per State published");
 
     let realtime = set.spawn("lwr-sim-rt", "lwr-sim", &["--duration", "1", "--id", "rt"]);
     assert_eq!(set.proc(realtime).wait_exit(LONG), Some(0), "a 1 s realtime run ends by itself");

@@ -1,10 +1,15 @@
 //! `strata lwr-sim`: the simulated LWR as a hardware node on the bus (docs/ARCHITECTURE.md
 //! §2 The cycle, §3 Key expressions, §4 Messages).
 //!
-//! Every tick k it publishes State(k) and Truth(k); it applies the q_v of Command(k)
-//! at tick k + 1. In **lockstep** it steps only once Command(k) has arrived (and
-//! republishes State(k) every 50 ms while it waits, so a late combiner finds it); in
-//! **realtime** it ticks on the wall clock.
+//! Every tick k it publishes State(k) and Truth(k) first, what a robot measures at its
+//! tick: the motion up to tick k, under the set point applied at tick k − 1; State(k)
+//! echoes the set point applied at tick k (the q_v of Command(k − 1)). Then it steps the
+//! physics of tick k under that set point, while the tasks and the combiner answer
+//! State(k), and applies the q_v of Command(k) at tick k + 1. So the physics is off the
+//! cycle's path: State(k) leaves at the tick, not a physics step after it. In
+//! **lockstep** it applies a set point only once Command(k) has arrived (and republishes
+//! State(k) every 50 ms while it waits, so a late combiner finds it); in **realtime** it
+//! ticks on the wall clock.
 //!
 //! The node is a shell: it receives, hands every Command to strata-hardware's
 //! [`HardwareRules`] (which Command the tick applies, refusal, the watchdog and HOLD, the
@@ -78,17 +83,19 @@ fn truth_message(sim: &LwrSim, seq: u64) -> Truth {
     }
 }
 
-/// Builds the State of the current tick from the simulator and the controller's model.
-fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, flags: u32, wrench: [f64; 6]) -> State {
+/// Builds the State of the current tick from the simulator's last step (what the robot
+/// measures at the tick), the set point applied at the tick, `q_v`, and the controller's
+/// model.
+fn state_message(model: &RobotModel, step: &Step, q_v: &[f64], seq: u64, command_seq: u64, flags: u32, wrench: [f64; 6]) -> State {
     let at_q = forward_kinematics(model, &step.q);
-    let at_qv = forward_kinematics(model, &step.q_v);
+    let at_qv = forward_kinematics(model, q_v);
     State {
         seq,
         time: step.time,
         command_seq,
         q: step.q.clone(),
         qdot: step.qdot.clone(),
-        q_v: step.q_v.clone(),
+        q_v: q_v.to_vec(),
         tau_measured: step.tau_measured.clone(),
         wrench,
         tool_pose: Pose::from_isometry(&frame_pose(model, &at_q, model.tip)),
@@ -192,7 +199,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
 
     // The tick that produced the current state; State(seq) describes it. What the tick
     // applies, refuses and flags is the rules' decision; the loop moves messages and keeps time.
+    // The motion up to the current tick (State(seq) measures it) and the set point applied
+    // at the tick (State(seq) echoes it; the physics of the tick runs under it).
     let mut last = sim.step(&q0);
+    let mut set_point = q0.clone();
     let limits = model.limits();
     let n = limits.len();
     let max_qdot_v = match &config.max_qdot_v {
@@ -232,7 +242,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
             break;
         }
         let header = rules.state_header(&last.saturated, &last.q);
-        let state = state_message(&model, &last, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
+        let state = state_message(&model, &last, &set_point, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
         state_pub.put(&state)?;
         let state_put = Instant::now();
         if let Some(started) = tick_started {
@@ -240,6 +250,11 @@ pub fn run(args: Args) -> Result<(), Exit> {
         }
         let truth = truth_message(&sim, header.seq);
         truth_pub.put(&truth)?;
+        // The physics of this tick, under the set point just applied, while State(seq) is
+        // being answered: the next State's measurement.
+        let started = Instant::now();
+        let next = sim.step(&set_point);
+        times.physics.record(started.elapsed());
 
         // Wait for Command(seq): forever in lockstep (republishing), until the next tick in
         // realtime.
@@ -311,14 +326,13 @@ pub fn run(args: Args) -> Result<(), Exit> {
                 }
             }
         }
+        tick_started = Some(Instant::now());
         let applied = rules.end_tick();
         if let Some(event) = applied.watchdog {
             eprintln!("strata lwr-sim: {event}");
         }
-        let started = Instant::now();
-        last = sim.step(applied.q_v);
-        times.physics.record(started.elapsed());
-        tick_started = Some(started);
+        set_point.copy_from_slice(applied.q_v);
+        last = next;
     }
     eprintln!(
         "strata lwr-sim: stopped after {} ticks ({:.3} s simulated); {} commands refused; {} ticks with the set point limited{}; the schedule restarted {} times",
@@ -337,12 +351,14 @@ pub fn run(args: Args) -> Result<(), Exit> {
 }
 
 /// Where a tick's wall time went, for the summary at the end: a late State is either the
-/// hardware's own (its physics, its wake-up) or the answer's.
+/// hardware's own (its wake-up; its physics only when that ran past the deadline) or the
+/// answer's.
 #[derive(Default)]
 struct TickTimes {
     /// The physics step: the joint impedance controller and rapier's substeps.
     physics: MicrosHistogram,
-    /// From the step's start to the State put: the physics, the State's kinematics, the put.
+    /// From the tick's start (realtime: its wake-up; lockstep: the Command's arrival) to
+    /// the State put: the rules, the State's kinematics, the put.
     to_state: MicrosHistogram,
     /// Realtime: how long after its deadline the tick's thread woke from its sleep.
     woke_late: MicrosHistogram,
@@ -354,7 +370,7 @@ struct TickTimes {
 
 impl TickTimes {
     fn summary(&self, lockstep: bool) -> String {
-        let times = format!("physics {}; step to State put {}", self.physics.summary(), self.to_state.summary());
+        let times = format!("physics {}; tick start to State put {}", self.physics.summary(), self.to_state.summary());
         if lockstep {
             format!("{times}; waited for the Command {}", self.waited.summary())
         } else {
