@@ -10,8 +10,6 @@
 //! the task error norm of every task, q − q_v, q̇_v and q per joint, the torque balance
 //! res = K (q_v − q) − Jᵀ w_FT (what the deflection holds besides the contact), the IFC's
 //! damping torque D q̇, and J^{T+} res (its image in the model wrench, 6 + a 0 column).
-//! In these columns q_v is the set point the last step ran under (State's q_v is the one
-//! applied after it).
 
 use nalgebra::DMatrix;
 use strata_combiner::machine::{Combiner, Config};
@@ -27,18 +25,18 @@ fn matrix(m: DMatrix<f64>) -> Matrix {
     Matrix { rows: m.nrows() as u32, cols: m.ncols() as u32, data: m.transpose().as_slice().to_vec() }
 }
 
-/// State(seq) as `strata lwr-sim` publishes it: the motion of the last step, and the set
-/// point applied at this tick, `q_v` (the physics of the tick runs after the State).
-fn state_of(model: &RobotModel, step: &Step, q_v: &[f64], seq: u64) -> State {
+/// State(seq) as `strata lwr-sim` publishes it: the motion of the last step with the set
+/// point it ran under, Command(seq − 2)'s (the physics of the tick runs after the State).
+fn state_of(model: &RobotModel, step: &Step, seq: u64) -> State {
     let at_q = forward_kinematics(model, &step.q);
-    let at_qv = forward_kinematics(model, q_v);
+    let at_qv = forward_kinematics(model, &step.q_v);
     State {
         seq,
         time: step.time,
-        command_seq: seq.wrapping_sub(1),
+        command_seq: seq.checked_sub(2).unwrap_or(State::NO_COMMAND),
         q: step.q.clone(),
         qdot: step.qdot.clone(),
-        q_v: q_v.to_vec(),
+        q_v: step.q_v.clone(),
         tau_measured: step.tau_measured.clone(),
         wrench: step.tool_wrench, // identity mount assumed (checked below)
         tool_pose: Pose::from_isometry(&frame_pose(model, &at_q, model.tip)),
@@ -96,7 +94,7 @@ fn main() {
     let t0 = step.time;
     let mut seq = 0u64;
     while step.time <= duration + 1e-9 {
-        let state = state_of(&model, &step, &set_point, seq);
+        let state = state_of(&model, &step, seq);
         let robot = RobotState {
             q: &state.q,
             qdot: &state.qdot,

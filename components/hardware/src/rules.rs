@@ -241,6 +241,23 @@ pub struct StateHeader {
     pub flags: u32,
 }
 
+impl StateHeader {
+    /// The flags that describe the measurement (the step's torques and joint positions);
+    /// the others describe the decision that set the set point (HOLD, COMMAND_REJECTED,
+    /// SETPOINT_LIMITED, ENERGY_LIMITED).
+    pub const MEASURED_FLAGS: u32 = State::TORQUE_SATURATED | State::AT_JOINT_LIMIT;
+
+    /// The header of a State whose measurement ran under an earlier set point: this
+    /// header's seq and measured flags, with the Command and the decision flags of
+    /// `decided`, the header taken when that set point was applied. An adapter that
+    /// measures at the tick and then steps (`strata lwr-sim`) publishes State(k) from
+    /// the motion under the set point of tick k − 1: `header_k.measured_under(header_k−1)`
+    /// keeps q, q_v, `command_seq` and the flags of one instant together.
+    pub fn measured_under(self, decided: StateHeader) -> StateHeader {
+        StateHeader { seq: self.seq, command_seq: decided.command_seq, flags: (self.flags & Self::MEASURED_FLAGS) | (decided.flags & !Self::MEASURED_FLAGS) }
+    }
+}
+
 /// A change of the watchdog at the end of a tick, to be logged.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum WatchdogEvent {

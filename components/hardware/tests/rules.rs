@@ -399,3 +399,28 @@ fn a_restart_at_the_measured_q_drops_the_pending_command_keeps_the_seq_and_flags
     // …and 0.015 rad from [0, 0, 0] is fine.
     assert_eq!(r.command(Ok(cmd(2, [0.015, 0.0, 0.0]))), Verdict::Accepted { seq: 2 });
 }
+
+#[test]
+fn a_state_measured_under_an_earlier_set_point_carries_that_set_points_command_and_decision() {
+    // Tick 0 accepts Command 0 with a refusal beside it; tick 1 sees no Command.
+    let mut r = rules(false);
+    let h0 = header(&mut r);
+    assert!(matches!(r.command(Ok(cmd(5, near(0.01)))), Verdict::Refused { .. }));
+    assert_eq!(r.command(Ok(cmd(0, near(0.01)))), Verdict::Accepted { seq: 0 });
+    end(&mut r);
+    // The header taken when Command 0's set point was applied (tick 1).
+    let h1 = r.state_header(&[false; 3], &[0.0; 3]);
+    assert_eq!(h1, StateHeader { seq: 1, command_seq: 0, flags: State::COMMAND_REJECTED });
+    end(&mut r);
+    // Tick 2 measures the motion under Command 0's set point, saturated and at a limit.
+    let h2 = r.state_header(&[true, false, false], &[1.0, 0.0, 0.0]);
+    assert_eq!(h2, StateHeader { seq: 2, command_seq: 0, flags: State::TORQUE_SATURATED | State::AT_JOINT_LIMIT });
+    let published = h2.measured_under(h1);
+    assert_eq!(
+        published,
+        StateHeader { seq: 2, command_seq: 0, flags: State::COMMAND_REJECTED | State::TORQUE_SATURATED | State::AT_JOINT_LIMIT },
+        "State 2 is tick 2's measurement with the decision that set the set point it ran under"
+    );
+    // Tick 1's own State paired the motion under the initial set point with no Command.
+    assert_eq!(h1.measured_under(h0), StateHeader { seq: 1, command_seq: u64::MAX, flags: 0 });
+}

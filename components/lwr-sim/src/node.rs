@@ -2,14 +2,15 @@
 //! §2 The cycle, §3 Key expressions, §4 Messages).
 //!
 //! Every tick k it publishes State(k) and Truth(k) first, what a robot measures at its
-//! tick: the motion up to tick k, under the set point applied at tick k − 1; State(k)
-//! echoes the set point applied at tick k (the q_v of Command(k − 1)). Then it steps the
-//! physics of tick k under that set point, while the tasks and the combiner answer
-//! State(k), and applies the q_v of Command(k) at tick k + 1. So the physics is off the
-//! cycle's path: State(k) leaves at the tick, not a physics step after it. In
-//! **lockstep** it applies a set point only once Command(k) has arrived (and republishes
-//! State(k) every 50 ms while it waits, so a late combiner finds it); in **realtime** it
-//! ticks on the wall clock.
+//! tick: the motion up to tick k, with the set point it ran under (applied at tick k − 1:
+//! its q_v, `command_seq` and the rules' flags for it; State(k) is one instant). Then it
+//! steps the physics of tick k under the set point applied at tick k (the q_v of
+//! Command(k − 1)), while the tasks and the combiner answer State(k), and applies the q_v
+//! of Command(k) at tick k + 1: State(k + 2) echoes it. So the physics is off the cycle's
+//! path: State(k) leaves at the tick, not a physics step after it. In **lockstep** it
+//! applies a set point only once Command(k) has arrived (and republishes State(k) every
+//! 50 ms while it waits, so a late combiner finds it); in **realtime** it ticks on the
+//! wall clock.
 //!
 //! The node is a shell: it receives, hands every Command to strata-hardware's
 //! [`HardwareRules`] (which Command the tick applies, refusal, the watchdog and HOLD, the
@@ -27,7 +28,7 @@ use std::time::{Duration, Instant};
 use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
 use strata_core::RobotModel;
-use strata_hardware::{HardwareRules, RulesConfig, TickSchedule};
+use strata_hardware::{HardwareRules, RulesConfig, StateHeader, TickSchedule};
 use strata_runtime::{stop_flag, BusArgs, Exit, MicrosHistogram};
 use strata_schemas::{Command, ContactTruth, Matrix, Model, ObjectJointTruth, Pose, State, Truth};
 
@@ -84,18 +85,18 @@ fn truth_message(sim: &LwrSim, seq: u64) -> Truth {
 }
 
 /// Builds the State of the current tick from the simulator's last step (what the robot
-/// measures at the tick), the set point applied at the tick, `q_v`, and the controller's
+/// measures at the tick, with the set point the step ran under) and the controller's
 /// model.
-fn state_message(model: &RobotModel, step: &Step, q_v: &[f64], seq: u64, command_seq: u64, flags: u32, wrench: [f64; 6]) -> State {
+fn state_message(model: &RobotModel, step: &Step, seq: u64, command_seq: u64, flags: u32, wrench: [f64; 6]) -> State {
     let at_q = forward_kinematics(model, &step.q);
-    let at_qv = forward_kinematics(model, q_v);
+    let at_qv = forward_kinematics(model, &step.q_v);
     State {
         seq,
         time: step.time,
         command_seq,
         q: step.q.clone(),
         qdot: step.qdot.clone(),
-        q_v: q_v.to_vec(),
+        q_v: step.q_v.clone(),
         tau_measured: step.tau_measured.clone(),
         wrench,
         tool_pose: Pose::from_isometry(&frame_pose(model, &at_q, model.tip)),
@@ -197,12 +198,14 @@ pub fn run(args: Args) -> Result<(), Exit> {
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
     eprintln!("strata lwr-sim: {mode} at {} Hz on {}, {} joints", sim.config().rate_hz, keys.state(), model.dof());
 
-    // The tick that produced the current state; State(seq) describes it. What the tick
-    // applies, refuses and flags is the rules' decision; the loop moves messages and keeps time.
-    // The motion up to the current tick (State(seq) measures it) and the set point applied
-    // at the tick (State(seq) echoes it; the physics of the tick runs under it).
+    // The motion up to the current tick, under the set point applied at the tick before:
+    // State(seq) measures it. `set_point` is the one applied at the current tick (the
+    // physics of the tick runs under it), `decided` the rules' header from when the set
+    // point `last` ran under was applied. What a tick applies, refuses and flags is the
+    // rules' decision; the loop moves messages and keeps time.
     let mut last = sim.step(&q0);
     let mut set_point = q0.clone();
+    let mut decided = StateHeader { seq: 0, command_seq: State::NO_COMMAND, flags: 0 };
     let limits = model.limits();
     let n = limits.len();
     let max_qdot_v = match &config.max_qdot_v {
@@ -241,8 +244,10 @@ pub fn run(args: Args) -> Result<(), Exit> {
         if stop.load(Ordering::SeqCst) || ticks_total.is_some_and(|t| rules.seq() >= t) {
             break;
         }
-        let header = rules.state_header(&last.saturated, &last.q);
-        let state = state_message(&model, &last, &set_point, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
+        let applied_now = rules.state_header(&last.saturated, &last.q);
+        let header = applied_now.measured_under(decided);
+        decided = applied_now;
+        let state = state_message(&model, &last, header.seq, header.command_seq, header.flags, wrench_in_base(last.tool_wrench, &base));
         state_pub.put(&state)?;
         let state_put = Instant::now();
         if let Some(started) = tick_started {
