@@ -157,7 +157,7 @@ struct Applied {
     states: u64,
     /// States whose `command_seq` was new and further behind than a Command the
     /// hardware accepts (`--max-lag` behind the newest State when it arrived, applied at
-    /// the next tick): a stale Command applied.
+    /// the next tick, measured by the State after that): a stale Command applied.
     stale_applied: u64,
     last_seq: Option<u64>,
     max_applied_lag: u64,
@@ -201,7 +201,7 @@ fn observe(bus: &Bus, until: Instant, max_lag: u64) -> serde_json::Value {
         if s.command_seq != State::NO_COMMAND && a.last_command_seq != Some(s.command_seq) && consecutive {
             let lag = s.seq.saturating_sub(s.command_seq);
             a.max_applied_lag = a.max_applied_lag.max(lag);
-            a.stale_applied += u64::from(lag > max_lag + 1);
+            a.stale_applied += u64::from(lag > max_lag + 2);
         }
         a.last_command_seq = Some(s.command_seq);
         a.last_seq = Some(s.seq);

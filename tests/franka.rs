@@ -513,7 +513,7 @@ fn the_same_joint_motion_through_pylibfranka_and_strata_franka_gives_the_same_tr
     // accelerated, and the gap is closed within the acceleration bound).
     // Each miss explains two limited ticks at most. (A State published after lost robot
     // cycles ended several ticks at once is a miss too: no Command came for those ticks.)
-    let missed = |s: &State| s.command_seq != State::NO_COMMAND && s.command_seq + 1 != s.seq;
+    let missed = |s: &State| s.command_seq != State::NO_COMMAND && s.command_seq + 2 != s.seq;
     let misses = states.iter().filter(|(_, s)| missed(s)).count();
     let limited: Vec<usize> = (0..states.len()).filter(|&i| states[i].1.flags & State::SETPOINT_LIMITED != 0).collect();
     let unexplained: Vec<u64> = limited

@@ -213,12 +213,14 @@ fn top_speed(states: &[Seen], j: usize) -> f64 {
 }
 
 /// Every new Command applied in `states` (command_seq changed between consecutive States
-/// k − 1 and k, both seen): (k, command_seq, lag k − 1 − command_seq).
+/// k − 1 and k, both seen): (k, command_seq, lag k − 2 − command_seq). State k measures
+/// the motion under the set point applied at tick k − 1, which a Command on time answers
+/// State k − 2 with (docs/ARCHITECTURE.md §2).
 fn applied_commands(states: &[Seen]) -> Vec<(u64, u64, i64)> {
     states
         .windows(2)
         .filter(|w| w[1].seq == w[0].seq + 1 && w[1].command_seq != w[0].command_seq && w[1].command_seq != State::NO_COMMAND)
-        .map(|w| (w[1].seq, w[1].command_seq, w[1].seq as i64 - 1 - w[1].command_seq as i64))
+        .map(|w| (w[1].seq, w[1].command_seq, w[1].seq as i64 - 2 - w[1].command_seq as i64))
         .collect()
 }
 

@@ -390,7 +390,9 @@ fn added_latency_degrades_the_cycle_safely() {
         assert_eq!(m["completed"], true, "{m}");
         assert_eq!(seen["stale_applied"], 0, "+{delay_ms} ms: a stale Command was applied: {seen}");
         let lag: u64 = max_lag(&set).parse().unwrap();
-        assert!(seen["max_applied_lag"].as_u64().unwrap() <= lag + 1, "+{delay_ms} ms: applied lag beyond max_lag + 1 = {}: {seen}", lag + 1);
+        // A Command answering State j is applied at tick j + 1 + its lag and measured by the
+        // State after that: seq − command_seq is the lag + 2.
+        assert!(seen["max_applied_lag"].as_u64().unwrap() <= lag + 2, "+{delay_ms} ms: applied lag beyond max_lag = {lag}: {seen}");
         assert!(f(&m, "force_max_n") <= 30.0, "+{delay_ms} ms: force max {} N: {m}", f(&m, "force_max_n"));
     }
 }

@@ -102,7 +102,8 @@ fn lockstep_waits_for_the_command_and_republishes_its_state() {
     assert_eq!(bits(&first), bits(&again));
     let stream = drive_lockstep(&bus, &rx, 3, |_| [0.0; 7]);
     assert_eq!(stream.last().unwrap().seq, 2);
-    assert_eq!(stream.last().unwrap().command_seq, 1, "State echoes the Command whose q_v it applied");
+    assert_eq!(stream[1].command_seq, State::NO_COMMAND, "State 1 measures the motion under q0, before any Command");
+    assert_eq!(stream.last().unwrap().command_seq, 0, "State 2 measures the motion under Command 0's q_v and says so");
 }
 
 /// A subscriber of Truth that comes after the first Truth was put (a launcher whose
@@ -190,16 +191,23 @@ fn bad_commands_are_refused_counted_and_never_applied() {
             assert_eq!(s.seq, 0, "a refused command made the simulator step");
         }
     }
-    // A good one still does, and the next State says a command was refused before it.
-    publisher.put(&Command { seq: 0, q_v, qdot_v: vec![0.0; 7], combiner_id: "main".into() }).unwrap();
-    let next = loop {
-        let s = recv(&rx, "State 1", LONG);
-        if s.seq == 1 {
+    // A good one still does. State 1 measures the motion under q0 still; State 2, under
+    // Command 0's set point, says that a command was refused before it was applied.
+    publisher
+        .put(&Command { seq: 0, q_v: q_v.clone(), qdot_v: vec![0.0; 7], combiner_id: "main".into() })
+        .unwrap();
+    let state_of = |seq: u64| loop {
+        let s = recv(&rx, "State", LONG);
+        if s.seq == seq {
             break s;
         }
     };
-    assert_eq!(next.command_seq, 0);
-    assert!(next.flags & State::COMMAND_REJECTED != 0, "State 1 must say a command was refused (flags {})", next.flags);
+    let one = state_of(1);
+    assert_eq!((one.command_seq, one.flags & State::COMMAND_REJECTED), (State::NO_COMMAND, 0), "State 1: no Command applied yet");
+    publisher.put(&Command { seq: 1, q_v, qdot_v: vec![0.0; 7], combiner_id: "main".into() }).unwrap();
+    let two = state_of(2);
+    assert_eq!(two.command_seq, 0);
+    assert!(two.flags & State::COMMAND_REJECTED != 0, "State 2 must say a command was refused (flags {})", two.flags);
 }
 
 #[test]

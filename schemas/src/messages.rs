@@ -130,8 +130,8 @@ pub struct State {
     pub seq: u64,
     /// Hardware time in seconds.
     pub time: f64,
-    /// `seq` of the [`Command`] whose `q_v` is applied; [`State::NO_COMMAND`]
-    /// before any command arrived.
+    /// `seq` of the [`Command`] whose `q_v` the measured motion (`q`, `qdot`,
+    /// `tau_measured`, `wrench`) ran under; [`State::NO_COMMAND`] before any was applied.
     pub command_seq: u64,
     /// Measured joint positions (rad).
     #[serde(deserialize_with = "bounded_vec")]
@@ -139,7 +139,8 @@ pub struct State {
     /// Measured joint velocities (rad/s).
     #[serde(deserialize_with = "bounded_vec")]
     pub qdot: Vec<f64>,
-    /// Virtual joint positions the impedance controller is pulling towards (rad).
+    /// Virtual joint positions the impedance controller pulled towards while the
+    /// measured motion ran (rad): the set point applied at the tick before this one.
     #[serde(deserialize_with = "bounded_vec")]
     pub q_v: Vec<f64>,
     /// Measured joint torques (N m).

@@ -251,6 +251,10 @@ pub const TASK_ERRORS_FLUSH: usize = 4096;
 /// coasts for at most its watchdog, 5 ticks by default, then holds and says so).
 const MAX_GAP: u64 = 10;
 
+/// The ticks from the set point a State carries (applied at the tick before the State's)
+/// to the one its answer sets (applied at the tick after it).
+const RESYNC_TICKS: u64 = 2;
+
 fn smoothstep(t: f64) -> f64 {
     let t = t.clamp(0.0, 1.0);
     t * t * (3.0 - 2.0 * t)
@@ -627,7 +631,9 @@ impl Combiner {
         self.last_seq = Some(k);
         // The hardware held (watchdog), refused our command or limited its set point: it
         // applied State.q_v, not ours. Continue from what it applied, so the next command
-        // is accepted and the motion resumes without a jump.
+        // is accepted and the motion resumes without a jump. State(k).q_v is the set point
+        // of tick k − 1 (the one its motion ran under, docs/ARCHITECTURE.md §2) and this
+        // Command is applied at tick k + 1: two ticks on from it.
         let diverged = state.flags & (State::HOLD | State::COMMAND_REJECTED | State::SETPOINT_LIMITED) != 0;
         let resync = diverged && state.q_v.len() == n && state.q_v.iter().all(|v| v.is_finite());
         if resync {
@@ -636,9 +642,11 @@ impl Combiner {
         // q_v is integrated over the time since the State answered last (States skipped in
         // realtime, up to MAX_GAP ticks): the hardware carried the set point on at its
         // velocity meanwhile, so the motion keeps its speed however many cycles are missed.
-        // After a resync q_v is the State's, one tick before the Command is applied.
+        // After a resync q_v is the State's, two ticks before the Command is applied (when
+        // the hardware did apply our Commands, that is where integrating them would be).
         let ticks = match previous_seq {
-            Some(prev) if !resync && self.q_v.is_some() => (k - prev).min(MAX_GAP),
+            _ if resync => RESYNC_TICKS,
+            Some(prev) if self.q_v.is_some() => (k - prev).min(MAX_GAP),
             _ => 1,
         };
         let q_v = self.q_v.clone().unwrap_or_else(|| state.q.clone());

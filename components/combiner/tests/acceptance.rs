@@ -148,7 +148,8 @@ fn q_v_is_integrated_over_the_states_skipped_since_the_last_answer() {
     // Three ticks since State 9 was answered: 0.1 rad/s · 3 · 2 ms.
     assert!((out.command.q_v[0] - before - 0.1 * 3.0 * DT).abs() < 1e-15, "{} → {}", before, out.command.q_v[0]);
     assert!((out.command.qdot_v[0] - 0.1).abs() < 1e-12, "the velocity is the task's: {}", out.command.qdot_v[0]);
-    // After the hardware held or limited its set point, q_v restarts from its q_v, one tick.
+    // After the hardware held or limited its set point, q_v restarts from its q_v: that
+    // is tick k − 1's set point, and the Command is applied at tick k + 1, two ticks on.
     for flag in [State::HOLD, State::COMMAND_REJECTED, State::SETPOINT_LIMITED] {
         let mut s = state(out.command.seq + 5);
         let seq = s.seq;
@@ -157,7 +158,29 @@ fn q_v_is_integrated_over_the_states_skipped_since_the_last_answer() {
         c.state_arrived(seq);
         c.contribution("t", Ok(joint0("t", seq, 0.1))).unwrap();
         let next = c.cycle(&s).unwrap();
-        assert!((next.command.q_v[0] - (0.3 + 0.1 * DT)).abs() < 1e-15, "flag {flag}: {}", next.command.q_v[0]);
+        assert!((next.command.q_v[0] - (0.3 + 2.0 * 0.1 * DT)).abs() < 1e-15, "flag {flag}: {}", next.command.q_v[0]);
+    }
+}
+
+#[test]
+fn a_resync_while_the_hardware_applies_our_commands_changes_nothing() {
+    // A refusal of someone else's Command flags every State while ours are applied as they
+    // are: State k carries our Command k − 2's q_v. Resyncing from it two ticks on gives the
+    // Command that integrating our own would, so the motion neither stalls nor rocks.
+    let mut c = running();
+    let mut sent: Vec<f64> = Vec::new();
+    for k in 10..40u64 {
+        let mut s = state(k);
+        if k >= 20 {
+            s.flags = State::COMMAND_REJECTED;
+            s.q_v[0] = sent[(k - 2 - 10) as usize];
+        }
+        c.state_arrived(k);
+        c.contribution("t", Ok(joint0("t", k, 0.1))).unwrap();
+        sent.push(c.cycle(&s).unwrap().command.q_v[0]);
+    }
+    for w in sent.windows(2) {
+        assert!((w[1] - w[0] - 0.1 * DT).abs() < 1e-12, "every Command one tick of 0.1 rad/s on: {} → {}", w[0], w[1]);
     }
 }
 

@@ -26,7 +26,7 @@ use std::time::Duration;
 use strata_bus::{Received, Role};
 use strata_core::kinematics::{forward_kinematics, frame_pose, jacobian};
 use strata_core::RobotModel;
-use strata_hardware::{RulesConfig, Verdict};
+use strata_hardware::{RulesConfig, StateHeader, Verdict};
 use strata_runtime::{realtime, stop_flag, BusArgs, Exit, MicrosHistogram, RateLimitedLog};
 use strata_schemas::{Command, Matrix, Model, Pose, State};
 
@@ -195,6 +195,9 @@ struct Control<'a> {
     t0: f64,
     /// The seq of the State published last.
     last_published: Option<u64>,
+    /// The rules' header and the q_v applied when the State before was published: the set
+    /// point the robot's motion since then ran under, which the next State carries.
+    decided: Option<(StateHeader, Vec<f64>)>,
     /// Robot time at which to stop, s since the first cycle.
     stop_at: Option<f64>,
     /// Robot time since the first cycle, s.
@@ -239,7 +242,16 @@ impl Control<'_> {
             return;
         }
         self.last_published = Some(motion.rules().seq());
-        let header = motion.rules_mut().state_header(&[false; DOF], &state.q);
+        let applied_now = motion.rules_mut().state_header(&[false; DOF], &state.q);
+        let applied_q_v = motion.rules().applied().to_vec();
+        // The robot's state was measured under the set point of the tick that just ended
+        // (its reference reached it at the boundary): the State carries that one, with its
+        // Command and flags (docs/ARCHITECTURE.md §2). After a reflex the arm is held at q
+        // and the set point is q from now on.
+        let (header, q_v) = match self.decided.replace((applied_now, applied_q_v.clone())) {
+            Some((decided, q_v)) if extra_flags & State::REFLEX == 0 => (applied_now.measured_under(decided), q_v),
+            _ => (applied_now, applied_q_v),
+        };
         let mut flags = header.flags | extra_flags;
         if state.control_command_success_rate < self.config.link_degraded_below && state.robot_mode == RobotMode::Move {
             flags |= State::LINK_DEGRADED;
@@ -251,7 +263,7 @@ impl Control<'_> {
             time: self.time,
             q: state.q.to_vec(),
             qdot: state.dq.to_vec(),
-            q_v: motion.rules().applied().to_vec(),
+            q_v,
             tau: state.tau_J.to_vec(),
             wrench: state.O_F_ext_hat_K,
         };
@@ -537,6 +549,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         publisher_failed: &publisher_failed,
         t0: start.time.as_secs_f64(),
         last_published: None,
+        decided: None,
         stop_at: args.duration,
         time: 0.0,
         periods: PeriodStats::default(),
