@@ -785,11 +785,12 @@ fn thread_scheduling(pid: u32) -> Vec<(u32, String, String, String)> {
         .collect()
 }
 
-/// Under `--rt-priority P` the simulated hardware's tick thread (the main thread: it steps
-/// and puts State) runs at SCHED_FIFO P + 1 and zenoh's threads at P, so that a tick's
-/// wake-up preempts the answerers at P (docs/ARCHITECTURE.md §8).
+/// Under `--rt-priority P` the simulated hardware's tick thread (the main thread: it puts
+/// State and steps) runs at SCHED_FIFO P + 1 and zenoh's threads at P, so that a tick's
+/// wake-up preempts the answerers at P, and its physics step at P − 1, so that the answer
+/// preempts the step (docs/ARCHITECTURE.md §8).
 #[test]
-fn the_simulated_hardwares_tick_thread_runs_one_priority_above_its_zenoh_threads() {
+fn the_simulated_hardwares_tick_thread_runs_one_priority_above_its_zenoh_threads_and_its_physics_one_below() {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let mut router = Command::new(env!("CARGO_BIN_EXE_strata"))
@@ -830,10 +831,20 @@ fn the_simulated_hardwares_tick_thread_runs_one_priority_above_its_zenoh_threads
         assert!(text.contains("the tick thread runs at SCHED_FIFO 8, zenoh's at 7"), "{text}");
         "8"
     };
+    assert!(text.contains("its physics step runs at SCHED_FIFO 6, below the answer to each State"), "{text}");
     let pid = sim.id();
+    // The main thread sampled every 0.5 ms for 1 s (a 500 Hz tick, its physics ≈ 5–10 % of
+    // it): at the tick's priority, or at the physics' while it steps, and both seen.
+    let mut seen = std::collections::BTreeMap::new();
+    for _ in 0..2000 {
+        let main = thread_scheduling(pid).into_iter().find(|t| t.0 == pid).expect("the main thread");
+        *seen.entry((main.2, main.3)).or_insert(0) += 1;
+        std::thread::sleep(std::time::Duration::from_micros(500));
+    }
+    let at = |priority: &str| seen.get(&("1".to_owned(), priority.to_owned())).copied().unwrap_or(0);
+    assert_eq!(at(tick_at) + at("6"), seen.values().sum::<i32>(), "the tick thread runs SCHED_FIFO at {tick_at} or 6 only: {seen:?}");
+    assert!(at(tick_at) > 0 && at("6") > 0, "both the tick's and the physics' priority seen: {seen:?}");
     let threads = thread_scheduling(pid);
-    let tick = threads.iter().find(|t| t.0 == pid).expect("the main thread");
-    assert_eq!((tick.2.as_str(), tick.3.as_str()), ("1", tick_at), "the tick thread runs SCHED_FIFO at {tick_at}");
     let zenoh: Vec<_> = threads.iter().filter(|t| t.0 != pid && t.1 != "ctrl-c").collect();
     assert!(!zenoh.is_empty(), "zenoh runs threads of its own");
     for t in zenoh {

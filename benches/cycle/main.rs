@@ -411,7 +411,7 @@ struct RunResult {
     /// All the set's CPU per cycle over what the machine has per cycle (cores × tick).
     cpu_demand: f64,
     /// The hardware's own account of its ticks (its summary line at the end: physics,
-    /// step to State put, wake-up after the deadline or wait for the Command).
+    /// tick start to State put, wake-up after the deadline or wait for the Command).
     hardware_ticks: String,
     /// All the set's processes' CPU µs per cycle.
     cpu_total: f64,

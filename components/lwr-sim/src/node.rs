@@ -114,6 +114,14 @@ fn tick_priority(p: u8) -> u8 {
     p.saturating_add(1).min(strata_runtime::realtime::MAX_PRIORITY)
 }
 
+/// The SCHED_FIFO priority of the tick thread's physics step under `--rt-priority p`: one
+/// below `p` (1 at least), so that the answer to the State just put (the tasks, the
+/// combiner and this process's zenoh threads, all at `p`) preempts it: the step only has
+/// to be done by the next deadline, the answer by the next State.
+fn physics_priority(p: u8) -> u8 {
+    p.saturating_sub(1).max(1)
+}
+
 /// What the tick loop receives from the zenoh callbacks.
 enum Input {
     Command(Received<Command>),
@@ -187,12 +195,21 @@ pub fn run(args: Args) -> Result<(), Exit> {
     // them, as the Franka adapter's control thread runs above its publisher.
     // A limit that allows P but not P + 1 (RLIMIT_RTPRIO) leaves the tick at P, said once:
     // a run that worked at P still does.
+    // Its physics step, after the State is out, runs a level below (`physics_priority`).
+    let mut priorities: Option<(u8, u8)> = None;
     if let Some(p) = args.bus.rt_priority {
         let tick = tick_priority(p);
         match strata_runtime::realtime::set_fifo_priority(tick) {
             Ok(()) if tick > p => eprintln!("strata lwr-sim: the tick thread runs at SCHED_FIFO {tick}, zenoh's at {p}"),
             Ok(()) => eprintln!("strata lwr-sim: the tick thread runs at SCHED_FIFO {tick} with zenoh's (none is above 99)"),
             Err(e) => eprintln!("strata lwr-sim: the tick thread stays at SCHED_FIFO {p} with zenoh's: {tick} was refused ({e})"),
+        }
+        // SCHED_FIFO is policy 1 (strata_runtime::realtime::current_policy).
+        let tick = strata_runtime::realtime::current_policy().and_then(|(policy, at)| (policy == 1).then_some(at as u8)).unwrap_or(p);
+        let physics = physics_priority(p);
+        if physics < tick {
+            eprintln!("strata lwr-sim: its physics step runs at SCHED_FIFO {physics}, below the answer to each State");
+            priorities = Some((tick, physics));
         }
     }
     let mode = if args.lockstep { "lockstep" } else { "realtime" };
@@ -258,7 +275,18 @@ pub fn run(args: Args) -> Result<(), Exit> {
         // The physics of this tick, under the set point just applied, while State(seq) is
         // being answered: the next State's measurement.
         let started = Instant::now();
+        // Lowering one's own FIFO priority is never refused; going back up is, if a limit
+        // changed meanwhile: then the tick stays at the lower one, said once.
+        if let Some((_, physics)) = priorities {
+            let _ = strata_runtime::realtime::set_fifo_priority(physics);
+        }
         let next = sim.step(&set_point);
+        if let Some((tick, physics)) = priorities {
+            if let Err(e) = strata_runtime::realtime::set_fifo_priority(tick) {
+                eprintln!("strata lwr-sim: the tick thread stays at SCHED_FIFO {physics}: going back to {tick} was refused ({e})");
+                priorities = None;
+            }
+        }
         times.physics.record(started.elapsed());
 
         // Wait for Command(seq): forever in lockstep (republishing), until the next tick in
