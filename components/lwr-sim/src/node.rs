@@ -205,7 +205,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
             Err(e) => eprintln!("strata lwr-sim: the tick thread stays at SCHED_FIFO {p} with zenoh's: {tick} was refused ({e})"),
         }
         // SCHED_FIFO is policy 1 (strata_runtime::realtime::current_policy).
-        let tick = strata_runtime::realtime::current_policy().and_then(|(policy, at)| (policy == 1).then_some(at as u8)).unwrap_or(p);
+        let tick = strata_runtime::realtime::current_policy()
+            .and_then(|(policy, at)| (policy == 1).then_some(at as u8))
+            .unwrap_or(p);
         let physics = physics_priority(p);
         if physics < tick {
             eprintln!("strata lwr-sim: its physics step runs at SCHED_FIFO {physics}, below the answer to each State");
