@@ -175,15 +175,16 @@ impl State {
     pub const NO_COMMAND: u64 = u64::MAX;
     /// Flag: the watchdog is holding the last `q_v` with zero velocity.
     pub const HOLD: u32 = 1;
-    /// Flag: the last [`Command`] was refused (wrong length, non-finite, over limit).
+    /// Flag: a [`Command`] was refused (wrong length, non-finite, over limit) before the
+    /// set point this State carries was applied.
     pub const COMMAND_REJECTED: u32 = 2;
     /// Flag: at least one joint torque was clipped to its limit.
     pub const TORQUE_SATURATED: u32 = 4;
     /// Flag: at least one joint is at its position limit.
     pub const AT_JOINT_LIMIT: u32 = 8;
     /// Flag: the applied set point was limited to the hardware's q̇_v / q̈_v bounds or
-    /// its spring-energy bound (then [`State::ENERGY_LIMITED`] too): it is not the q_v the
-    /// last Command asked for.
+    /// its spring-energy bound (then [`State::ENERGY_LIMITED`] too): the `q_v` this State
+    /// carries is not the one its Command asked for.
     pub const SETPOINT_LIMITED: u32 = 16;
     /// Flag: the robot stopped itself (a real arm's reflex: a limit, a collision, lost
     /// packets); the State also says HOLD, and q_v is the measured q until it is recovered.

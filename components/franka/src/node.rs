@@ -568,6 +568,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
                     Ok(true) => {
                         let state = robot.read_once().map_err(robot_error("reading the robot's state", &address))?;
                         motion.restart_at(&state.q);
+                        // The set point starts over at this q: the next State carries it.
+                        control.decided = None;
                         eprintln!("strata franka: recovered; a new motion starts at rest at the measured q");
                     }
                     Ok(false) => break Ok(()),

@@ -15,8 +15,9 @@
 //! One tick of a shell:
 //!
 //! ```text
-//! header = rules.state_header(saturated, q)     // seq, command_seq, flags of State(seq)
-//! publish State(seq)
+//! now = rules.state_header(saturated, q)        // seq, command_seq, flags at this tick
+//! publish State(seq) with now.measured_under(decided) and the set point its motion ran
+//!     under; decided = now                       // one instant (StateHeader::measured_under)
 //! deadline = schedule.next_deadline()            // realtime: when Command(seq) is due
 //! for every Command received until the deadline (lockstep: until rules.has_command()):
 //!     log rules.command(payload).log_line()

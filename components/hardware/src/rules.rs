@@ -5,6 +5,10 @@
 //! ## The tick
 //!
 //! Tick k publishes State(k); the q_v of the Command answering it is applied at tick k + 1.
+//! "The next State" below is the next header [`HardwareRules::state_header`] gives; an
+//! adapter that publishes a State before its motion under the new set point (it measures,
+//! then steps) publishes that header with the State after, whose motion ran under the set
+//! point it describes ([`StateHeader::measured_under`]).
 //! - **Lockstep**: only a Command with seq = k is applied; the adapter waits for it. One
 //!   answering an older State is a late answer, superseded: ignored, neither counted nor
 //!   flagged.
@@ -49,8 +53,10 @@
 //! The joint impedance controller the set point feeds, τ = K (q_v − q) − D q̇ + g, stores
 //! E = ½ (q_v − q)ᵀ K (q_v − q) in its spring (K diagonal, the adapter's stiffness). An
 //! adapter may bound it ([`HardwareRules::with_energy_bound`], [`SpringEnergyBound`]):
-//! after every tick the q_v handed to the controller has E ≤ E_max against the q of the
-//! State published last (the q the controller samples for that tick). A set point with
+//! after every tick the q_v handed to the controller has E ≤ E_max against the q the
+//! controller samples for that tick: the q of the State published last, or the one given
+//! by [`HardwareRules::acting_from`] (an adapter that steps after its State knows the
+//! next tick's start before the tick ends). A set point with
 //! E > E_max is pulled towards q along (q_v − q), q_v' = q + √(E_max/E)·(q_v − q), so
 //! E(q_v') = E_max: the direction of the spring's pull is kept, its size is cut. The cap
 //! is applied to the tick's target before the velocity and acceleration bounds (so the
@@ -615,6 +621,17 @@ impl HardwareRules {
             self.applied[j] = next;
         }
         limited
+    }
+
+    /// The joint positions the set point of the next tick will act from, for the energy
+    /// bound, when they are known before the tick ends: an adapter that measures and then
+    /// steps (`strata lwr-sim`) has the next tick's start already when it ends this one.
+    /// Without this call the bound uses the q of the State published last. A q of another
+    /// length is ignored.
+    pub fn acting_from(&mut self, q: &[f64]) {
+        if q.len() == self.q.len() {
+            self.q.copy_from_slice(q);
+        }
     }
 
     /// The robot is at rest at `q` whatever was applied (a real arm after a reflex and its

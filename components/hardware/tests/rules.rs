@@ -423,4 +423,8 @@ fn a_state_measured_under_an_earlier_set_point_carries_that_set_points_command_a
     );
     // Tick 1's own State paired the motion under the initial set point with no Command.
     assert_eq!(h1.measured_under(h0), StateHeader { seq: 1, command_seq: u64::MAX, flags: 0 });
+    // The measurement's flags are this tick's alone, never the earlier header's.
+    let saturated_before = StateHeader { seq: 1, command_seq: 0, flags: State::TORQUE_SATURATED | State::AT_JOINT_LIMIT | State::HOLD };
+    let calm_now = StateHeader { seq: 2, command_seq: 1, flags: 0 };
+    assert_eq!(calm_now.measured_under(saturated_before), StateHeader { seq: 2, command_seq: 0, flags: State::HOLD });
 }

@@ -209,7 +209,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
             .and_then(|(policy, at)| (policy == 1).then_some(at as u8))
             .unwrap_or(p);
         let physics = physics_priority(p);
-        if physics < tick {
+        // At P = 1 there is no FIFO level below the answer: the step stays at the tick's.
+        if physics < p && physics < tick {
             eprintln!("strata lwr-sim: its physics step runs at SCHED_FIFO {physics}, below the answer to each State");
             priorities = Some((tick, physics));
         }
@@ -285,7 +286,9 @@ pub fn run(args: Args) -> Result<(), Exit> {
         let next = sim.step(&set_point);
         if let Some((tick, physics)) = priorities {
             if let Err(e) = strata_runtime::realtime::set_fifo_priority(tick) {
-                eprintln!("strata lwr-sim: the tick thread stays at SCHED_FIFO {physics}: going back to {tick} was refused ({e})");
+                // Never left below the answerers: at least back to theirs, P = physics + 1.
+                let back = strata_runtime::realtime::set_fifo_priority(physics + 1).map_or(physics, |()| physics + 1);
+                eprintln!("strata lwr-sim: going back to SCHED_FIFO {tick} after the physics was refused ({e}): the tick thread stays at {back}");
                 priorities = None;
             }
         }
@@ -362,6 +365,8 @@ pub fn run(args: Args) -> Result<(), Exit> {
             }
         }
         tick_started = Some(Instant::now());
+        // The next set point acts on the physics that starts from the step just made.
+        rules.acting_from(&next.q);
         let applied = rules.end_tick();
         if let Some(event) = applied.watchdog {
             eprintln!("strata lwr-sim: {event}");
