@@ -243,14 +243,13 @@ impl Control<'_> {
         }
         self.last_published = Some(motion.rules().seq());
         let applied_now = motion.rules_mut().state_header(&[false; DOF], &state.q);
-        let applied_q_v = motion.rules().applied().to_vec();
         // The robot's state was measured under the set point of the tick that just ended
         // (its reference reached it at the boundary): the State carries that one, with its
         // Command and flags (docs/ARCHITECTURE.md §2). After a reflex the arm is held at q
         // and the set point is q from now on.
-        let (header, q_v) = match self.decided.replace((applied_now, applied_q_v.clone())) {
+        let (header, q_v) = match self.decided.replace((applied_now, motion.rules().applied().to_vec())) {
             Some((decided, q_v)) if extra_flags & State::REFLEX == 0 => (applied_now.measured_under(decided), q_v),
-            _ => (applied_now, applied_q_v),
+            _ => (applied_now, motion.rules().applied().to_vec()),
         };
         let mut flags = header.flags | extra_flags;
         if state.control_command_success_rate < self.config.link_degraded_below && state.robot_mode == RobotMode::Move {

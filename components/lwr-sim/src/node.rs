@@ -219,12 +219,11 @@ pub fn run(args: Args) -> Result<(), Exit> {
     eprintln!("strata lwr-sim: {mode} at {} Hz on {}, {} joints", sim.config().rate_hz, keys.state(), model.dof());
 
     // The motion up to the current tick, under the set point applied at the tick before:
-    // State(seq) measures it. `set_point` is the one applied at the current tick (the
-    // physics of the tick runs under it), `decided` the rules' header from when the set
+    // State(seq) measures it. The rules' `applied()` is the set point of the current tick
+    // (the physics of the tick runs under it), `decided` their header from when the set
     // point `last` ran under was applied. What a tick applies, refuses and flags is the
     // rules' decision; the loop moves messages and keeps time.
     let mut last = sim.step(&q0);
-    let mut set_point = q0.clone();
     let mut decided = StateHeader { seq: 0, command_seq: State::NO_COMMAND, flags: 0 };
     let limits = model.limits();
     let n = limits.len();
@@ -283,7 +282,7 @@ pub fn run(args: Args) -> Result<(), Exit> {
         if let Some((_, physics)) = priorities {
             let _ = strata_runtime::realtime::set_fifo_priority(physics);
         }
-        let next = sim.step(&set_point);
+        let next = sim.step(rules.applied());
         if let Some((tick, physics)) = priorities {
             if let Err(e) = strata_runtime::realtime::set_fifo_priority(tick) {
                 // Never left below the answerers: at least back to theirs, P = physics + 1.
@@ -371,7 +370,6 @@ pub fn run(args: Args) -> Result<(), Exit> {
         if let Some(event) = applied.watchdog {
             eprintln!("strata lwr-sim: {event}");
         }
-        set_point.copy_from_slice(applied.q_v);
         last = next;
     }
     eprintln!(
